@@ -1,0 +1,34 @@
+"""Strict test configuration, in the manner of equinox's.
+
+- Two host CPU devices, so sharding/pmap-style code paths are exercised on a laptop.
+- Strict dtype promotion: silent float64/int promotions are bugs in a float32 codebase.
+- The one jaxopt deprecation warning on import is filtered (pyproject.toml), nothing else.
+"""
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import pathlib  # noqa: E402
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+MESHES = SHARED / "meshes"
+
+
+def shared_mesh(name: str) -> pathlib.Path:
+    """Path of a ../shared test mesh, or skip the test with the reason."""
+    path = MESHES / name
+    if not path.exists():
+        pytest.skip(f"../shared/meshes/{name} is absent (tests on shared data need ../shared beside the repo)")
+    return path
+
+
+@pytest.fixture
+def key():
+    return jax.random.PRNGKey(0)
