@@ -1,0 +1,74 @@
+"""`dmf train SOURCE`: fit a deep medial field to a mesh (3D) or a PNG silhouette (2D)."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+import time
+
+from dmf.errors import DmfInputError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a deep medial field on a mesh or a PNG silhouette",
+                              description=__doc__)
+    p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl) or PNG silhouette (dark = inside)")
+    p.add_argument("--out", default=None, help="model directory (default runs/<source>_<preset>)")
+    p.add_argument("--preset", default="default", choices=["quick", "default", "paper"])
+    p.add_argument("--steps", type=int, default=None, help="main-phase steps (default: the preset's)")
+    p.add_argument("--lbfgs-steps", type=int, default=None, help="final LBFGS iterations (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints")
+    p.add_argument("--no-resume", action="store_true", help="ignore an existing DIR/checkpoint.npz")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from dmf import atomic, model_io, network, train
+
+    if args.steps is not None and args.steps < 0:
+        raise DmfInputError("--steps must be >= 0")
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise DmfInputError("--checkpoint-every must be >= 1")
+    geometry = train.load_geometry(args.source)
+    config = train.preset(args.preset, geometry.dim)
+    changes = {}
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    if args.lbfgs_steps is not None:
+        changes["lbfgs_steps"] = args.lbfgs_steps
+    if args.checkpoint_every is not None:
+        changes["checkpoint_every"] = args.checkpoint_every
+    config = dataclasses.replace(config, **changes)
+    out = pathlib.Path(args.out or f"runs/{pathlib.Path(args.source).stem}_{args.preset}")
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / "checkpoint.npz"
+    log = [] if args.no_resume else train.read_log(out / "train_log.csv")
+    t0 = time.perf_counter()
+    print(f"dmf train: building sample pools for {args.source}", file=sys.stderr)
+    pools = train.build_pools(geometry, config, args.seed)
+    result = train.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
+                         resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log)
+    config_dict = {
+        "network": network.config_from_params(result.params).as_dict(),
+        "preset": args.preset,
+        "source": str(pathlib.Path(args.source).resolve()),
+        "kind": "mesh" if geometry.dim == 3 else "silhouette",
+        "dim": geometry.dim,
+        "normalization": geometry.normalization.as_dict(),
+        "seed": args.seed,
+        "train": config.as_dict(),
+    }
+    model_io.save_model(out, result.params, config_dict)
+    train.write_log(out / "train_log.csv", result.log)
+    last = result.log[-1] if result.log else {}
+    atomic.save_json(out / "metrics.json", {
+        "steps": config.steps + config.lbfgs_steps,
+        "param_count": network.param_count(result.params),
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "pool_s": round(result.pool_seconds, 3),
+        "final": last,
+    })
+    print(f"dmf train: wrote {out}", file=sys.stderr)
+    return 0

@@ -1,0 +1,238 @@
+"""The deep medial field network as pure functions over a pytree of arrays.
+
+Architecture (ALGORITHMS.md §1, after the official release): optional learnable Fourier features, an MLP
+backbone with softplus(βz)/β, and four heads (Φ, predicted gradient g, M⁻, M⁺).
+
+Medial heads. The true M satisfies M ≥ |Φ|, so both medial heads predict only the *excess* over |Φ|:
+
+    M⁻ = |Φ| + softplus(h⁻)                 (inside: the interior medial radius is always finite)
+    M⁺ = |Φ| + cap · sigmoid(h⁺)            (outside: the true M⁺ is ∞ on many spokes)
+
+so maximality (M ≥ |Φ|) holds by construction and M⁺ is finite and bounded by |Φ| + cap, which keeps a
+medial sphere tracer safe where the exterior spoke never meets the medial axis. ``cap`` is a few times
+the scene size (normalised units, largest extent 1); it is stored in the params as a constant.
+
+``apply(params, x)`` infers every shape from ``params``; the constants (softplus β, exterior cap,
+Fourier amplitude) live in ``params["constants"]`` as arrays and are wrapped in ``stop_gradient``, so a
+trained model is usable from its params alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Params = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    dim: int = 3
+    fourier_features: int = 64  # 0 disables the encoding
+    fourier_sigma: float = 16.0  # B ~ 2π·σ·N(0, 1)
+    fourier_amplitude: float = 1e-3  # sin/cos features are scaled by amplitude/‖B_j‖ (release: 1/1000)
+    width: int = 256
+    depth: int = 6
+    head_width: int = 64
+    head_depth: int = 2
+    softplus_beta: float = 100.0
+    exterior_cap: float = 3.0  # M⁺ ≤ |Φ| + cap, normalised units
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+class NetworkOutput(NamedTuple):
+    sdf: jax.Array  # (...,)
+    grad: jax.Array  # (..., d): the gradient head g, not the autodiff gradient
+    medial_inner: jax.Array  # (...,) M⁻
+    medial_outer: jax.Array  # (...,) M⁺
+
+
+HEADS = ("sdf", "grad", "medial_inner", "medial_outer")
+
+
+def _dense_init(key, fan_in: int, fan_out: int, std: float) -> dict[str, jax.Array]:
+    return {
+        "w": std * jax.random.normal(key, (fan_in, fan_out), jnp.float32),
+        "b": jnp.zeros((fan_out,), jnp.float32),
+    }
+
+
+def _mlp_init(key, sizes: list[int], std_fn: Callable[[int, int], float]) -> dict[str, Any]:
+    keys = jax.random.split(key, len(sizes) - 1)
+    return {
+        f"layer_{i}": _dense_init(keys[i], sizes[i], sizes[i + 1], std_fn(sizes[i], sizes[i + 1]))
+        for i in range(len(sizes) - 1)
+    }
+
+
+def init(key: jax.Array, config: NetworkConfig) -> Params:
+    """Initial parameters. Kernels ~ N(0, 2/fan_in) (He), zero biases; the Φ head's output layer is scaled
+    down so that the initial Φ is small and smooth."""
+    k_fourier, k_backbone, k_heads = jax.random.split(key, 3)
+    d = config.dim
+    params: Params = {}
+    in_dim = d
+    if config.fourier_features > 0:
+        params["fourier"] = {
+            "B": 2.0 * jnp.pi * config.fourier_sigma
+            * jax.random.normal(k_fourier, (d, config.fourier_features), jnp.float32)
+        }
+        in_dim = d + 2 * config.fourier_features
+    he = lambda fi, fo: (2.0 / fi) ** 0.5  # noqa: E731
+    params["backbone"] = _mlp_init(k_backbone, [in_dim] + [config.width] * config.depth, he)
+    outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1}
+    head_keys = jax.random.split(k_heads, len(HEADS))
+    heads = {}
+    for hk, name in zip(head_keys, HEADS):
+        sizes = [config.width] + [config.head_width] * config.head_depth + [outs[name]]
+        head = _mlp_init(hk, sizes, he)
+        last = f"layer_{len(sizes) - 2}"
+        head[last]["w"] = head[last]["w"] * 0.1
+        heads[name] = head
+    params["heads"] = heads
+    params["constants"] = {
+        "softplus_beta": jnp.asarray(config.softplus_beta, jnp.float32),
+        "exterior_cap": jnp.asarray(config.exterior_cap, jnp.float32),
+        "fourier_amplitude": jnp.asarray(config.fourier_amplitude, jnp.float32),
+    }
+    return params
+
+
+def config_from_params(params: Params) -> NetworkConfig:
+    """Recover the architecture from the param shapes (used by model loading and checks)."""
+    backbone = params["backbone"]
+    n = len(backbone)
+    first = backbone["layer_0"]["w"]
+    fourier = params.get("fourier")
+    dim = int(fourier["B"].shape[0]) if fourier is not None else int(first.shape[0])
+    head = params["heads"]["sdf"]
+    c = params["constants"]
+    return NetworkConfig(
+        dim=dim,
+        fourier_features=int(fourier["B"].shape[1]) if fourier is not None else 0,
+        width=int(first.shape[1]),
+        depth=n,
+        head_width=int(head["layer_0"]["w"].shape[1]),
+        head_depth=len(head) - 1,
+        softplus_beta=float(c["softplus_beta"]),
+        exterior_cap=float(c["exterior_cap"]),
+        fourier_amplitude=float(c["fourier_amplitude"]),
+    )
+
+
+def _softplus_beta(z: jax.Array, beta: jax.Array) -> jax.Array:
+    return jax.nn.softplus(beta * z) / beta
+
+
+def _lead(v: jax.Array, like: jax.Array) -> jax.Array:
+    """v with leading unit axes to match like's rank (rank promotion is explicit in this codebase)."""
+    return v.reshape((1,) * (like.ndim - v.ndim) + v.shape)
+
+
+def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool) -> jax.Array:
+    n = len(layers)
+    for i in range(n):
+        layer = layers[f"layer_{i}"]
+        h = h @ layer["w"]
+        h = h + _lead(layer["b"], h)
+        if not (final_linear and i == n - 1):
+            h = _softplus_beta(h, beta)
+    return h
+
+
+def encode(params: Params, x: jax.Array) -> jax.Array:
+    fourier = params.get("fourier")
+    if fourier is None:
+        return x
+    B = fourier["B"]
+    amplitude = jax.lax.stop_gradient(params["constants"]["fourier_amplitude"])
+    # The 1/‖B_j‖ scaling keeps the initial input gradient O(amplitude) whatever σ is (FINDINGS: without
+    # it the initial ‖∇Φ‖ is ~46 and jaxopt's line-search solvers diverge).
+    scale = amplitude / jnp.linalg.norm(B, axis=0)
+    z = x @ B
+    scale = _lead(scale, z)
+    return jnp.concatenate([x, jnp.sin(z) * scale, jnp.cos(z) * scale], axis=-1)
+
+
+def apply(params: Params, x: jax.Array) -> NetworkOutput:
+    """All four heads at points x of shape (..., d)."""
+    consts = jax.lax.stop_gradient(params["constants"])
+    beta = consts["softplus_beta"]
+    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
+    heads = params["heads"]
+    sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
+    grad = _mlp(heads["grad"], h, beta, final_linear=True)
+    excess_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True)[..., 0])
+    excess_outer = consts["exterior_cap"] * jax.nn.sigmoid(
+        _mlp(heads["medial_outer"], h, beta, final_linear=True)[..., 0]
+    )
+    abs_sdf = jnp.abs(sdf)
+    return NetworkOutput(sdf, grad, abs_sdf + excess_inner, abs_sdf + excess_outer)
+
+
+def make_network(config: NetworkConfig) -> tuple[Callable, Callable]:
+    """jax-md style factory: (init_fn(key) -> params, apply_fn(params, x) -> NetworkOutput)."""
+    return (lambda key: init(key, config)), apply
+
+
+# ---- derived quantities (each per point, vectorised over leading axes by vmap) -------------------------
+
+def _per_point(fn: Callable, x: jax.Array):
+    """Apply a single-point function over all leading axes of x."""
+    lead = x.shape[:-1]
+    flat = x.reshape((-1, x.shape[-1]))
+    out = jax.vmap(fn)(flat)
+    return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+def sdf(params: Params, x: jax.Array) -> jax.Array:
+    return apply(params, x).sdf
+
+
+def sdf_and_gradient(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Φ and its autodiff gradient ∇Φ."""
+    fn = jax.value_and_grad(lambda p: apply(params, p).sdf)
+    return _per_point(fn, x)
+
+
+def _medial_single(params: Params, p: jax.Array) -> jax.Array:
+    out = apply(params, p)
+    return jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+
+
+def medial(params: Params, x: jax.Array) -> jax.Array:
+    """M = where(Φ < 0, M⁻, M⁺)."""
+    out = apply(params, x)
+    return jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+
+
+def medial_gradient(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """M and ∇M (autodiff)."""
+    return _per_point(jax.value_and_grad(lambda p: _medial_single(params, p)), x)
+
+
+def medial_center_from(x, sdf_value, grad_sdf, m):
+    """proj_M(x) = x + sign(Φ)·∇Φ/‖∇Φ‖·(M − |Φ|) (paper eq. 5); M below |Φ| is treated as |Φ|."""
+    unit = grad_sdf / jnp.maximum(jnp.linalg.norm(grad_sdf, axis=-1, keepdims=True), 1e-12)
+    excess = jnp.maximum(m, jnp.abs(sdf_value)) - jnp.abs(sdf_value)
+    return x + (jnp.sign(sdf_value) * excess)[..., None] * unit
+
+
+def medial_center(params: Params, x: jax.Array) -> jax.Array:
+    """The medial centre proj_M(x)."""
+    value, grad_sdf = sdf_and_gradient(params, x)
+    return medial_center_from(x, value, grad_sdf, medial(params, x))
+
+
+def param_count(params: Params) -> int:
+    trainable = {k: v for k, v in params.items() if k != "constants"}
+    return int(sum(a.size for a in jax.tree_util.tree_leaves(trainable)))
