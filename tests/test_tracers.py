@@ -1,0 +1,340 @@
+"""Tracers against exact ray intersections on analytic scenes, step counts, and NaN-safety."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dmf import scenes
+from dmf.fields import Field, field_from_functions, field_from_scene
+from dmf.tracers import TRACERS, Tracer, medial_step, trace
+
+# ---- exact intersections in float64 ------------------------------------------------------------------
+
+
+def _sphere_roots(o, d, c, r):
+    """Smallest t ≥ 0 where the ray meets the sphere (inf if none); |d| = 1."""
+    oc = o - c
+    b = np.sum(oc * d, -1)
+    disc = b * b - (np.sum(oc * oc, -1) - r * r)
+    sq = np.sqrt(np.maximum(disc, 0))
+    t0, t1 = -b - sq, -b + sq
+    t = np.where(t0 >= 0, t0, np.where(t1 >= 0, t1, np.inf))
+    return np.where(disc >= 0, t, np.inf)
+
+
+def exact_sphere(o, d, radius=1.0):
+    return _sphere_roots(o, d, np.zeros(3), radius)
+
+
+def exact_spheres(o, d, radius=0.35, cells=2):
+    ks = np.arange(-cells, cells) + 0.5
+    centres = np.stack(np.meshgrid(ks, ks, ks, indexing="ij"), -1).reshape(-1, 3)
+    return np.min(np.stack([_sphere_roots(o, d, c, radius) for c in centres]), axis=0)
+
+
+def exact_box(o, d, half=0.5):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - o) / d
+        t2 = (half - o) / d
+    tn = np.max(np.minimum(t1, t2), -1)
+    tf = np.min(np.maximum(t1, t2), -1)
+    hit = (tf >= np.maximum(tn, 0))
+    return np.where(hit, np.where(tn >= 0, tn, tf), np.inf)
+
+
+def exact_torus(o, d, R=1.0, r=0.3):
+    """Smallest positive real root of (|p|² + R² − r²)² = 4R²(px² + py²), p = o + t·d (around z)."""
+    out = np.full(len(o), np.inf)
+    for i in range(len(o)):
+        oo, dd = o[i], d[i]
+        a = 1.0
+        b = 2 * oo @ dd
+        c = oo @ oo + R * R - r * r
+        # (t² + b t + c)² − 4R²((ox + t dx)² + (oy + t dy)²)
+        quad = np.polymul([a, b, c], [a, b, c])
+        ex = np.polymul([dd[0], oo[0]], [dd[0], oo[0]]) + np.polymul([dd[1], oo[1]], [dd[1], oo[1]])
+        poly = quad - np.concatenate([[0, 0], 4 * R * R * ex])
+        roots = np.roots(poly)
+        real = roots[np.abs(roots.imag) < 1e-7].real
+        real = real[real >= 0]
+        if len(real):
+            out[i] = real.min()
+    return out
+
+
+def exact_sdf64(name, p):
+    if name == "sphere":
+        return np.linalg.norm(p, axis=-1) - 1.0
+    if name == "box":
+        q = np.abs(p) - 0.5
+        return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+    if name == "torus":
+        rho = np.hypot(p[..., 0], p[..., 1])
+        return np.hypot(rho - 1.0, p[..., 2]) - 0.3
+    if name == "spheres":
+        c = np.clip(np.floor(p), -2, 1) + 0.5
+        return np.linalg.norm(p - c, axis=-1) - 0.35
+    raise KeyError(name)
+
+
+EXACT = {"sphere": exact_sphere, "box": exact_box, "torus": exact_torus, "spheres": exact_spheres}
+
+
+def random_rays(key, n, bounds, inside_fraction=0.0):
+    """Origins on a sphere around the bounds, aimed at random points in the bounds (plus some inside starts)."""
+    lo, hi = (np.asarray(b, np.float64) for b in bounds)
+    centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+    k1, k2, k3 = jax.random.split(key, 3)
+    u = np.asarray(jax.random.normal(k1, (n, 3)), np.float64)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = centre + u * radius * 1.3
+    target = lo + (hi - lo) * np.asarray(jax.random.uniform(k2, (n, 3)), np.float64) * 1.2 - (hi - lo) * 0.1
+    n_in = int(n * inside_fraction)
+    if n_in:
+        o[:n_in] = lo + (hi - lo) * np.asarray(jax.random.uniform(k3, (n_in, 3)), np.float64)
+    d = target - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d
+
+
+def unambiguous(name, o, d, t_exact, margin=2e-3, t_max=10.0):
+    """Drop rays that graze the surface (a miss passing within `margin`, or a hit at a shallow angle), for which
+    the hit mask within ε of the silhouette is a matter of float32 rounding, not of the tracer."""
+    ts = np.linspace(0, t_max, 4000)
+    pts = o[:, None, :] + ts[None, :, None] * d[:, None, :]
+    phi = exact_sdf64(name, pts)
+    miss = ~np.isfinite(t_exact)
+    near = phi.min(1) < margin
+    keep = ~(miss & near)
+    eps = 1e-5
+    hit_p = o + np.where(miss, 0, t_exact)[:, None] * d
+    grad = np.stack([(exact_sdf64(name, hit_p + eps * e) - exact_sdf64(name, hit_p - eps * e)) / (2 * eps)
+                     for e in np.eye(3)], -1)
+    cos = np.abs(np.sum(grad * d, -1)) / np.maximum(np.linalg.norm(grad, axis=-1), 1e-12)
+    keep &= miss | (cos > 0.02)
+    # Origins closer to the surface than the hit tolerance are ambiguous too.
+    keep &= np.abs(exact_sdf64(name, o)) > margin
+    return keep
+
+
+CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS if not (s == "box" and t == "medial")]
+
+
+@pytest.mark.parametrize("scene_name,kind", CASES)
+def test_tracers_match_exact_intersections(scene_name, kind, key):
+    scene = scenes.get_scene(scene_name)
+    field = field_from_scene(scene)
+    o, d = random_rays(key, 256, scene.bounds, inside_fraction=0.1)
+    t_exact = EXACT[scene_name](o, d)
+    keep = unambiguous(scene_name, o, d, t_exact)
+    assert keep.mean() > 0.8
+    res = jax.jit(trace, static_argnums=(0, 4))(field, None, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32),
+                                                Tracer(kind, epsilon=1e-5, t_max=10.0, max_iterations=3000))
+    hit = np.asarray(res.hit)
+    exact_hit = np.isfinite(t_exact)
+    assert exact_hit[keep].mean() > 0.2 and (~exact_hit[keep]).mean() > 0.05  # both cases exercised
+    np.testing.assert_array_equal(hit[keep], exact_hit[keep])
+    both = keep & exact_hit
+    err = np.abs(np.asarray(res.t, np.float64)[both] - t_exact[both])
+    assert err.max() < 1e-3, f"{scene_name}/{kind}: depth error {err.max():.2e}"
+    # Hit positions lie on the surface; normals are unit and agree with the exact gradient.
+    p = np.asarray(res.position, np.float64)[both]
+    assert np.abs(exact_sdf64(scene_name, p)).max() < 1e-3
+    n = np.asarray(res.normal)[both]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+    for name in ("t", "position", "normal"):
+        arr = np.asarray(getattr(res, name))
+        assert not np.isnan(arr).any()
+
+
+def test_inside_origin_finds_exit_point():
+    field = field_from_scene(scenes.get_scene("sphere"))
+    o = jnp.zeros((3, 3))
+    d = jnp.eye(3)
+    for kind in TRACERS:
+        res = trace(field, None, o, d, Tracer(kind, t_max=4.0, max_iterations=200))
+        np.testing.assert_allclose(np.asarray(res.t), 1.0, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(res.normal), np.eye(3), atol=1e-3)
+
+
+def test_backface_takes_fewer_iterations_than_sphere_on_spheres(key):
+    from dmf.camera import orbit
+    from dmf.render import render
+
+    field = field_from_scene(scenes.get_scene("spheres"))
+    cam = orbit(25.0, 20.0, 5.5, width=48)
+    means = {}
+    for kind in ("sphere", "backface"):
+        im = render(field, None, cam, Tracer(kind, epsilon=1e-4, t_max=12.0, max_iterations=200))
+        means[kind] = float(np.asarray(im["iterations"]).mean())
+        hit_fraction = float(np.asarray(im["hit"]).mean())
+        assert 0.3 < hit_fraction < 0.95
+    assert means["backface"] < 0.9 * means["sphere"], means
+
+
+def test_iteration_counts_on_a_plane():
+    """Closed forms on the plane z = 1.25 (outside below), values exact in float32. Sphere tracing head-on: 2
+    evaluations (the step, then |Φ| < ε at the hit). Relaxed: the first ω·r = 2.0 step overshoots by 0.75 and is
+    accepted exactly at the boundary of the reject rule (ω r = r + |r′|), then steps back by Φ: 3. A ray parallel
+    to the plane steps 1.25 at a time: evaluations at t = 0, 1.25, 2.5, 3.75, then t > t_max = 4."""
+    plane = field_from_functions("plane", lambda x: 1.25 - x[..., 2])
+    o = jnp.zeros((1, 3))
+    d = jnp.array([[0.0, 0.0, 1.0]])
+    assert int(trace(plane, None, o, d, Tracer("sphere")).iterations[0]) == 2
+    relaxed = trace(plane, None, o, d, Tracer("relaxed"))
+    assert int(relaxed.iterations[0]) == 3 and abs(float(relaxed.t[0]) - 1.25) < 1e-6
+    along = jnp.array([[1.0, 0.0, 0.0]])
+    far = trace(plane, None, o, along, Tracer("sphere", t_max=4.0, max_iterations=50))
+    assert not bool(far.hit[0]) and int(far.iterations[0]) == 4
+    capped = trace(plane, None, o, along, Tracer("sphere", t_max=100.0, max_iterations=7))
+    assert int(capped.iterations[0]) == 7
+
+
+# ---- NaN safety --------------------------------------------------------------------------------------
+
+def _adversarial_field(mode):
+    """Fields that break naive tracers: a zero gradient, M < |Φ|, M = ∞ / NaN, and a gradient head pointing
+    the wrong way (which makes the naive discriminant negative)."""
+    base = lambda x: jnp.linalg.norm(x, axis=-1) - 0.5  # noqa: E731
+
+    def medial(params, x):
+        phi = base(x)
+        g = x
+        if mode == "zero_grad":
+            g = jnp.zeros_like(x)
+        m = jnp.where(phi < 0, 0.5, jnp.inf)
+        if mode == "small_m":
+            m = 0.1 * jnp.abs(phi)
+        if mode == "nan_m":
+            m = jnp.full_like(phi, jnp.nan)
+        if mode == "flipped":
+            g = -x * 3.0
+            m = jnp.abs(phi) * 5.0
+        return phi, g, m
+
+    sdf = (lambda params, x: jnp.zeros(x.shape[:-1])) if mode == "flat" else (lambda params, x: base(x))
+    return Field(name=f"adversarial:{mode}", sdf=sdf, medial=medial, bdf=lambda params, x: base(x))
+
+
+vec3 = st.tuples(*[st.floats(-3, 3, allow_nan=False, width=32)] * 3)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(origin=vec3, direction=vec3, mode=st.sampled_from(["zero_grad", "small_m", "nan_m", "flipped", "flat", "none"]),
+       kind=st.sampled_from(TRACERS))
+def test_tracers_never_nan(origin, direction, mode, kind):
+    d = np.asarray(direction, np.float32)
+    if np.linalg.norm(d) < 1e-3:
+        d = np.array([0, 0, 1], np.float32)
+    d = d / np.linalg.norm(d)
+    field = _adversarial_field(mode)
+    res = trace(field, None, jnp.asarray([origin], jnp.float32), jnp.asarray([d]), Tracer(kind, max_iterations=64))
+    for name in ("position", "normal", "iterations"):
+        assert not np.isnan(np.asarray(getattr(res, name))).any(), name
+    assert not np.isnan(np.asarray(res.t)).any()
+    assert 1 <= int(res.iterations[0]) <= 64
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, width=32)
+
+
+@settings(max_examples=200, deadline=None)
+@given(phi=finite, g=st.tuples(finite, finite, finite), m=st.one_of(finite, st.just(float("inf")), st.just(float("nan"))),
+       d=st.tuples(finite, finite, finite))
+def test_medial_step_finite_and_at_least_phi(phi, g, m, d):
+    d = np.asarray(d, np.float32)
+    d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-3 else np.array([1, 0, 0], np.float32)
+    step = float(medial_step(jnp.float32(phi), jnp.asarray(g, jnp.float32), jnp.float32(m), jnp.asarray(d), 40.0))
+    assert np.isfinite(step)
+    assert step >= abs(np.float32(phi)) * (1 - 1e-6)
+
+
+def test_medial_step_is_the_exit_of_the_medial_sphere(key):
+    """Against the textbook β + sqrt(β² − ‖a‖² + M²) in float64 on random well-conditioned inputs."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    n = 200
+    phi = np.asarray(jax.random.uniform(k1, (n,), minval=-1, maxval=1), np.float64)
+    g = np.asarray(jax.random.normal(k2, (n, 3)), np.float64)
+    m = np.abs(phi) + np.asarray(jax.random.uniform(k3, (n,), maxval=2), np.float64)
+    d = np.asarray(jax.random.normal(k4, (n, 3)), np.float64)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    gh = g / np.linalg.norm(g, axis=1, keepdims=True)
+    a = -(m - np.abs(phi))[:, None] * np.sign(phi)[:, None] * gh  # x − c
+    beta = -np.sum(a * d, -1)
+    want = np.maximum(beta + np.sqrt(beta ** 2 - np.sum(a * a, -1) + m ** 2), np.abs(phi))
+    got = np.asarray(medial_step(jnp.asarray(phi, jnp.float32), jnp.asarray(g, jnp.float32),
+                                 jnp.asarray(m, jnp.float32), jnp.asarray(d, jnp.float32), 40.0))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+# ---- a tiny trained network: medial tracing agrees with sphere tracing -------------------------------
+
+def _hidden(layers, h, beta, drop_last):
+    names = sorted(layers, key=lambda k: int(k.split("_")[1]))
+    if drop_last:
+        names = names[:-1]
+    for name in names:
+        h = jax.nn.softplus(beta * (h @ layers[name]["w"] + layers[name]["b"][None, :])) / beta
+    return h
+
+
+@pytest.fixture(scope="module")
+def tiny_sphere_network():
+    """A small dmf.network fitted to a sphere of radius 0.35: its random backbone and head hidden layers are kept
+    as features and every head's output layer is solved by ridge least squares (seconds, unlike an optimiser on
+    this shared CPU). Targets: Φ, the gradient head = x/|x|, M⁻ = R inside, M⁺ = |Φ| + 0.99·cap outside."""
+    from dmf import network
+
+    config = network.NetworkConfig(fourier_features=0, width=64, depth=2, head_width=64, head_depth=1,
+                                   exterior_cap=3.0, softplus_beta=10.0)
+    params = network.init(jax.random.PRNGKey(0), config)
+    x = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (4096, 3), minval=-0.7, maxval=0.7), np.float64)
+    phi = np.linalg.norm(x, axis=-1) - 0.35
+    beta = float(params["constants"]["softplus_beta"])
+    h = _hidden(params["backbone"], jnp.asarray(x, jnp.float32), beta, drop_last=False)
+    targets = {
+        "sdf": phi[:, None],
+        "grad": x / np.linalg.norm(x, axis=-1, keepdims=True),
+        # softplus⁻¹ of the excess over |Φ| (M⁻ = |Φ| + softplus(h)); clamped where the target is outside.
+        "medial_inner": np.log(np.expm1(np.clip(0.35 - np.abs(phi), 1e-3, None)))[:, None],
+    }
+    heads = dict(params["heads"])
+    for name, target in targets.items():
+        layers = dict(heads[name])
+        feats = np.asarray(_hidden(layers, h, beta, drop_last=True), np.float64)
+        a = np.concatenate([feats, np.ones((len(feats), 1))], 1)
+        w = np.linalg.solve(a.T @ a + 1e-6 * np.eye(a.shape[1]), a.T @ target)
+        last = sorted(layers, key=lambda k: int(k.split("_")[1]))[-1]
+        layers[last] = {"w": jnp.asarray(w[:-1], jnp.float32), "b": jnp.asarray(w[-1], jnp.float32)}
+        heads[name] = layers
+    outer = dict(heads["medial_outer"])
+    last = sorted(outer, key=lambda k: int(k.split("_")[1]))[-1]
+    outer[last] = {"w": jnp.zeros_like(outer[last]["w"]), "b": jnp.full_like(outer[last]["b"], 4.6)}
+    heads["medial_outer"] = outer
+    params = dict(params, heads=heads)
+    fit = np.asarray(network.apply(params, jnp.asarray(x, jnp.float32)).sdf)
+    assert np.abs(fit - phi).mean() < 0.02  # it is a sphere-like field, not noise
+    return params
+
+
+def test_medial_tracing_matches_sphere_tracing_on_a_network(tiny_sphere_network):
+    from dmf.camera import orbit, camera_rays
+    from dmf.fields import field_from_network
+
+    field = field_from_network()
+    cam = orbit(30.0, 15.0, 1.6, width=24)
+    o, d = camera_rays(cam)
+    ref = trace(field, tiny_sphere_network, o, d, Tracer("sphere", epsilon=1e-5, max_iterations=300))
+    med = trace(field, tiny_sphere_network, o, d, Tracer("medial", epsilon=1e-5, max_iterations=300))
+    hr, hm = np.asarray(ref.hit), np.asarray(med.hit)
+    assert 0.1 < hr.mean() < 0.9
+    # A grazing silhouette ray may differ; everything else must agree.
+    assert (hr == hm).mean() > 0.99
+    # Away from grazing incidence the two stop within ε/cos of the same root.
+    facing = np.abs(np.sum(np.asarray(ref.normal) * np.asarray(d), -1)) > 0.2
+    both = hr & hm & facing
+    assert both.sum() > 50
+    np.testing.assert_allclose(np.asarray(med.t)[both], np.asarray(ref.t)[both], atol=1e-3)
+    assert np.asarray(med.iterations)[both].mean() < np.asarray(ref.iterations)[both].mean()
