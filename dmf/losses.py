@@ -153,11 +153,12 @@ def _medial_and_grad(params, x):
     return jax.vmap(jax.value_and_grad(single))(x)
 
 
-def _hessian_times_gradient(params, x):
+def hessian_times_gradient(sdf_single: Callable[[jax.Array], jax.Array], x: jax.Array) -> jax.Array:
+    """H_Φ ∇Φ at each point (a jvp of the gradient along itself: no full Hessian)."""
+    grad_fn = jax.grad(sdf_single)
+
     def single(p):
-        grad_fn = jax.grad(lambda q: network.apply(params, q).sdf)
-        g = grad_fn(p)
-        return jax.jvp(grad_fn, (p,), (g,))[1]
+        return jax.jvp(grad_fn, (p,), (grad_fn(p),))[1]
     return jax.vmap(single)(x)
 
 
@@ -188,7 +189,8 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
     if w.surface_regulariser:
         terms["surface_regulariser"] = surface_regulariser(out_v.sdf)
     if w.curvature:
-        terms["curvature"] = curvature(_hessian_times_gradient(params, batch["curvature"]))
+        terms["curvature"] = curvature(
+            hessian_times_gradient(lambda q: network.apply(params, q).sdf, batch["curvature"]))
 
     need_medial = w.maximality or w.inscription or w.orthogonality or w.medial_inner or w.medial_outer
     if need_medial:

@@ -111,11 +111,13 @@ class Silhouette:
         """n boundary points, uniform in arc length, with outward unit normals."""
         rng = np.random.default_rng(seed)
         total = sum(float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) for p in self._segments)
-        pts, tan = self._resample(spacing=total / (4 * n), rng=rng)
-        normals = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
-        # find_contours' orientation depends on the level set's side; orient each normal by the SDF.
-        probe = self.signed_distance(pts + 2.0 * self.pixel * normals)
-        normals = np.where((probe < 0)[:, None], -normals, normals)
+        pts, _ = self._resample(spacing=total / (4 * n), rng=rng)
+        # The contour of a binary mask is a staircase; its segment normals are off by up to 45°. The
+        # gradient of the distance transform over a few pixels is the smoother, outward normal.
+        h = 2.0 * self.pixel
+        grad = np.stack([self.signed_distance(pts + h * e) - self.signed_distance(pts - h * e)
+                         for e in np.eye(2)], axis=1)
+        normals = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
         idx = rng.choice(pts.shape[0], n, replace=pts.shape[0] < n)
         return pts[idx], normals[idx]
 
@@ -143,14 +145,26 @@ class Silhouette:
         dist, p = self.boundary_distance(x)
         u = x - p
         u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-        tol = 1.5 * self.pixel  # the tolerance follows the resolution (FINDINGS: ~1e-3 of the size)
+        # On the pixel staircase x − p can be off the true normal by tens of degrees, which makes the
+        # ball leave the shape early (a convex part would get a finite M⁺). Where they roughly agree,
+        # the spoke is the smoothed distance-transform gradient instead, and p is moved onto it.
+        h = self.pixel
+        g = np.stack([self.signed_distance(x + h * e) - self.signed_distance(x - h * e) for e in np.eye(2)], axis=1)
+        g = np.sign(phi)[:, None] * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+        agree = np.sum(g * u, axis=1) > np.cos(np.radians(30.0))
+        u = np.where(agree[:, None], g, u)
+        p = np.where(agree[:, None], x - dist[:, None] * u, p)
+        # The tolerance follows the resolution (FINDINGS: ~1e-3 of the size), plus 1% of the radius: a spoke
+        # a few degrees off the true normal (pixel staircase) makes a large ball poke through by r(1 − cos θ).
+        tol = 1.5 * self.pixel
+        rel = 0.01
         far = 4.0 if not np.isfinite(cap) else float(cap)
         lo = dist.copy()
         hi = np.full_like(lo, far)
-        unbounded = self.boundary_distance(p + hi[:, None] * u)[0] >= hi - tol
+        unbounded = self.boundary_distance(p + hi[:, None] * u)[0] >= hi * (1 - rel) - tol
         for _ in range(iterations):
             mid = 0.5 * (lo + hi)
-            ok = self.boundary_distance(p + mid[:, None] * u)[0] >= mid - tol
+            ok = self.boundary_distance(p + mid[:, None] * u)[0] >= mid * (1 - rel) - tol
             lo = np.where(ok, mid, lo)
             hi = np.where(ok, hi, mid)
         m = np.where(unbounded, cap, lo)
