@@ -187,11 +187,14 @@ class ExactMesh:
         sphere it misses the centre by up to an edge length, and the maximal ball along it shrinks by
         O(R)). The interpolated vertex normal at p follows the smooth surface; at sharp features (where
         the two disagree by more than `max_angle_deg`) the faceted spoke is kept.
+        Outside, the faceted spoke is kept everywhere: a spoke tilted off the facet normal pokes its
+        growing ball through a convex surface by ~r·α²/2, which would make unbounded spokes finite; and
+        exterior errors measured on a posed torus are the same either way (BUILD_NOTES.md).
         """
         exact = self.spoke_direction(points, sdf, closest, face)
-        smooth = self.smooth_normal(closest, face) * np.where(sdf < 0, -1.0, 1.0)[:, None]
+        smooth = -self.smooth_normal(closest, face)
         agree = np.einsum("nd,nd->n", exact, smooth) >= np.cos(np.deg2rad(max_angle_deg))
-        return np.where(agree[:, None], smooth, exact)
+        return np.where((agree & (sdf < 0))[:, None], smooth, exact)
 
     def _medial_chunk(self, P, cap, tau, limit, bisections):
         sdf, closest, face = self.signed_distance(P)

@@ -51,14 +51,14 @@ def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool =
     exact = ExactMesh(mesh)
     q = norm.to_normalized(points)
     sdf, closest, _ = exact.signed_distance(q)
-    cap_n = norm.length_to_normalized(cap) if np.isfinite(cap) else np.inf
     with tqdm(total=len(q), desc="medial field", unit="pt", disable=not progress, leave=False) as bar:
-        medial, center, _ = exact.medial_field(q, cap=cap_n, progress=bar.update)
+        medial, center, _ = exact.medial_field(q, progress=bar.update)
     bdf = exact.backface_distance(q, sdf=sdf)
     return {
         "sdf": norm.length_to_mesh(sdf),
         "closest": norm.to_mesh(closest),
-        "medial": norm.length_to_mesh(medial),
+        # The cap is applied in mesh units, so that it comes back exactly as the user gave it.
+        "medial": np.where(np.isfinite(medial), norm.length_to_mesh(medial), cap),
         "medial_center": np.where(np.isfinite(center), norm.to_mesh(np.where(np.isfinite(center), center, 0.0)), np.inf),
         "bdf": norm.length_to_mesh(bdf),
     }
