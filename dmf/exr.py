@@ -118,11 +118,12 @@ def write_render_exr(path, images: Mapping[str, Any], metadata: Mapping[str, Any
     write_exr(path, render_channels(images, ao), metadata)
 
 
-def write_preview_png(path, rgb: Any, alpha: Any | None = None, exposure: float = 1.0) -> None:
-    """A tone-mapped (Reinhard, then sRGB gamma) 8-bit PNG of linear RGB, written atomically."""
+def write_preview_png(path, rgb: Any, alpha: Any | None = None, exposure: float = 1.0, white: float = 4.0) -> None:
+    """A tone-mapped 8-bit PNG of linear RGB, written atomically: extended Reinhard (`white` maps to 1),
+    then the sRGB transfer curve."""
     oiio = _oiio()
     x = np.clip(np.asarray(rgb, np.float64) * exposure, 0.0, None)
-    x = x / (1.0 + x) * 2.0  # Reinhard, scaled so mid-grey diffuse stays mid-grey
+    x = x * (1.0 + x / (white * white)) / (1.0 + x)
     x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     img = np.clip(x, 0, 1)
     if alpha is not None:
