@@ -143,85 +143,59 @@ def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: boo
 
 # ---- the conservative correction ---------------------------------------------------------------------
 
-def _point_triangle_distance(p, a, b, c):
-    """Distance from points p (P, 1, 3) to triangles a, b, c (1, F, 3): Ericson's closest-point regions."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = jnp.sum(ab * ap, -1), jnp.sum(ac * ap, -1)
-    bp = p - b
-    d3, d4 = jnp.sum(ab * bp, -1), jnp.sum(ac * bp, -1)
-    cp = p - c
-    d5, d6 = jnp.sum(ab * cp, -1), jnp.sum(ac * cp, -1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    tiny = 1e-30
-
-    def safe_div(x, y):
-        return x / jnp.where(jnp.abs(y) > tiny, y, 1.0)
-
-    denom = safe_div(1.0, va + vb + vc)
-    v_face, w_face = vb * denom, vc * denom
-    closest = a + ab * v_face[..., None] + ac * w_face[..., None]
-    # Edge BC.
-    w_bc = safe_div(d4 - d3, (d4 - d3) + (d5 - d6))
-    on_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-    closest = jnp.where(on_bc[..., None], b + (c - b) * w_bc[..., None], closest)
-    # Edge AC.
-    w_ac = safe_div(d2, d2 - d6)
-    on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    closest = jnp.where(on_ac[..., None], a + ac * w_ac[..., None], closest)
-    # Edge AB.
-    v_ab = safe_div(d1, d1 - d3)
-    on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    closest = jnp.where(on_ab[..., None], a + ab * v_ab[..., None], closest)
-    # Vertices.
-    closest = jnp.where(((d6 >= 0) & (d5 <= d6))[..., None], c, closest)
-    closest = jnp.where(((d3 >= 0) & (d4 <= d3))[..., None], b, closest)
-    closest = jnp.where(((d1 <= 0) & (d2 <= 0))[..., None], a, closest)
-    return jnp.sqrt(jnp.sum((p - closest) ** 2, -1))
-
-
 @jax.jit
-def _relaxed_bdf_chunk(centres, a, b, c, normals, offsets, slack):
-    """min over faces with n·c − n·q ≤ slack of dist(c, T), for a chunk of centres (P, 3)."""
-    dist = _point_triangle_distance(centres[:, None, :], a[None], b[None], c[None])
-    side = centres @ normals.T - offsets[None, :]
-    return jnp.min(jnp.where(side <= slack[None, :], dist, jnp.inf), axis=1)
+def _relaxed_backface_min(points, faces, slack):
+    """Like `dmf.exact._backface_min`, but a face counts when n·(p − a) ≤ slack_f: the relaxed test for a
+    whole cell around p. A fori_loop over faces with the points as vector lanes (the fast form on a CPU)."""
+    from dmf.exact import _point_triangle_sqdist_soa
+
+    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
+
+    def body(i, carry):
+        best, arg = carry
+        d, side = _point_triangle_sqdist_soa(px, py, pz, faces[i])
+        d = jnp.where(side <= slack[i], d, jnp.inf)
+        better = d < best
+        return jnp.where(better, d, best), jnp.where(better, i, arg)
+
+    init = (jnp.full(points.shape[0], jnp.inf, jnp.float32), jnp.full(points.shape[0], -1, jnp.int32))
+    return jax.lax.fori_loop(0, faces.shape[0], body, init)
 
 
-def relaxed_cell_bdf(mesh, centres: np.ndarray, half_size: np.ndarray, progress: bool = False) -> np.ndarray:
+def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress: bool = False) -> np.ndarray:
     """min_{T ∈ S_C} dist(c, T) for axis-aligned cells with centres (P, 3) and half edge lengths (3,).
 
-    Brute force over faces in JAX (the hot path), chunked so P × F stays bounded."""
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    nrm = np.cross(b - a, c - a)
-    length = np.linalg.norm(nrm, axis=1, keepdims=True)
-    # A degenerate face gets a zero normal, which puts it in every S_C: conservative.
-    nrm = np.where(length > 0, nrm / np.where(length > 0, length, 1.0), 0.0)
-    offsets = np.sum(nrm * a, axis=1)
-    scale = float(np.abs(v).max()) + 1.0
-    slack = np.abs(nrm) @ np.asarray(half_size, np.float64) + 1e-5 * scale  # float32 margin
-    # Float32 holds positions to ~1e-7·scale; shifting to the cell box centre keeps the products small.
-    centre0 = v.mean(0)
-    args = [jnp.asarray(x - centre0, jnp.float32) for x in (a, b, c)]
-    normals = jnp.asarray(nrm, jnp.float32)
-    off = jnp.asarray(offsets - nrm @ centre0, jnp.float32)
-    sl = jnp.asarray(slack, jnp.float32)
-    chunk = int(max(16, min(4096, 2 ** 21 // max(len(f), 1))))
-    out = np.empty(len(centres), np.float64)
-    pts = np.asarray(centres, np.float64) - centre0
-    starts = range(0, len(pts), chunk)
+    S_C = faces with n̂·(c − a) ≤ (h/2)·‖n̂‖₁ (some point of the cell is on the inner side). The face search
+    runs in float32 in the unit frame of `dmf.exact.ExactMesh`, with a slack margin of 1e-5 of the size so
+    rounding can only add faces; the winning face is then re-measured in float64."""
+    from dmf.exact import point_triangle_sqdist
+
+    table = exact._backface_table()
+    n = np.asarray(table[:, 9:12], np.float64)  # unnormalised normals in the unit frame
+    hs = np.asarray(half_size, np.float64) * exact._frame_scale
+    slack = np.abs(n) @ hs + 1e-5 * np.linalg.norm(n, axis=1)
+    slack_j = jnp.asarray(slack, jnp.float32)
+    P = np.asarray(centres, np.float64)
+    Q = ((P - exact._frame_center) * exact._frame_scale).astype(np.float32)
+    chunk = 1 << 14 if len(Q) >= 1 << 14 else max(256, 1 << int(np.ceil(np.log2(max(len(Q), 1)))))
+    best = np.empty(len(Q), np.int64)
+    starts = range(0, len(Q), chunk)
     if progress:
         from tqdm import tqdm
 
         starts = tqdm(starts, desc="bdf correction", unit="chunk", leave=False)
     for s in starts:
-        block = pts[s:s + chunk]
-        pad = chunk - len(block)
-        blk = np.concatenate([block, np.zeros((pad, 3))]) if pad else block
-        out[s:s + len(block)] = np.asarray(_relaxed_bdf_chunk(jnp.asarray(blk, jnp.float32), *args, normals, off, sl))[:len(block)]
+        q = Q[s:s + chunk]
+        pad = chunk - len(q)
+        if pad:
+            q = np.concatenate([q, np.zeros((pad, 3), np.float32)])
+        _, idx = _relaxed_backface_min(jnp.asarray(q), table, slack_j)
+        best[s:s + chunk] = np.asarray(idx)[:chunk - pad]
+    out = np.full(len(P), np.inf)
+    found = best >= 0
+    if found.any():
+        tri = exact.V[exact.F[best[found]]]
+        out[found] = np.sqrt(point_triangle_sqdist(P[found], tri))
     return out
 
 
@@ -237,9 +211,15 @@ def _scatter_min_to_corners(cell_values: np.ndarray) -> np.ndarray:
     return out
 
 
-def correct_bdf(exact, grid: GridParams, progress: bool = False) -> tuple[GridParams, dict]:
-    """Replace grid["bdf"] by the conservative corrected BDF (module docstring); returns (grid, info)."""
+def correct_bdf(exact, grid: GridParams, subdivisions: int = 1, progress: bool = False) -> tuple[GridParams, dict]:
+    """Replace grid["bdf"] by the conservative corrected BDF (module docstring); returns (grid, info).
+
+    `subdivisions` = k bounds each outside cell as the min over its k³ sub-cells (each with its own S and
+    half diagonal r_C/k): k³ times the work for a bound that loses about 1/k as much to the cell size."""
     t0 = time.perf_counter()
+    k = int(subdivisions)
+    if k < 1:
+        raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
     sdf = np.asarray(grid["sdf"], np.float64)
     n = sdf.shape[0]
     lo, hi = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64)
@@ -252,9 +232,16 @@ def correct_bdf(exact, grid: GridParams, progress: bool = False) -> tuple[GridPa
     m_cell = np.full(len(centres), np.inf)
     t1 = time.perf_counter()
     if outside.any():
-        relaxed = relaxed_cell_bdf(exact.mesh, centres[outside], h / 2, progress=progress)
-        # b ≥ Φ ≥ Φ(c) − r_C as well; the max keeps the tighter of the two bounds.
-        m_cell[outside] = np.maximum(relaxed, phi_c[outside]) - r_cell
+        sub_h = h / k
+        offsets = (np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) * sub_h - h / 2
+        sub = (centres[outside][:, None, :] + offsets[None]).reshape(-1, 3)
+        phi_sub = phi_c[outside] if k == 1 else exact.signed_distance(sub)[0]
+        relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress)
+        # b ≥ Φ ≥ Φ(c) − r_C as well; the max keeps the tighter of the two bounds. 1e-5 of the size covers
+        # float32 face selection among near-ties (the winner is re-measured in float64).
+        r_sub = 0.5 * float(np.linalg.norm(sub_h))
+        bound_sub = np.maximum(relaxed, phi_sub) - r_sub - 1e-5 * exact.size
+        m_cell[outside] = bound_sub.reshape(-1, k ** 3).min(axis=1)
     t2 = time.perf_counter()
     m_cell = m_cell.reshape(n - 1, n - 1, n - 1)
     band_cell = np.where(outside.reshape(m_cell.shape), np.inf, 0.0)
@@ -265,19 +252,19 @@ def correct_bdf(exact, grid: GridParams, progress: bool = False) -> tuple[GridPa
     out["bdf"] = jnp.asarray(corrected, jnp.float32)
     info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
             "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
-            "cell_radius": r_cell}
+            "cell_radius": r_cell, "subdivisions": k}
     return out, info
 
 
 def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
-               progress: bool = False) -> tuple[GridParams, dict]:
+               subdivisions: int = 1, progress: bool = False) -> tuple[GridParams, dict]:
     """The SDF grid plus the corrected BDF grid (and optionally the raw one as 'bdf_raw')."""
     t0 = time.perf_counter()
     grid, info = sample_mesh_grids(exact, n, pad=pad, raw_bdf=raw_bdf)
     if raw_bdf:
         grid["bdf_raw"] = grid["bdf"]
     if correct:
-        grid, cinfo = correct_bdf(exact, grid, progress=progress)
+        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress)
         info.update(cinfo)
     info["total_s"] = time.perf_counter() - t0
     return grid, info
