@@ -47,7 +47,9 @@ GridParams = dict[str, Any]
 
 def trilinear(values: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> jax.Array:
     """Trilinear interpolation of corner samples `values` (n, n, n) at x (..., 3), clamped to the box."""
-    n = jnp.array(values.shape, dtype=jnp.float32)
+    # Explicit broadcasting: this runs on a single point (3,) under vmap and on batches (..., 3).
+    n = jnp.broadcast_to(jnp.array(values.shape, dtype=jnp.float32), x.shape)
+    lo, hi = jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape)
     u = (x - lo) / (hi - lo) * (n - 1.0)
     u = jnp.clip(u, 0.0, n - 1.0)
     i0 = jnp.clip(jnp.floor(u), 0.0, n - 2.0)
@@ -73,7 +75,7 @@ def _outside_box_bound(values, lo, hi, x):
 
     For a solid inside the (convex) box, (x − c)·(q − c) ≤ 0 for every solid point q, hence
     ‖x − q‖² ≥ d² + ‖c − q‖² and the bound never oversteps (given a conservative v(c) ≥ 0)."""
-    c = jnp.clip(x, lo, hi)
+    c = jnp.clip(x, jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape))
     v = trilinear(values, lo, hi, c)
     d2 = jnp.sum((x - c) ** 2, axis=-1)
     outside = d2 > 0
@@ -87,9 +89,9 @@ def grid_sdf(params: GridParams, x: jax.Array) -> jax.Array:
 
 def grid_bdf(params: GridParams, x: jax.Array) -> jax.Array:
     # Outside the box b ≥ Φ, so the SDF bound is safe there and the BDF grid is only read inside.
-    lo, hi = params["lo"], params["hi"]
+    lo, hi = jnp.broadcast_to(params["lo"], x.shape), jnp.broadcast_to(params["hi"], x.shape)
     inside = jnp.all((x >= lo) & (x <= hi), axis=-1)
-    b = trilinear(params["bdf"], lo, hi, jnp.clip(x, lo, hi))
+    b = trilinear(params["bdf"], params["lo"], params["hi"], jnp.clip(x, lo, hi))
     return jnp.where(inside, b, grid_sdf(params, x))
 
 
