@@ -1,0 +1,86 @@
+"""`dmf trace (--model DIR | --scene NAME | --mesh MESH [--grid N]) --tracer T --rays R.npy --out O.npz
+[--max-iterations K]`
+
+Traces the user's own rays. R is (N, 6): origin then unit direction, in the source's coordinates (mesh units
+for --model and --mesh; they are mapped by the stored normalisation, normalised = (x − center)·scale, and t
+is scaled back by 1/scale). O holds t (inf on a miss), hit, position (the point at t_max on a miss), normal
+(0 on a miss) and iterations per ray.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+
+from dmf.commands.render import add_source_arguments, load_source, make_tracer, trace_in_chunks
+from dmf.errors import DmfInputError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("trace", help="trace your own rays (N, 6) through a model, scene or mesh grid")
+    add_source_arguments(p)
+    p.add_argument("--rays", required=True, help="(N, 6) .npy: origin xyz, unit direction xyz")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--t-max", type=float, default=None,
+                   help="miss distance in source units (default: past the far side of the bounds for every ray)")
+    p.set_defaults(func=run)
+
+
+def load_rays(path: str) -> tuple[np.ndarray, np.ndarray]:
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DmfInputError(f"rays file not found: {path}")
+    try:
+        rays = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise DmfInputError(f"cannot read rays {path}: {str(e).splitlines()[0][:200]}") from None
+    if not isinstance(rays, np.ndarray) or rays.ndim != 2 or rays.shape[1] != 6 or len(rays) == 0:
+        raise DmfInputError(f"rays {path} must be a non-empty (N, 6) array, got shape {getattr(rays, 'shape', '?')}")
+    if not np.issubdtype(rays.dtype, np.number):
+        raise DmfInputError(f"rays {path} must be numeric, got dtype {rays.dtype}")
+    rays = rays.astype(np.float64)
+    if not np.all(np.isfinite(rays)):
+        raise DmfInputError(f"rays {path} contain NaN or inf")
+    o, d = rays[:, :3], rays[:, 3:]
+    norm = np.linalg.norm(d, axis=1)
+    bad = np.abs(norm - 1.0) > 1e-3
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DmfInputError(f"rays {path}: direction {i} has length {norm[i]:.6g}; directions must be unit vectors")
+    return o, d / norm[:, None]
+
+
+def run(args) -> int:
+    from dmf.atomic import save_npz
+
+    if not str(args.out).lower().endswith(".npz"):
+        raise DmfInputError(f"--out must be an .npz file, got {args.out}")
+    origins, directions = load_rays(args.rays)
+    source = load_source(args, need_bdf=args.tracer == "backface")
+    if args.tracer == "medial":
+        source.field.require("medial")
+    o = source.to_field(origins)
+    scale = float(source.normalization.length_to_normalized(1.0))
+    if args.t_max is not None:
+        if not args.t_max > 0:
+            raise DmfInputError(f"--t-max must be positive, got {args.t_max}")
+        t_max = args.t_max * scale
+    else:
+        lo, hi = (np.asarray(b, np.float64) for b in source.bounds)
+        centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+        t_max = float(np.max(np.linalg.norm(o - centre, axis=1))) + 2 * radius
+    tracer = make_tracer(args, t_max=t_max)
+    out, timings = trace_in_chunks(source, tracer, o, directions, args.chunk, desc=f"trace {args.tracer}")
+    hit = out["hit"]
+    result = {
+        "t": np.where(hit, source.length_to_source(out["depth"]), np.inf),
+        "hit": hit,
+        "position": source.to_source(out["position"]),  # misses: the point at t_max
+        "normal": out["normal"].astype(np.float64),
+        "iterations": out["iterations"].astype(np.int32),
+    }
+    save_npz(args.out, result)
+    print(f"dmf: {args.out}: {len(hit)} rays, hit {hit.mean():.3f}, mean iterations {out['iterations'].mean():.2f}, "
+          f"compile {timings['compile_s']:.2f} s, run {timings['run_s']:.2f} s", file=sys.stderr)
+    return 0
