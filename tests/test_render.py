@@ -192,3 +192,42 @@ def test_hard_shadows_of_a_sphere_on_a_plane():
     shading = np.asarray(im["shading"])
     np.testing.assert_allclose(shading[clear & (r < 0.3)], 0.2, atol=1e-5)  # ambient only
     assert (np.asarray(im["shadow_iterations"])[clear] > 0).all()
+
+
+# ---- the dmf render command ----------------------------------------------------------------------------
+
+def test_render_command_writes_exr_and_stats(tmp_path):
+    import json
+
+    from dmf.cli import main
+    from dmf.exr import RENDER_CHANNELS, read_exr
+
+    out, stats, preview = tmp_path / "s.exr", tmp_path / "s.json", tmp_path / "s.png"
+    rc = main(["render", "--scene", "sphere", "--tracer", "medial", "--res", "24", "16", "--view", "0", "0", "3",
+               "--max-iterations", "50", "--out", str(out), "--stats", str(stats), "--preview", str(preview)])
+    assert rc == 0 and preview.exists()
+    channels, meta = read_exr(out)
+    assert set(RENDER_CHANNELS) <= set(channels) and channels["Z"].shape == (16, 24)
+    assert meta["tracer"]["kind"] == "medial" and meta["tracer"]["max_iterations"] == 50
+    assert meta["field"] == "scene:sphere" and meta["camera"]["width"] == 24
+    hit = channels["trace.hit"] > 0
+    # Camera at distance 3 on +z looking at a unit sphere: depth is 2 on the axis and more elsewhere.
+    assert 2.0 - 1e-4 < channels["Z"][hit].min() < 2.01
+    p = np.stack([channels["P.X"], channels["P.Y"], channels["P.Z"]], -1)[hit]
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 1.0, atol=1e-3)
+    s = json.loads(stats.read_text())["stats"]
+    for k in ("iterations_hit", "iterations_all", "hit_fraction", "compile_s", "run_s"):
+        assert k in s
+    assert s["iterations_hit"]["min"] <= s["iterations_hit"]["mean"] <= s["iterations_hit"]["max"]
+    assert s["hit_fraction"] == pytest.approx(hit.mean())
+
+
+def test_render_command_errors_exit_2_and_write_nothing(tmp_path, capsys):
+    from dmf.cli import main
+
+    assert main(["render", "--scene", "nosuch", "--tracer", "sphere", "--out", str(tmp_path / "a.exr")]) == 2
+    assert main(["render", "--scene", "box", "--tracer", "medial", "--res", "8", "--out", str(tmp_path / "b.exr")]) == 2
+    assert main(["render", "--scene", "box", "--tracer", "sphere", "--out", str(tmp_path / "c.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("dmf: error:") == 3 and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []

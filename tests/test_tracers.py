@@ -338,3 +338,59 @@ def test_medial_tracing_matches_sphere_tracing_on_a_network(tiny_sphere_network)
     assert both.sum() > 50
     np.testing.assert_allclose(np.asarray(med.t)[both], np.asarray(ref.t)[both], atol=1e-3)
     assert np.asarray(med.iterations)[both].mean() < np.asarray(ref.iterations)[both].mean()
+
+
+# ---- the dmf trace command -----------------------------------------------------------------------------
+
+def test_trace_command_on_a_scene_matches_closed_form(tmp_path, key):
+    from dmf.atomic import load_npz
+    from dmf.cli import main
+
+    o, d = random_rays(key, 64, scenes.get_scene("sphere").bounds)
+    np.save(tmp_path / "rays.npy", np.concatenate([o, d], 1))
+    assert main(["trace", "--scene", "sphere", "--tracer", "enhanced", "--rays", str(tmp_path / "rays.npy"),
+                 "--out", str(tmp_path / "o.npz"), "--max-iterations", "500", "--epsilon", "1e-5"]) == 0
+    out = load_npz(tmp_path / "o.npz")
+    assert set(out) == {"t", "hit", "position", "normal", "iterations"}
+    t_exact = exact_sphere(o, d)
+    keep = unambiguous("sphere", o, d, t_exact)
+    np.testing.assert_array_equal(out["hit"][keep], np.isfinite(t_exact)[keep])
+    both = keep & out["hit"]
+    np.testing.assert_allclose(out["t"][both], t_exact[both], atol=1e-3)
+
+
+def test_trace_command_maps_model_coordinates(tmp_path, tiny_sphere_network):
+    """A model stored with a normalisation: rays in mesh units go in, t and positions come back in mesh units."""
+    from dmf.atomic import load_npz
+    from dmf.cli import main
+    from dmf.fields import field_from_network
+    from dmf.model_io import save_model
+
+    center, scale = np.array([10.0, -2.0, 3.0]), 0.25  # normalised = (x − center)·scale
+    save_model(tmp_path / "model", tiny_sphere_network,
+               {"normalization": {"center": center.tolist(), "scale": scale}})
+    o_n = np.array([[0.0, 0.0, -1.5], [0.1, 0.05, -1.5], [0.0, 1.0, -1.5]])
+    d = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    np.save(tmp_path / "rays.npy", np.concatenate([o_n / scale + center, d], 1))
+    assert main(["trace", "--model", str(tmp_path / "model"), "--tracer", "sphere", "--rays",
+                 str(tmp_path / "rays.npy"), "--out", str(tmp_path / "o.npz"), "--epsilon", "1e-5",
+                 "--max-iterations", "300"]) == 0
+    out = load_npz(tmp_path / "o.npz")
+    ref = trace(field_from_network(), tiny_sphere_network, jnp.asarray(o_n, jnp.float32), jnp.asarray(d, jnp.float32),
+                Tracer("sphere", epsilon=1e-5, max_iterations=300, t_max=4.0))
+    np.testing.assert_array_equal(out["hit"], np.asarray(ref.hit))
+    assert out["hit"][:2].all() and not out["hit"][2]
+    np.testing.assert_allclose(out["t"][:2], np.asarray(ref.t)[:2] / scale, rtol=1e-4)
+    np.testing.assert_allclose(out["position"][:2], np.asarray(ref.position)[:2] / scale + center, atol=1e-3)
+
+
+def test_trace_command_rejects_bad_rays(tmp_path, capsys):
+    from dmf.cli import main
+
+    np.save(tmp_path / "r5.npy", np.ones((4, 5)))
+    np.save(tmp_path / "nonunit.npy", np.ones((4, 6)))
+    for name in ("r5.npy", "nonunit.npy", "missing.npy"):
+        assert main(["trace", "--scene", "sphere", "--tracer", "sphere", "--rays", str(tmp_path / name),
+                     "--out", str(tmp_path / "o.npz")]) == 2
+    assert not (tmp_path / "o.npz").exists()
+    assert "Traceback" not in capsys.readouterr().err
