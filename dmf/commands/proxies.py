@@ -1,0 +1,136 @@
+"""`dmf proxies MODEL_DIR --spheres K --out S.json [--mesh MESH] [--points N] [--seed S]
+[--selection furthest|random] [--inside exact|learned|none]`
+
+Collision proxies by furthest sphere sampling (paper eq. 12): N points drawn inside the learned solid by
+the emcee interior sampler, each mapped to its medial sphere (centre proj_M(x), radius M(x)) by the model,
+then K spheres picked greedily by normalised separation. S.json holds {"spheres": [[x, y, (z,) r], ...]}
+in mesh coordinates plus metadata. So that the proxies lie inside the shape, each candidate is shrunk to
+r ≤ −Φ(c) before the selection: with the exact Φ of --mesh (default when given) or the learned Φ.
+With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in % of its
+diagonal) and the volume IoU are added.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+
+from dmf.errors import DmfInputError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("proxies", help="sphere collision proxies of a trained medial field (furthest sphere sampling)",
+                       description=__doc__)
+    p.add_argument("model", metavar="MODEL_DIR", help="trained model directory (dmf train)")
+    p.add_argument("--spheres", type=int, required=True, metavar="K", help="number of spheres")
+    p.add_argument("--out", required=True, help="output .json")
+    p.add_argument("--mesh", default=None, help="the exact shape (mesh, or PNG for 2D): inside constraint and error")
+    p.add_argument("--points", type=int, default=8192, metavar="N", help="interior sample points (default 8192)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--selection", choices=("furthest", "random"), default="furthest")
+    p.add_argument("--inside", choices=("exact", "learned", "none"), default=None,
+                   help="shrink spheres to lie inside the exact (needs --mesh) or learned Φ (default: exact "
+                        "with --mesh, else learned)")
+    p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
+    p.set_defaults(func=run)
+
+
+class ExactShape:
+    """The exact shape in the model's normalised frame: Φ and bounds (3D mesh or 2D silhouette)."""
+
+    def __init__(self, path, normalization, dim: int):
+        self.path = str(path)
+        self.dim = dim
+        if dim == 3:
+            from dmf.exact import ExactMesh
+            from dmf.mesh import load_mesh, normalize_mesh
+
+            mesh, _ = normalize_mesh(load_mesh(path), normalization)
+            self.exact = ExactMesh(mesh)
+            self.lo, self.hi = mesh.bounds
+        else:
+            from dmf.shape2d import Silhouette
+
+            if pathlib.Path(path).suffix.lower() != ".png":
+                raise DmfInputError(f"a 2D model needs a PNG silhouette for --mesh, got {path}")
+            self.exact = None
+            self.silhouette = Silhouette.from_png(path)
+            self._model_norm = normalization
+            # Silhouette coordinates are its own normalisation; map through its pixel frame.
+            self.lo = self._from_silhouette(self.silhouette.lo)
+            self.hi = self._from_silhouette(self.silhouette.hi)
+
+    def _to_silhouette(self, x):
+        return self.silhouette.normalization.to_normalized(self._model_norm.to_mesh(x))
+
+    def _from_silhouette(self, x):
+        return self._model_norm.to_normalized(self.silhouette.normalization.to_mesh(x))
+
+    def sdf(self, x) -> np.ndarray:
+        if self.exact is not None:
+            return self.exact.signed_distance(np.ascontiguousarray(x, np.float64))[0]
+        ratio = self._model_norm.scale / self.silhouette.normalization.scale
+        return self.silhouette.signed_distance(self._to_silhouette(np.asarray(x, np.float64))) * ratio
+
+
+def run(args) -> int:
+    import jax.numpy as jnp  # noqa: F401  (imports jax before the first field call)
+
+    from dmf import __version__, proxies
+    from dmf.atomic import save_json
+    from dmf.model_io import load_model, load_normalization
+
+    if not str(args.out).lower().endswith(".json"):
+        raise DmfInputError(f"--out must be a .json file, got {args.out}")
+    if args.spheres < 1:
+        raise DmfInputError(f"--spheres must be at least 1, got {args.spheres}")
+    if args.points < max(2 * args.spheres, 128):
+        raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
+    if args.eval_points < 1000:
+        raise DmfInputError(f"--eval-points must be at least 1000, got {args.eval_points}")
+    inside = args.inside or ("exact" if args.mesh else "learned")
+    if inside == "exact" and not args.mesh:
+        raise DmfInputError("--inside exact needs --mesh")
+
+    params, config = load_model(args.model)
+    norm = load_normalization(config)
+    dim = int(config.get("dim", config.get("network", {}).get("dim", 3)))
+    shape = ExactShape(args.mesh, norm, dim) if args.mesh else None
+    sdf_fn, medial_fn = proxies.network_functions(params)
+    if shape is not None:
+        margin = 0.05 * float(np.max(shape.hi - shape.lo))
+        lo, hi = shape.lo - margin, shape.hi + margin
+    else:
+        # The median-vertex centre and unit largest extent put every shape inside [-1, 1]^d.
+        lo, hi = -np.ones(dim), np.ones(dim)
+
+    print(f"dmf proxies: sampling {args.points} interior points (emcee)", file=sys.stderr)
+    points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
+    centers, radii = proxies.learned_candidates(medial_fn, params, points.astype(np.float32))
+    inside_fn = {"exact": shape.sdf if shape else None, "learned": sdf_fn, "none": None}[inside]
+    spheres = proxies.select_proxies(centers, radii, args.spheres, args.selection, args.seed, inside_fn)
+
+    result = {
+        "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
+                                  axis=1).tolist(),
+        "model": str(pathlib.Path(args.model).resolve()),
+        "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
+        "floats": spheres.floats, "selection": args.selection,
+        "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside],
+        "units": "mesh", "dmf_version": __version__,
+    }
+    if shape is not None:
+        q, diag = proxies.evaluation_points(shape.lo, shape.hi, args.eval_points, args.seed + 1)
+        phi_exact = shape.sdf(q)
+        error = proxies.proxy_error(proxies.union_of_spheres_sdf(spheres.centers, spheres.radii, q), phi_exact, diag)
+        error.update({"mesh": shape.path, "eval_points": int(args.eval_points), "box_pad": proxies.BOX_PAD,
+                      "max_inside_violation_mesh_units":
+                          float(norm.length_to_mesh(max(0.0, float(np.max(spheres.radii + shape.sdf(spheres.centers))))))})
+        result["error"] = error
+    save_json(args.out, result)
+    msg = f"dmf proxies: {args.out}: {args.spheres} spheres"
+    if shape is not None:
+        msg += f", MAE {result['error']['mae_percent']:.3f}% of the diagonal, IoU {result['error']['iou']:.3f}"
+    print(msg, file=sys.stderr)
+    return 0
