@@ -1,9 +1,12 @@
 """Ray tracers over any `dmf.fields.Field`, as pure functions over batches of rays.
 
-Each ray runs its own ``lax.while_loop`` with early exit; ``jax.vmap`` batches the rays (a vmapped while
-loop runs until the last lane finishes, with finished lanes frozen). One iteration is one field
-evaluation; a rejected relaxed/enhanced step costs its evaluation. The final normal (one SDF gradient per
-ray, for shading) is not counted.
+Each tracer is a per-ray state machine whose body makes one field evaluation, run by ``lax.while_loop`` with
+per-ray early exit. Two drivers: ``jax.vmap`` of the per-ray loop (lanes=0: a vmapped while loop runs until
+the last ray of the batch finishes, finished rays frozen but still evaluated), and the default lane pool
+(`march_queue`): a fixed number of lanes, each taking the next ray from a queue as soon as its ray finishes,
+so the evaluations are the sum of the rays' iterations plus one pool's tail. One iteration is one field
+evaluation; a rejected relaxed/enhanced step costs its evaluation. The final Newton step and normal (one
+SDF value-and-gradient and one SDF gradient per ray) are not counted.
 
 Sign convention. The first evaluation, at the origin, fixes the side s = ±1 the ray starts on; every
 tracer then steps by s·f, so a ray that starts inside traces the complement and finds its exit point,
@@ -51,12 +54,13 @@ class Tracer:
     understep: float = 0.95  # medial: every step is multiplied by this (the release's 0.95)
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
     refine: bool = True  # the final differentiable Newton step
+    lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
 
     def __post_init__(self):
         if self.kind not in TRACERS:
             raise DmfInputError(f"unknown tracer {self.kind!r}; choose one of {', '.join(TRACERS)}")
-        if not (self.epsilon > 0 and self.t_max > 0 and self.max_iterations >= 1):
-            raise DmfInputError("tracer needs epsilon > 0, t_max > 0 and max_iterations >= 1")
+        if not (self.epsilon > 0 and self.t_max > 0 and self.max_iterations >= 1 and self.lanes >= 0):
+            raise DmfInputError("tracer needs epsilon > 0, t_max > 0, max_iterations >= 1 and lanes >= 0")
 
     @property
     def relaxation(self) -> float:
@@ -89,34 +93,39 @@ def _side(i, f, s):
     return jnp.where(i == 0, jnp.where(f < 0, -1.0, 1.0), s)
 
 
-def _running(tr: Tracer):
-    def cond(state):
-        t, i, hit = state[0], state[1], state[2]
-        return (~hit) & (i < tr.max_iterations) & (jnp.abs(t) <= tr.t_max)
-
-    return cond
+def _running(tr: Tracer, state) -> jax.Array:
+    t, i, hit = state[0], state[1], state[2]
+    return (~hit) & (i < tr.max_iterations) & (jnp.abs(t) <= tr.t_max)
 
 
-def _march_signed(step_fn, tr: Tracer, o, d, params):
+# Every tracer is a per-ray state machine: a state tuple (t, iterations, hit, side, ...) that starts at zero and
+# a body that makes exactly one field evaluation. The drivers below run it per ray (vmapped while loops) or
+# through a fixed pool of lanes that refill from a ray queue.
+
+def _zeros(n_extra: int):
+    z = jnp.float32(0)
+    return (z, jnp.int32(0), jnp.bool_(False), jnp.float32(1)) + (z,) * n_extra
+
+
+def _signed_body(step_fn, tr: Tracer):
     """Sphere-type march t ← t + s·f for f = sphere: Φ, backface: b."""
     big = 4.0 * tr.t_max
 
-    def body(state):
+    def body(params, o, d, state):
         t, i, hit, s = state
         f = _finite(step_fn(params, o + t * d), big)
         s = _side(i, f, s)
         hit = jnp.abs(f) < tr.epsilon
         return jnp.where(hit, t, t + s * f), i + 1, hit, s
 
-    t, i, hit, _ = jax.lax.while_loop(_running(tr), body, (jnp.float32(0), jnp.int32(0), False, jnp.float32(1)))
-    return t, hit, i
+    return _zeros(0), body
 
 
-def _march_relaxed(field: Field, tr: Tracer, o, d, params, enhanced: bool):
+def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
     omega = tr.relaxation
     big = 4.0 * tr.t_max
 
-    def body(state):
+    def body(params, o, d, state):
         t, i, hit, s, r, step = state
         f = _finite(field.sdf(params, o + (t + step) * d), big)
         s = _side(i, f, s)
@@ -139,10 +148,7 @@ def _march_relaxed(field: Field, tr: Tracer, o, d, params, enhanced: bool):
         r_out = jnp.where(accept, r_new, r)
         return t_new, i + 1, hit, s, r_out, step_new
 
-    z = jnp.float32(0)
-    init = (z, jnp.int32(0), False, jnp.float32(1), z, z)
-    t, i, hit, *_ = jax.lax.while_loop(_running(tr), body, init)
-    return t, hit, i
+    return _zeros(2), body
 
 
 def medial_step(phi, g, m, d, cap):
@@ -168,11 +174,11 @@ def medial_step(phi, g, m, d, cap):
     return jnp.maximum(exit_far, abs_phi)
 
 
-def _march_medial(field: Field, tr: Tracer, o, d, params):
+def _medial_body(field: Field, tr: Tracer):
     cap = 10.0 * tr.t_max if tr.medial_cap is None else float(tr.medial_cap)
     big = 4.0 * tr.t_max
 
-    def body(state):
+    def body(params, o, d, state):
         t, i, hit, s = state
         phi, g, m = field.medial(params, o + t * d)
         phi = _finite(phi, big)
@@ -182,31 +188,72 @@ def _march_medial(field: Field, tr: Tracer, o, d, params):
         step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
         return jnp.where(hit, t, t + step), i + 1, hit, s
 
-    t, i, hit, _ = jax.lax.while_loop(_running(tr), body, (jnp.float32(0), jnp.int32(0), False, jnp.float32(1)))
-    return t, hit, i
+    return _zeros(0), body
+
+
+def tracer_parts(field: Field, tracer: Tracer):
+    """(initial state, body(params, origin, direction, state) -> state) of one ray's state machine."""
+    tr = tracer
+    if tr.kind == "sphere":
+        return _signed_body(field.sdf, tr)
+    if tr.kind == "backface":
+        field.require("bdf")
+        return _signed_body(field.bdf, tr)
+    if tr.kind == "medial":
+        field.require("medial")
+        return _medial_body(field, tr)
+    return _relaxed_body(field, tr, enhanced=tr.kind == "enhanced")
 
 
 def march(field: Field, params, origin: jax.Array, direction: jax.Array, tracer: Tracer):
     """One ray (origin (3,), unit direction (3,)) → (t, hit, iterations); not differentiable."""
-    tr = tracer
-    if tr.kind == "sphere":
-        return _march_signed(field.sdf, tr, origin, direction, params)
-    if tr.kind == "backface":
-        field.require("bdf")
-        return _march_signed(field.bdf, tr, origin, direction, params)
-    if tr.kind == "medial":
-        field.require("medial")
-        return _march_medial(field, tr, origin, direction, params)
-    return _march_relaxed(field, tr, origin, direction, params, enhanced=tr.kind == "enhanced")
+    init, body = tracer_parts(field, tracer)
+    state = jax.lax.while_loop(lambda s: _running(tracer, s), lambda s: body(params, origin, direction, s), init)
+    return state[0], state[2], state[1]
 
 
-def trace(field: Field, params, origins: jax.Array, directions: jax.Array, tracer: "Tracer | str" = "sphere",
-          **tracer_options) -> TraceResult:
-    """Trace rays (N, 3) + unit directions (N, 3). jit-able (field and tracer are static) and
-    differentiable with respect to params, origins and directions through the final Newton step."""
-    tr = as_tracer(tracer, **tracer_options)
-    o_stop, d_stop, p_stop = jax.lax.stop_gradient((origins, directions, params))
-    t, hit, iters = jax.vmap(lambda o, d: march(field, p_stop, o, d, tr))(o_stop, d_stop)
+def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array, tracer: Tracer, lanes: int):
+    """All rays through a fixed pool of `lanes` ray slots: each loop iteration evaluates the field once per
+    lane, and a lane whose ray finishes takes the next ray from the queue. A vmapped while loop instead
+    evaluates every lane until the slowest ray of the batch is done (one grazing ray costs the whole
+    batch its iteration cap); here the work is the sum of the rays' iterations plus one lane pool's tail.
+    Returns (t, hit, iterations) per ray, like `march`; not differentiable."""
+    n = origins.shape[0]
+    b = int(min(lanes, n))
+    init, body = tracer_parts(field, tracer)
+    lane_init = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), init)
+    step = jax.vmap(lambda o, d, s: body(params, o, d, s))
+    running = jax.vmap(lambda s: _running(tracer, s))
+
+    def select(mask, a, c):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, c)
+
+    def loop_body(carry):
+        lane_ray, state, active, next_ray, res_t, res_hit, res_it = carry
+        new = step(origins[lane_ray], directions[lane_ray], state)
+        new = jax.tree_util.tree_map(lambda a, c: select(active, a, c), new, state)
+        still = running(new) & active
+        finished = active & ~still
+        slot = jnp.where(finished, lane_ray, n)  # out of range: dropped
+        res_t = res_t.at[slot].set(new[0], mode="drop")
+        res_hit = res_hit.at[slot].set(new[2], mode="drop")
+        res_it = res_it.at[slot].set(new[1], mode="drop")
+        rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
+        candidate = next_ray + rank
+        refill = finished & (candidate < n)
+        lane_ray = jnp.where(refill, candidate, lane_ray)
+        next_ray = jnp.minimum(next_ray + jnp.sum(finished.astype(jnp.int32)), n)
+        state = jax.tree_util.tree_map(lambda a, z: select(refill, z, a), new, lane_init)
+        return lane_ray, state, still | refill, next_ray, res_t, res_hit, res_it
+
+    carry = (jnp.arange(b, dtype=jnp.int32), lane_init, jnp.ones((b,), bool), jnp.int32(b),
+             jnp.zeros((n,), jnp.float32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
+    out = jax.lax.while_loop(lambda c: jnp.any(c[2]), loop_body, carry)
+    return out[4], out[5], out[6]
+
+
+def _finish(field: Field, params, origins, directions, t, hit, iters, tr: Tracer) -> TraceResult:
+    """Positions, normals and the differentiable Newton step, from the loop's (stopped) t."""
     t = jnp.where(hit, t, jnp.float32(tr.t_max))
     x0 = origins + t[:, None] * directions
     if tr.refine:
@@ -220,23 +267,47 @@ def trace(field: Field, params, origins: jax.Array, directions: jax.Array, trace
     else:
         position = x0
     normal = jnp.where(hit[:, None], field.normal(params, position), 0.0)
-    t_out = jnp.where(hit, t, jnp.inf)
-    return TraceResult(t_out, hit, position, normal, iters)
+    return TraceResult(jnp.where(hit, t, jnp.inf), hit, position, normal, iters)
+
+
+def _march_all(field, params, origins, directions, tr: Tracer):
+    if tr.lanes > 0:
+        return march_queue(field, params, origins, directions, tr, tr.lanes)
+    return jax.vmap(lambda o, d: march(field, params, o, d, tr))(origins, directions)
+
+
+def trace(field: Field, params, origins: jax.Array, directions: jax.Array, tracer: "Tracer | str" = "sphere",
+          **tracer_options) -> TraceResult:
+    """Trace rays (N, 3) + unit directions (N, 3). jit-able (field and tracer are static) and
+    differentiable with respect to params, origins and directions through the final Newton step."""
+    tr = as_tracer(tracer, **tracer_options)
+    o_stop, d_stop, p_stop = jax.lax.stop_gradient((origins, directions, params))
+    t, hit, iters = _march_all(field, p_stop, o_stop, d_stop, tr)
+    return _finish(field, params, origins, directions, t, hit, iters, tr)
+
+
+def _pad_rows(a, total):
+    pad = total - a.shape[0]
+    return jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])]) if pad else a
 
 
 def trace_chunked(field: Field, params, origins, directions, tracer: "Tracer | str" = "sphere",
                   chunk_size: int = 16384, **tracer_options) -> TraceResult:
-    """`trace` over fixed-size chunks with lax.map, so memory stays bounded for any number of rays."""
+    """`trace` with memory bounded by `chunk_size` rays for any number of rays: the marching runs through the
+    lane pool (or per chunk with lanes=0), and the final gradient evaluations run over chunks with lax.map."""
     tr = as_tracer(tracer, **tracer_options)
     n = origins.shape[0]
     chunk = int(min(chunk_size, n))
     n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
-    if pad:
-        # Padding rays point away from nothing in particular; they are dropped below.
-        origins = jnp.concatenate([origins, jnp.broadcast_to(origins[:1], (pad, 3))])
-        directions = jnp.concatenate([directions, jnp.broadcast_to(directions[:1], (pad, 3))])
-    o = origins.reshape(n_chunks, chunk, 3)
-    d = directions.reshape(n_chunks, chunk, 3)
-    out = jax.lax.map(lambda od: trace(field, params, od[0], od[1], tr), (o, d))
-    return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:n], out)
+    total = n_chunks * chunk
+    o_all, d_all = _pad_rows(origins, total), _pad_rows(directions, total)
+    o = o_all.reshape(n_chunks, chunk, 3)
+    d = d_all.reshape(n_chunks, chunk, 3)
+    if tr.lanes > 0:
+        o_stop, d_stop, p_stop = jax.lax.stop_gradient((o_all, d_all, params))
+        t, hit, iters = march_queue(field, p_stop, o_stop, d_stop, tr, tr.lanes)
+        loop = (t.reshape(n_chunks, chunk), hit.reshape(n_chunks, chunk), iters.reshape(n_chunks, chunk))
+        out = jax.lax.map(lambda a: _finish(field, params, a[0], a[1], a[2], a[3], a[4], tr), (o, d) + loop)
+    else:
+        out = jax.lax.map(lambda od: trace(field, params, od[0], od[1], tr), (o, d))
+    return jax.tree_util.tree_map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)

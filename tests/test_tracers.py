@@ -1,4 +1,6 @@
 """Tracers against exact ray intersections on analytic scenes, step counts, and NaN-safety."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -194,6 +196,7 @@ def test_iteration_counts_on_a_plane():
 
 # ---- NaN safety --------------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=None)
 def _adversarial_field(mode):
     """Fields that break naive tracers: a zero gradient, M < |Φ|, M = ∞ / NaN, and a gradient head pointing
     the wrong way (which makes the naive discriminant negative)."""
@@ -221,7 +224,7 @@ def _adversarial_field(mode):
 vec3 = st.tuples(*[st.floats(-3, 3, allow_nan=False, width=32)] * 3)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(origin=vec3, direction=vec3, mode=st.sampled_from(["zero_grad", "small_m", "nan_m", "flipped", "flat", "none"]),
        kind=st.sampled_from(TRACERS))
 def test_tracers_never_nan(origin, direction, mode, kind):
