@@ -1,0 +1,219 @@
+"""DMF's table of tracing iterations: sphere tracing vs medial sphere tracing of a trained medial field.
+
+    python -m experiments.tracing_iterations [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR]
+
+For each scene (default armadillo, bunny, horse, lucy, mecha = mechanical1, rocker-arm from ../shared/meshes;
+any mesh path also works): train the preset (default: `default`; cached), render K orbit views with sphere
+and with medial tracing (ε = 1e-4, cap 100 iterations, the release's 0.95 understep for medial), and report
+the mean, min and max over views of the mean iterations per pixel.
+
+Rays start where they enter the bounding sphere of the normalised shape (radius = 1.05 × half its box
+diagonal) and end at t_max = its diameter; pixels whose ray misses the bounding sphere count 0 iterations
+for both tracers (the paper does not say how it bounds rays; this keeps counts about the shape, not the
+camera distance). Per-pixel means are over every pixel of the image.
+
+- depth_agreement: the fraction of pixels where both tracers miss, or both hit within 1e-3 in depth
+  (normalised units, largest extent 1).
+- tunnelling: the fraction of pixels where exact ray casting against the mesh (libigl) hits but the medial
+  tracer misses. `sphere_tunnelling` is the same for sphere tracing: the part that is the network's own
+  surface error rather than the medial step's.
+Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling ≤ 0.1% (paper: about 0.64).
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from experiments import common
+
+NAME = "tracing_iterations"
+SCENES = {"armadillo": "armadillo_20k.ply", "bunny": "bunny_20k.ply", "horse": "horse_20k.ply",
+          "lucy": "lucy_20k.ply", "mecha": "mechanical1_20k.ply", "rocker-arm": "rocker-arm.ply"}
+QUICK_SCENES = {"bunny": "bunny_2k.ply", "armadillo": "armadillo_2k.ply", "spot": "spot_2k.ply"}
+# ALGORITHMS.md §6: mean (min, max) over views of the mean iterations per pixel.
+PAPER = {"armadillo": ((7.1, 6.5, 8.2), (4.7, 4.3, 5.1)), "bunny": ((7.4, 6.7, 8.3), (4.5, 4.2, 4.8)),
+         "horse": ((6.5, 6.0, 7.3), (4.1, 3.8, 4.5)), "lucy": ((6.1, 5.6, 6.9), (4.1, 3.8, 4.5)),
+         "mecha": ((6.9, 6.3, 7.8), (4.8, 4.4, 5.2)), "rocker-arm": ((6.0, 5.6, 6.5), (3.7, 3.5, 4.0))}
+DEPTH_TOLERANCE = 1e-3
+EPSILON = 1e-4
+MAX_ITERATIONS = 100
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return {"preset": "quick", "views": 8, "resolution": 24}
+    return {"preset": "default", "views": 8, "resolution": 160}
+
+
+def view_metrics(sphere: dict, medial: dict, exact_hit: np.ndarray, entered: np.ndarray) -> dict:
+    """Per-view numbers from per-ray outputs (pixels whose ray misses the bounding sphere: 0 iterations)."""
+    it_s = np.where(entered, sphere["iterations"], 0)
+    it_m = np.where(entered, medial["iterations"], 0)
+    hs, hm = sphere["hit"] & entered, medial["hit"] & entered
+    both = hs & hm
+    gap = np.where(both, np.where(both, sphere["depth"], 0.0) - np.where(both, medial["depth"], 0.0), 0.0)
+    close = np.abs(gap) <= DEPTH_TOLERANCE
+    agree = (~hs & ~hm) | (hs & hm & close)
+    return {"sphere_mean": float(it_s.mean()), "medial_mean": float(it_m.mean()),
+            "sphere_mean_hit": float(it_s[hs].mean()) if hs.any() else None,
+            "medial_mean_hit": float(it_m[hm].mean()) if hm.any() else None,
+            "depth_agreement": float(agree.mean()),
+            "tunnelling": float(np.mean(exact_hit & ~hm)),
+            "sphere_tunnelling": float(np.mean(exact_hit & ~hs)),
+            "medial_capped": float(np.mean(entered & ~hm & (medial["iterations"] >= MAX_ITERATIONS))),
+            "sphere_capped": float(np.mean(entered & ~hs & (sphere["iterations"] >= MAX_ITERATIONS))),
+            "hit_fraction": float(hs.mean()), "exact_hit_fraction": float(exact_hit.mean()),
+            "pixels": int(entered.size)}
+
+
+def run_scene(spec, args, cfg) -> tuple[dict, dict]:
+    from dmf import train
+    from dmf.camera import camera_rays
+    from dmf.exr import write_preview_png, write_render_exr
+    from dmf.fields import field_from_network
+    from dmf.tracers import Tracer
+
+    geometry = train.MeshGeometry(spec.path)
+    model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
+                                 show_progress=not args.quiet)
+    field = field_from_network()
+    lo, hi = geometry.lo, geometry.hi
+    centre = (lo + hi) / 2
+    radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
+    cameras, _, _ = common.framed_views((lo, hi), cfg["views"], cfg["resolution"])
+    tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=0.95)
+               for k in ("sphere", "medial")}
+    views, first_images = [], {}
+    t_render = 0.0
+    for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
+        o, d = (np.asarray(a, np.float64) for a in camera_rays(cam))
+        start, entered, _ = common.bounding_sphere_start(o, d, centre, radius)
+        outs = {}
+        for kind, tr in tracers.items():
+            t0 = time.perf_counter()
+            outs[kind] = common.render_rays_np(field, model.params, start, d, tr)
+            t_render += time.perf_counter() - t0
+            images = common.images_of(outs[kind], cam)
+            images["hit"] = images["hit"] & entered.reshape(cam.shape)
+            images["iterations"] = np.where(entered.reshape(cam.shape), images["iterations"], 0)
+            images["depth"] = np.where(images["hit"], images["depth"], np.inf).astype(np.float32)
+            meta = {"camera": cam.as_dict(), "tracer": kind, "scene": spec.name, "model": str(model.directory),
+                    "units": "normalised (largest extent 1); Z from the bounding-sphere entry point"}
+            write_render_exr(args.out / "renders" / f"{spec.name}_view{i}_{kind}.exr", images, meta)
+            if i == 0:
+                first_images[kind] = images
+                write_preview_png(args.out / "renders" / f"{spec.name}_view0_{kind}.png", images["rgb"],
+                                  images["alpha"])
+        t_exact, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
+        views.append(view_metrics(outs["sphere"], outs["medial"], np.asarray(exact_hit, bool) & entered, entered))
+
+    def summary(key):
+        v = np.asarray([w[key] for w in views])
+        return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
+
+    sphere, medial = summary("sphere_mean"), summary("medial_mean")
+    row = {"sphere": sphere, "medial": medial,
+           "ratio": medial["mean"] / sphere["mean"] if sphere["mean"] > 0 else None,
+           "depth_agreement": float(np.mean([w["depth_agreement"] for w in views])),
+           "tunnelling": float(np.mean([w["tunnelling"] for w in views])),
+           "sphere_tunnelling": float(np.mean([w["sphere_tunnelling"] for w in views])),
+           "medial_capped": float(np.mean([w["medial_capped"] for w in views])),
+           "sphere_capped": float(np.mean([w["sphere_capped"] for w in views])),
+           "sphere_hit": summary("sphere_mean_hit") if all(w["sphere_mean_hit"] is not None for w in views) else None,
+           "medial_hit": summary("medial_mean_hit") if all(w["medial_mean_hit"] is not None for w in views) else None,
+           "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
+           "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
+    return row, first_images
+
+
+def targets_met(row: dict) -> bool:
+    return bool(row["ratio"] is not None and row["ratio"] <= 0.6 and row["depth_agreement"] >= 0.99
+                and row["tunnelling"] <= 1e-3)
+
+
+def markdown(results: dict, cfg: dict) -> str:
+    rows = []
+    for name, r in results["scenes"].items():
+        s, m = r["sphere"], r["medial"]
+        paper = PAPER.get(name)
+        ps = f"{paper[0][0]} ({paper[0][1]}–{paper[0][2]})" if paper else "–"
+        pm = f"{paper[1][0]} ({paper[1][1]}–{paper[1][2]})" if paper else "–"
+        pr = common.fmt(paper[1][0] / paper[0][0]) if paper else "–"
+        rows.append([name + (f" ({r['note']})" if r["note"] else ""),
+                     f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f})", f"{m['mean']:.2f} ({m['min']:.2f}–{m['max']:.2f})",
+                     common.fmt(r["ratio"]), ps, pm, pr, f"{r['depth_agreement']:.4f}",
+                     f"{100 * r['tunnelling']:.3f}%", f"{100 * r['sphere_tunnelling']:.3f}%",
+                     "yes" if targets_met(r) else "no"])
+    text = common.md_table(["scene", "ours ST", "ours medial", "ratio", "paper ST", "paper medial", "paper ratio",
+                            "depth agreement", "tunnelling", "ST tunnelling", "target met"], rows)
+    return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
+            f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep 0.95, "
+            "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "
+            "mecha is mechanical1 (a stand-in; not comparable to the paper's mecha).\n")
+
+
+def plot(results: dict, first: dict, out) -> None:
+    plt = common.pyplot()
+    names = list(results["scenes"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [1.4, 1]})
+    x = np.arange(len(names))
+    ax = axes[0]
+    for k, (kind, colour) in enumerate((("sphere", "tab:blue"), ("medial", "tab:orange"))):
+        mean = np.asarray([results["scenes"][n][kind]["mean"] for n in names])
+        lo = mean - np.asarray([results["scenes"][n][kind]["min"] for n in names])
+        hi = np.asarray([results["scenes"][n][kind]["max"] for n in names]) - mean
+        ax.bar(x + (k - 0.5) * 0.38, mean, 0.36, yerr=[lo, hi], capsize=3, color=colour, label=f"ours {kind}")
+        paper = [PAPER[n][k][0] if n in PAPER else np.nan for n in names]
+        ax.scatter(x + (k - 0.5) * 0.38, paper, marker="_", s=300, color="k", zorder=3,
+                   label="paper" if k == 0 else None)
+    ax.set_xticks(x, names, rotation=20)
+    ax.set_ylabel("mean iterations per pixel")
+    ax.legend(fontsize=8)
+    ax.set_title("sphere vs medial tracing (bars: min–max over views)", fontsize=9)
+    name0 = names[0]
+    imgs = first[name0]
+    vmax = max(float(imgs["sphere"]["iterations"].max()), 1.0)
+    both = np.concatenate([imgs["sphere"]["iterations"], imgs["medial"]["iterations"]], axis=1)
+    im = axes[1].imshow(both, cmap="magma", vmin=0, vmax=vmax)
+    axes[1].set_title(f"{name0} view 0 iterations: sphere | medial", fontsize=9)
+    axes[1].axis("off")
+    fig.colorbar(im, ax=axes[1], fraction=0.04)
+    fig.tight_layout()
+    common.save_figure(fig, out / "tracing_iterations.png")
+
+
+def run(args) -> int:
+    t0 = time.perf_counter()
+    cfg = settings(args.quick)
+    if args.quick:
+        specs = common.resolve_scenes(args.scenes, {**SCENES, **QUICK_SCENES}, ["bunny"], quick_fallback=["torus"],
+                                      builtin_dir=args.models / "builtin")
+    else:
+        specs = common.resolve_scenes(args.scenes, SCENES, list(SCENES), builtin_dir=args.models / "builtin")
+    results, first = {"scenes": {}, "settings": cfg}, {}
+    for spec in specs:
+        common.say(f"{NAME}: {spec.name} ({spec.path})")
+        row, images = run_scene(spec, args, cfg)
+        results["scenes"][spec.name] = row
+        first[spec.name] = images
+        common.say(f"{NAME}: {spec.name}: sphere {row['sphere']['mean']:.2f}, medial {row['medial']['mean']:.2f}, "
+                   f"ratio {row['ratio']:.3f}, depth agreement {row['depth_agreement']:.4f}, "
+                   f"tunnelling {100 * row['tunnelling']:.3f}%")
+    results["paper"] = {k: {"sphere": {"mean": v[0][0], "min": v[0][1], "max": v[0][2]},
+                            "medial": {"mean": v[1][0], "min": v[1][1], "max": v[1][2]}} for k, v in PAPER.items()}
+    plot(results, first, args.out)
+    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+    common.say(f"{NAME}: wrote {args.out}/results.json, results.md, tracing_iterations.png and renders/")
+    return 0
+
+
+def parser():
+    p = common.experiment_parser(NAME, __doc__)
+    p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(common.main(NAME, parser(), run))
