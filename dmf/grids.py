@@ -201,65 +201,123 @@ def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress
     return out
 
 
-def _scatter_min_to_corners(cell_values: np.ndarray) -> np.ndarray:
-    """For each corner, the min over its incident cells ((n−1)³ → n³); +inf where no cell contributes."""
-    m = cell_values.shape[0] + 1
-    out = np.full((m, m, m), np.inf)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                view = out[dx:dx + m - 1, dy:dy + m - 1, dz:dz + m - 1]
-                np.minimum(view, cell_values, out=view)
+def _scatter_to_corners(per_offset, reduce, fill):
+    """Corner array n³ from per-cell arrays (n−1)³, one per corner offset (dx, dy, dz) ∈ {0,1}³ (a dict), each
+    combined into the corners it touches with `reduce` (np.minimum or np.maximum)."""
+    m = next(iter(per_offset.values())).shape[0] + 1
+    out = np.full((m, m, m), fill)
+    for (dx, dy, dz), cell_values in per_offset.items():
+        view = out[dx:dx + m - 1, dy:dy + m - 1, dz:dz + m - 1]
+        reduce(view, cell_values, out=view)
     return out
 
 
-def correct_bdf(exact, grid: GridParams, subdivisions: int = 1, progress: bool = False) -> tuple[GridParams, dict]:
-    """Replace grid["bdf"] by the conservative corrected BDF (module docstring); returns (grid, info).
+def _gather_corners(values):
+    """The 8 corner values of every cell: {(dx, dy, dz): (n−1)³}."""
+    m = values.shape[0] - 1
+    return {(dx, dy, dz): values[dx:dx + m, dy:dy + m, dz:dz + m]
+            for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)}
 
-    `subdivisions` = k bounds each outside cell as the min over its k³ sub-cells (each with its own S and
-    half diagonal r_C/k): k³ times the work for a bound that loses about 1/k as much to the cell size."""
+
+OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool = False) -> tuple[GridParams, dict]:
+    """Replace grid["bdf"] by the conservative corrected BDF; returns (grid, info).
+
+    Each outside cell C is split into k³ sub-cells S (k = `subdivisions`), each with a proven lower bound
+    m_S = min_{T ∈ S_S} dist(c_S, T) − r_S of b over S (module docstring). The trilinear interpolant is
+    multilinear, so on each sub-box it is at most its value at one of the sub-box's corners: the interpolant
+    stays ≤ b on C iff at each of the (k+1)³ sub-lattice points q of C, interp(q) ≤ μ_q = min of m_S over the
+    sub-cells S ∋ q. The corners start at the constraint of the lattice points they coincide with (the
+    sub-cells touching them), then each cell whose interpolant still exceeds some μ_q by δ lowers its 8
+    corners by δ (a convex combination drops by exactly δ); lowering never breaks another cell's
+    constraints, so one pass satisfies all of them. k = 1 is the plain rule: every corner ≤ min over its
+    cells of the whole-cell bound."""
     t0 = time.perf_counter()
     k = int(subdivisions)
     if k < 1:
         raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
     sdf = np.asarray(grid["sdf"], np.float64)
     n = sdf.shape[0]
+    m = n - 1
     lo, hi = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64)
     h = (hi - lo) / (n - 1)
     r_cell = 0.5 * float(np.linalg.norm(h))
-    centres = grid_points(n - 1, lo + h / 2, hi - h / 2).reshape(-1, 3)
+    centres = grid_points(m, lo + h / 2, hi - h / 2).reshape(-1, 3)
     phi_c = exact.signed_distance(centres)[0]
     tau = 3.0 * r_cell * (1 + 1e-3)
     outside = phi_c >= tau
-    m_cell = np.full(len(centres), np.inf)
     t1 = time.perf_counter()
-    if outside.any():
-        sub_h = h / k
-        offsets = (np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) * sub_h - h / 2
-        sub = (centres[outside][:, None, :] + offsets[None]).reshape(-1, 3)
-        phi_sub = phi_c[outside] if k == 1 else exact.signed_distance(sub)[0]
+    # m_S for every sub-cell of every outside cell: (cells, k, k, k); relaxed ≥ |Φ| already, so no max with Φ.
+    sub_h = h / k
+    r_sub = 0.5 * float(np.linalg.norm(sub_h))
+    grid_k = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    offsets = (grid_k + 0.5) * sub_h - h / 2
+    out_idx = np.nonzero(outside)[0]
+    m_sub = np.full((len(out_idx), k, k, k), np.inf)
+    if len(out_idx):
+        sub = (centres[out_idx][:, None, :] + offsets[None]).reshape(-1, 3)
         relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress)
-        # b ≥ Φ ≥ Φ(c) − r_C as well; the max keeps the tighter of the two bounds. 1e-5 of the size covers
-        # float32 face selection among near-ties (the winner is re-measured in float64).
-        r_sub = 0.5 * float(np.linalg.norm(sub_h))
-        bound_sub = np.maximum(relaxed, phi_sub) - r_sub - 1e-5 * exact.size
-        m_cell[outside] = bound_sub.reshape(-1, k ** 3).min(axis=1)
+        # 1e-5 of the size covers float32 face selection among near-ties (the winner is re-measured in float64).
+        m_sub = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(out_idx), k, k, k)
     t2 = time.perf_counter()
-    m_cell = m_cell.reshape(n - 1, n - 1, n - 1)
-    band_cell = np.where(outside.reshape(m_cell.shape), np.inf, 0.0)
-    touches_band = _scatter_min_to_corners(band_cell) == 0.0
-    bound = _scatter_min_to_corners(m_cell)
-    corrected = np.where(touches_band, np.minimum(sdf, bound), bound)
+    # μ_q at the (k+1)³ sub-lattice points: min over the (up to 8) sub-cells containing q.
+    padded = np.full((len(out_idx), k + 2, k + 2, k + 2), np.inf)
+    padded[:, 1:-1, 1:-1, 1:-1] = m_sub
+    mu = np.full((len(out_idx), k + 1, k + 1, k + 1), np.inf)
+    for dx, dy, dz in OFFSETS:
+        np.minimum(mu, padded[:, dx:dx + k + 1, dy:dy + k + 1, dz:dz + k + 1], out=mu)
+
+    def cell_field(values_outside, fill):
+        full = np.full(m ** 3, fill)
+        full[out_idx] = values_outside
+        return full.reshape(m, m, m)
+
+    # Start: each corner at the constraint of the lattice point it is, over its incident outside cells.
+    start = _scatter_to_corners({o: cell_field(mu[:, o[0] * k, o[1] * k, o[2] * k], np.inf) for o in OFFSETS},
+                                np.minimum, np.inf)
+    band_cell = cell_field(np.ones(len(out_idx)), 0.0)  # 1 on outside cells, 0 on band/interior cells
+    touches_band = _scatter_to_corners({o: band_cell for o in OFFSETS}, np.minimum, 1.0) == 0.0
+    values = np.where(touches_band, np.minimum(sdf, start), start)
+    # One lowering pass: δ_C = max_q (interp(q) − μ_q) over C's lattice, and each corner drops by its cells' max δ.
+    corners = {o: v.reshape(-1)[out_idx] for o, v in _gather_corners(values).items()}
+    delta = np.zeros(len(out_idx))
+    frac = np.arange(k + 1) / k
+    for a in range(k + 1):
+        for b in range(k + 1):
+            for c in range(k + 1):
+                w = {o: (frac[a] if o[0] else 1 - frac[a]) * (frac[b] if o[1] else 1 - frac[b])
+                     * (frac[c] if o[2] else 1 - frac[c]) for o in OFFSETS}
+                interp = sum(w[o] * corners[o] for o in OFFSETS if w[o] > 0)
+                np.maximum(delta, interp - mu[:, a, b, c], out=delta)
+    lowering = _scatter_to_corners({o: cell_field(delta, 0.0) for o in OFFSETS}, np.maximum, 0.0)
+    corrected = values - lowering
+    # Keep the sign of outside corners: where lowering reached 0, fall back to the whole-cell rule for the
+    # cells around those corners (corner ≤ min over its cells of m_C = min_S m_S > 0), which is safe by the
+    # convex-combination argument and only lowers the other corners of those cells.
+    m_cell = cell_field(m_sub.reshape(len(out_idx), -1).min(axis=1), np.inf)
+    whole_cell = _scatter_to_corners({o: m_cell for o in OFFSETS}, np.minimum, np.inf)
+    flagged = (sdf > 0) & (corrected <= 0)
+    n_flagged = int(flagged.sum())
+    if n_flagged:
+        flag_cell = np.zeros((m, m, m), bool)
+        for dx, dy, dz in OFFSETS:
+            flag_cell |= flagged[dx:dx + m, dy:dy + m, dz:dz + m]
+        flag_cell &= np.isfinite(m_cell)
+        cap = _scatter_to_corners({o: np.where(flag_cell, m_cell, np.inf) for o in OFFSETS}, np.minimum, np.inf)
+        corrected = np.where(flagged, whole_cell, np.minimum(corrected, cap))
     out = dict(grid)
     out["bdf"] = jnp.asarray(corrected, jnp.float32)
     info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
             "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
-            "cell_radius": r_cell, "subdivisions": k}
+            "cell_radius": r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),
+            "sign_fixups": n_flagged}
     return out, info
 
 
 def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
-               subdivisions: int = 1, progress: bool = False) -> tuple[GridParams, dict]:
+               subdivisions: int = 2, progress: bool = False) -> tuple[GridParams, dict]:
     """The SDF grid plus the corrected BDF grid (and optionally the raw one as 'bdf_raw')."""
     t0 = time.perf_counter()
     grid, info = sample_mesh_grids(exact, n, pad=pad, raw_bdf=raw_bdf)

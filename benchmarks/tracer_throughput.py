@@ -1,0 +1,288 @@
+"""Tracer throughput on a default-preset-sized network, the fixed 100-step baseline, and the BDF grid figures.
+
+    python -m benchmarks.tracer_throughput [--res 512] [--repeats 3] [--model DIR] [--skip-network]
+                                           [--grids 64] [--grid-mesh bunny_20k.ply] [--out results.json]
+
+Network section (ALGORITHMS.md §2, issue 4 item 8):
+- the network has `dmf.train.preset("default")`'s architecture. Without --model its backbone is the random
+  initialisation and every head's output layer is fitted by ridge least squares to the exact fields of
+  bunny_2k (Φ, ∇Φ direction, M⁻ and M⁺ from `dmf.exact`), so the field is bunny-shaped and the iteration
+  counts are meaningful; with --model a trained model is used instead.
+- rays/s for each tracer at RES² (the marching alone, and the full per-ray render with normals and shading),
+  iterations, and the fraction of the dense-matmul peak (a jitted 2048² float32 matmul, measured in the
+  same run) that the network evaluations reach (forward FLOPs × evaluations / time).
+- the baseline: a fixed 100-step sphere tracer without early exit, as the DMF release runs it, on the same
+  network and rays; the speed-up of ours over it.
+
+Grid section: for each N, SDF/raw-BDF/corrected-BDF grid generation times from `--grid-mesh`, mean iterations
+of sphere tracing (discrete SDF) and backface tracing (raw and corrected BDF) over 4 orbit views at caps 32 and
+1000, the share of the raw BDF's iteration gain that the correction loses, and IoU/normal angle of the
+corrected BDF against the discrete SDF. Medians over --repeats; the machine is shared, so see `uptime`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MESHES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"
+
+
+def _timed(fn, repeats):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), out
+
+
+def matmul_peak(repeats: int) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (2048, 2048), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (2048, 2048), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    f(a, b).block_until_ready()
+    t, _ = _timed(lambda: f(a, b), max(repeats, 5))
+    return 2 * 2048 ** 3 / t
+
+
+def forward_flops(params) -> int:
+    """2·fan_in·fan_out per dense layer over the backbone and all four heads, plus the Fourier projection
+    (B's apply always evaluates every head, whichever the tracer needs)."""
+    total = 0
+    for leaf_path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        names = [getattr(k, "key", "") for k in leaf_path]
+        if names[-1] in ("w", "B") and leaf.ndim == 2:
+            total += 2 * leaf.shape[0] * leaf.shape[1]
+    return int(total)
+
+
+def _hidden(layers, h, beta, drop_last):
+    names = sorted(layers, key=lambda k: int(k.split("_")[1]))
+    if drop_last:
+        names = names[:-1]
+    for name in names:
+        h = jax.nn.softplus(beta * (h @ layers[name]["w"] + layers[name]["b"][None, :])) / beta
+    return h
+
+
+def fitted_default_network(seed: int = 0, n_points: int = 12000):
+    """The default preset's architecture, random backbone, output layers fitted to bunny_2k's exact fields."""
+    from dmf import network, train
+    from dmf.exact import ExactMesh
+    from dmf.mesh import load_normalized_mesh
+
+    config = train.preset("default").network
+    params = network.init(jax.random.PRNGKey(seed), config)
+    mesh, _ = load_normalized_mesh(MESHES / "bunny_2k.ply")
+    exact = ExactMesh(mesh)
+    rng = np.random.default_rng(seed)
+    surf, _ = exact.sample_surface(n_points // 2, seed)
+    x = np.concatenate([surf + rng.normal(scale=0.03, size=surf.shape),
+                        rng.uniform(-0.6, 0.6, size=(n_points - len(surf), 3))])
+    phi, closest, _ = exact.signed_distance(x)
+    spoke = exact.spoke_direction(x)
+    grad = spoke * np.sign(phi)[:, None]
+    cap = float(params["constants"]["exterior_cap"])
+    m, _, _ = exact.medial_field(x, cap=cap)
+    excess = np.clip(np.nan_to_num(m - np.abs(phi), posinf=cap), 1e-3, None)
+    targets = {"sdf": phi[:, None], "grad": grad,
+               "medial_inner": np.log(np.expm1(np.clip(excess, 1e-3, 5.0)))[:, None],
+               "medial_outer": np.log(np.clip(excess / cap, 1e-3, 0.999) / (1 - np.clip(excess / cap, 1e-3, 0.999)))[:, None]}
+    weights = {"sdf": np.ones(len(x)), "grad": np.ones(len(x)), "medial_inner": (phi < 0).astype(float),
+               "medial_outer": (phi > 0).astype(float)}
+    beta = float(params["constants"]["softplus_beta"])
+    h = _hidden(params["backbone"], network.encode(params, jnp.asarray(x, jnp.float32)), beta, drop_last=False)
+    heads = dict(params["heads"])
+    for name, target in targets.items():
+        layers = dict(heads[name])
+        feats = np.asarray(_hidden(layers, h, beta, drop_last=True), np.float64)
+        a = np.concatenate([feats, np.ones((len(feats), 1))], 1) * weights[name][:, None]
+        w = np.linalg.solve(a.T @ a + 1e-5 * np.eye(a.shape[1]), a.T @ (target * weights[name][:, None]))
+        last = sorted(layers, key=lambda k: int(k.split("_")[1]))[-1]
+        layers[last] = {"w": jnp.asarray(w[:-1], jnp.float32), "b": jnp.asarray(w[-1], jnp.float32)}
+        heads[name] = layers
+    params = dict(params, heads=heads)
+    fit = np.asarray(network.apply(params, jnp.asarray(x, jnp.float32)).sdf)
+    near = np.abs(phi) < 0.05
+    return params, {"sdf_mae": float(np.abs(fit - phi).mean()), "sdf_mae_near": float(np.abs(fit - phi)[near].mean()),
+                    "config": config.as_dict(), "source": "random backbone, ridge-fitted heads (bunny_2k)"}
+
+
+def fixed_step_baseline(field, params, origins, directions, steps: int, chunk: int):
+    """The release's tracer: `steps` sphere-tracing steps for every ray, no early exit."""
+
+    def chunk_fn(od):
+        o, d = od
+
+        def body(_, t):
+            return t + field.sdf(params, o + t[:, None] * d)
+
+        return jax.lax.fori_loop(0, steps, body, jnp.zeros(o.shape[0], jnp.float32))
+
+    n = origins.shape[0]
+    k = n // chunk
+    return jax.lax.map(chunk_fn, (origins.reshape(k, chunk, 3), directions.reshape(k, chunk, 3))).reshape(n)
+
+
+def network_section(args, repeats):
+    from dmf.camera import camera_rays, orbit
+    from dmf.fields import field_from_network
+    from dmf.render import render_rays
+    from dmf.tracers import Tracer, march_queue
+
+    if args.model:
+        from dmf.model_io import load_model
+
+        params, cfg = load_model(args.model)
+        info = {"source": f"trained model {args.model}", "config": cfg.get("network")}
+    else:
+        t0 = time.perf_counter()
+        params, info = fitted_default_network()
+        info["fit_s"] = time.perf_counter() - t0
+    field = field_from_network()
+    cam = orbit(30.0, 20.0, 1.6, fov_degrees=40.0, width=args.res)
+    origins, directions = camera_rays(cam)
+    n = origins.shape[0]
+    flops = forward_flops(params)
+    peak = matmul_peak(repeats)
+    print(f"matmul peak {peak / 1e9:.1f} GFLOP/s; network forward {flops} FLOP/point", file=sys.stderr)
+    results = {"network": info, "rays": n, "forward_flops_per_point": flops, "matmul_peak_flops": peak, "tracers": {}}
+    eps, t_max, cap = 1e-4, 4.0, 100
+    for kind in ("sphere", "relaxed", "enhanced", "medial"):
+        tr = Tracer(kind, epsilon=eps, t_max=t_max, max_iterations=cap, lanes=args.lanes)
+        march = jax.jit(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes))
+        t0 = time.perf_counter()
+        _, hit, iters = jax.block_until_ready(march(params, origins, directions))
+        compile_s = time.perf_counter() - t0
+        march_s, (_, hit, iters) = _timed(lambda: march(params, origins, directions), repeats)
+        full = jax.jit(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk))
+        jax.block_until_ready(full(params, origins, directions))
+        full_s, _ = _timed(lambda: full(params, origins, directions), repeats)
+        evals = int(np.asarray(iters).sum())
+        rec = {"march_s": march_s, "march_rays_per_s": n / march_s, "render_s": full_s, "render_rays_per_s": n / full_s,
+               "compile_s": compile_s, "iterations_mean": float(np.asarray(iters).mean()),
+               "iterations_hit_mean": float(np.asarray(iters)[np.asarray(hit)].mean()),
+               "hit_fraction": float(np.asarray(hit).mean()), "evaluations": evals,
+               "march_flops_fraction_of_peak": evals * flops / march_s / peak}
+        results["tracers"][kind] = rec
+        print(f"{kind:9s} march {n / march_s:9.0f} rays/s ({march_s:.2f} s, {rec['march_flops_fraction_of_peak']:.1%} of peak), "
+              f"render {n / full_s:9.0f} rays/s, iterations {rec['iterations_mean']:.2f} (hit {rec['iterations_hit_mean']:.2f}), "
+              f"hit {rec['hit_fraction']:.3f}", file=sys.stderr)
+    # The same sphere tracer as vmapped per-ray while loops (each chunk runs until its slowest ray is done).
+    tr = Tracer("sphere", epsilon=eps, t_max=t_max, max_iterations=cap, lanes=0)
+    vm = jax.jit(lambda p, o, d: render_rays(field, p, o, d, tr, chunk_size=args.chunk))
+    jax.block_until_ready(vm(params, origins, directions))
+    vm_s, _ = _timed(lambda: vm(params, origins, directions), repeats)
+    results["sphere_vmapped_while_render_s"] = vm_s
+    # The baseline: 100 fixed steps for every ray.
+    base = jax.jit(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk))
+    jax.block_until_ready(base(params, origins, directions))
+    base_s, t_base = _timed(lambda: base(params, origins, directions), repeats)
+    results["baseline_fixed_100_s"] = base_s
+    results["baseline_flops_fraction_of_peak"] = 100 * n * flops / base_s / peak
+    for kind, rec in results["tracers"].items():
+        rec["speedup_vs_fixed_100_march"] = base_s / rec["march_s"]
+        rec["speedup_vs_fixed_100_render"] = base_s / rec["render_s"]
+    print(f"baseline fixed 100 steps: {base_s:.2f} s ({n / base_s:.0f} rays/s, "
+          f"{results['baseline_flops_fraction_of_peak']:.1%} of peak); vmapped-while sphere render {vm_s:.2f} s",
+          file=sys.stderr)
+    for kind, rec in results["tracers"].items():
+        print(f"  {kind:9s} speed-up over the baseline: march x{rec['speedup_vs_fixed_100_march']:.1f}, "
+              f"render x{rec['speedup_vs_fixed_100_render']:.1f}", file=sys.stderr)
+    return results
+
+
+def grid_section(args, repeats):
+    from dmf import grids
+    from dmf.camera import orbit
+    from dmf.exact import ExactMesh
+    from dmf.fields import field_from_grid
+    from dmf.mesh import load_normalized_mesh
+    from dmf.render import render
+
+    mesh, _ = load_normalized_mesh(MESHES / args.grid_mesh)
+    exact = ExactMesh(mesh)
+    out = {"mesh": args.grid_mesh, "faces": int(len(mesh.faces)), "resolutions": {}}
+    render_jit = jax.jit(render)
+    from dmf.tracers import Tracer
+
+    for n in args.grids:
+        t0 = time.perf_counter()
+        grid, info = grids.sample_mesh_grids(exact, n, raw_bdf=True)
+        grid["bdf_raw"] = grid["bdf"]
+        corrected, cinfo = grids.correct_bdf(exact, grid, subdivisions=args.subdivisions, progress=True)
+        info.update(cinfo)
+        info["total_s"] = time.perf_counter() - t0
+        rec = {"generation": info, "caps": {}}
+        views = [orbit(az, 20.0, 2.0, width=args.grid_res) for az in (0.0, 90.0, 180.0, 270.0)]
+        for cap in (32, 1000):
+            it = {"sdf": [], "raw": [], "corrected": []}
+            quality = []
+            for cam in views:
+                kw = dict(epsilon=1e-4, t_max=4.0, max_iterations=cap)
+                ims = render_jit(field_from_grid("sdf"), grid, cam, Tracer("sphere", **kw))
+                imr = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, "bdf_raw"), cam, Tracer("backface", **kw))
+                imc = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, "bdf"), cam, Tracer("backface", **kw))
+                for key, im in (("sdf", ims), ("raw", imr), ("corrected", imc)):
+                    it[key].append(float(np.asarray(im["iterations"]).mean()))
+                hs, hc = np.asarray(ims["hit"]), np.asarray(imc["hit"])
+                both = hs & hc
+                cos = np.clip(np.sum(np.asarray(ims["normal"])[both] * np.asarray(imc["normal"])[both], -1), -1, 1)
+                quality.append({"iou": float((hs & hc).sum() / (hs | hc).sum()),
+                                "median_normal_deg": float(np.median(np.degrees(np.arccos(cos)))),
+                                "iou_raw": float((hs & np.asarray(imr["hit"])).sum() / (hs | np.asarray(imr["hit"])).sum())})
+            means = {k: float(np.mean(v)) for k, v in it.items()}
+            gain = means["sdf"] - means["raw"]
+            lost = (means["corrected"] - means["raw"]) / gain if gain > 0 else None
+            rec["caps"][cap] = {"iterations_mean": means, "per_view": it, "raw_gain_lost": lost, "quality": quality}
+            print(f"grid {n}³ cap {cap}: iterations sdf {means['sdf']:.2f}, raw bdf {means['raw']:.2f}, corrected "
+                  f"{means['corrected']:.2f}; share of the raw gain lost: "
+                  f"{'n/a' if lost is None else f'{lost:.0%}'}; IoU {min(q['iou'] for q in quality):.4f}, "
+                  f"median normal {max(q['median_normal_deg'] for q in quality):.3f}° "
+                  f"(raw IoU {min(q['iou_raw'] for q in quality):.4f})", file=sys.stderr)
+        print(f"grid {n}³ generation: sdf {info['sdf_s']:.1f} s, raw bdf {info['raw_bdf_s']:.1f} s, correction "
+              f"{info['correction_s']:.1f} s", file=sys.stderr)
+        out["resolutions"][n] = rec
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--res", type=int, default=512)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--lanes", type=int, default=4096)
+    p.add_argument("--chunk", type=int, default=16384)
+    p.add_argument("--model", default=None)
+    p.add_argument("--skip-network", action="store_true")
+    p.add_argument("--grids", type=int, nargs="*", default=[64])
+    p.add_argument("--grid-mesh", default="bunny_20k.ply")
+    p.add_argument("--grid-res", type=int, default=256)
+    p.add_argument("--subdivisions", type=int, default=1)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    results = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "jax": jax.__version__,
+               "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()}
+    if not args.skip_network:
+        results["network"] = network_section(args, args.repeats)
+    if args.grids:
+        results["grids"] = grid_section(args, args.repeats)
+    results["load_average_end"] = os.getloadavg()
+    text = json.dumps(results, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    if args.out:
+        from dmf.atomic import save_text
+
+        save_text(args.out, text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
