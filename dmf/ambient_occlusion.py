@@ -13,6 +13,7 @@ reference on the training mesh, and the fit is stored beside the model (MODEL_DI
 """
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 from typing import NamedTuple
@@ -53,6 +54,7 @@ def mfao_at(field, params, positions, normals, epsilon=None, constants: AOConsta
     """MFAO at surface points (..., 3) with unit normals: M of the field at x + ε·n, one evaluation each.
 
     `field` is a `dmf.fields.Field` with a medial function; ε defaults to the constants' own."""
+    field.require("medial")
     eps = constants.epsilon if epsilon is None else epsilon
     _, _, m = field.medial(params, positions + eps * normals)
     return mfao(m, constants.a, constants.p, constants.bias, constants.floor)
@@ -82,7 +84,12 @@ def reference_ao(exact, points, faces, samples: int = 256, offset: float = 1e-4)
 # ---- screen-space baseline (JAX) ------------------------------------------------------------------------
 
 def _to_view(camera, x):
-    return (x - camera.eye) @ camera.rotation.T  # (right, up, forward)
+    eye = camera.eye.reshape((1,) * (x.ndim - 1) + (3,))
+    return (x - eye) @ camera.rotation.T  # (right, up, forward)
+
+
+def _to_view_direction(camera, n):
+    return n @ camera.rotation.T
 
 
 def _project(camera, v):
@@ -96,6 +103,7 @@ def _project(camera, v):
     return row, col
 
 
+@functools.partial(jax.jit, static_argnames=("samples", "blur"))
 def ssao(positions, normals, hit, camera, key, samples: int = 32, radius: float = 0.1, bias: float = 0.002,
          blur: int = 2):
     """Normal-oriented hemisphere SSAO from the depth (view z) buffer; visibility (H, W), 1 off the surface.
@@ -103,7 +111,12 @@ def ssao(positions, normals, hit, camera, key, samples: int = 32, radius: float 
     Per pixel, `samples` points in the hemisphere around the normal (radius `radius`, denser near the
     centre) are projected into the image; a sample is occluded when the depth buffer there is in front of
     it by more than `bias`, weighted by a range check that ignores occluders far beyond the radius. A
-    (2·blur+1)² box blur over surface pixels removes the per-pixel noise, as SSAO implementations do."""
+    (2·blur+1)² box blur over surface pixels removes the per-pixel noise, as SSAO implementations do.
+
+    The occluder depth at a sample is the depth where the sample's view ray meets the tangent plane of the
+    surface in the sample's pixel (position and normal buffers), not the pixel centre's depth: on a
+    low-resolution buffer the depth varies across a pixel by more than a sample's height above the
+    surface, and the plain lookup occludes ~40% of an open plane seen at an angle."""
     h, w = camera.height, camera.width
     view = _to_view(camera, positions)
     depth = jnp.where(hit, view[..., 2], jnp.inf)
@@ -119,7 +132,12 @@ def ssao(positions, normals, hit, camera, key, samples: int = 32, radius: float 
     r = jnp.clip(jnp.round(row).astype(jnp.int32), 0, h - 1)
     c = jnp.clip(jnp.round(col).astype(jnp.int32), 0, w - 1)
     on_screen = (row > -0.5) & (row < h - 0.5) & (col > -0.5) & (col < w - 0.5)
-    buffer = depth[r, c]
+    q, nq = view[r, c], _to_view_direction(camera, normals)[r, c]
+    ray = sv / jnp.linalg.norm(sv, axis=-1, keepdims=True)
+    facing = jnp.sum(nq * ray, axis=-1)
+    lam = jnp.sum(nq * q, axis=-1) / jnp.where(jnp.abs(facing) > 0.1, facing, 1.0)
+    buffer = jnp.where(jnp.abs(facing) > 0.1, lam * ray[..., 2], depth[r, c])
+    buffer = jnp.where(hit[r, c], buffer, jnp.inf)
     in_front = buffer < sv[..., 2] - bias
     gap = jnp.abs(view[..., 2][:, :, None] - jnp.where(jnp.isfinite(buffer), buffer, 0.0))
     weight = jnp.clip(radius / jnp.maximum(gap, 1e-6), 0.0, 1.0)
@@ -188,24 +206,30 @@ def _fit_loss(theta, m, ref, bias, floor):
     return jnp.mean((mfao(m, a, p, bias, floor) - ref) ** 2)
 
 
+@jax.jit
+def _grid_losses(thetas, m, ref, bias, floor):
+    flat = thetas.reshape(-1, 2)
+    return jax.vmap(lambda t: _fit_loss(t, m, ref, bias, floor))(flat).reshape(thetas.shape[:-1])
+
+
 def fit_constants(m_by_epsilon: dict[float, np.ndarray], reference: np.ndarray,
                   bias: float = RELEASE_CONSTANTS.bias, floor: float = RELEASE_CONSTANTS.floor) -> tuple[AOConstants, dict]:
-    """Least-squares a, p (per ε, a grid search then jaxopt.LBFGS) of MFAO against the reference; the ε
-    with the lowest error wins. Returns the constants and a per-ε table of (a, p, mse, pearson)."""
+    """Least-squares a, p of MFAO against the reference, per ε: a grid search over (log a, p), refined by
+    jaxopt's Nelder–Mead (the clip makes the loss flat where MFAO saturates, so gradient steps stall
+    there). The ε with the lowest error wins. Returns the constants and the per-ε table."""
     import jaxopt
 
     ref = jnp.asarray(reference, jnp.float32)
     log_a = jnp.linspace(np.log(0.2), np.log(8.0), 48, dtype=jnp.float32)
     ps = jnp.linspace(0.02, 1.2, 60, dtype=jnp.float32)
+    thetas = jnp.stack(jnp.meshgrid(log_a, ps, indexing="ij"), axis=-1)
+    solver = jaxopt.ScipyMinimize(fun=_fit_loss, method="Nelder-Mead", maxiter=200)
     table, best = [], None
-    solver = jaxopt.LBFGS(fun=_fit_loss, maxiter=100, tol=1e-7)
-    grid = jax.jit(jax.vmap(jax.vmap(_fit_loss, (0, None, None, None, None)), (0, None, None, None, None)))
     for eps, m in sorted(m_by_epsilon.items()):
         mj = jnp.asarray(np.minimum(np.asarray(m, np.float64), 1e6), jnp.float32)  # ∞ → large: MFAO = 1
-        thetas = jnp.stack(jnp.meshgrid(log_a, ps, indexing="ij"), axis=-1)
-        losses = grid(thetas, mj, ref, bias, floor)
+        losses = _grid_losses(thetas, mj, ref, bias, floor)
         i, j = np.unravel_index(int(jnp.argmin(losses)), losses.shape)
-        theta, _ = solver.run(thetas[i, j], m=mj, ref=ref, bias=bias, floor=floor)
+        theta = solver.run(thetas[i, j], m=mj, ref=ref, bias=bias, floor=floor).params
         if not float(_fit_loss(theta, mj, ref, bias, floor)) <= float(losses[i, j]):
             theta = thetas[i, j]
         a, p = float(jnp.exp(theta[0])), float(theta[1])

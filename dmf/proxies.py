@@ -68,7 +68,7 @@ def furthest_sphere_sampling(centers: jax.Array, radii: jax.Array, k: int,
     eps = jnp.asarray(epsilon, radii.dtype)
 
     def separation(j):
-        d = jnp.sqrt(jnp.sum((centers - centers[j]) ** 2, axis=-1))
+        d = jnp.sqrt(jnp.sum((centers - centers[j][None, :]) ** 2, axis=-1))
         return d / (radii + radii[j] + eps)
 
     first = jnp.argmax(jnp.where(valid, radii, -jnp.inf))

@@ -1,0 +1,182 @@
+"""MFAO closed forms, the embree reference against uniform-hemisphere visibility, SSAO on a corner, the
+calibration's fit, the metrics, and the `dmf ao` command (on an analytic field standing in for a model)."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from dmf import ambient_occlusion as ao
+from dmf import scenes
+from dmf.camera import look_at
+from dmf.exact import ExactMesh
+from dmf.fields import field_from_functions, field_from_scene
+from dmf.mesh import mesh_from_trimesh
+
+
+def test_mfao_is_the_formula_and_monotone_in_m(key):
+    m = jnp.sort(jax.random.uniform(key, (200,), jnp.float32, 0.0, 0.5))
+    c = ao.RELEASE_CONSTANTS
+    v = np.asarray(ao.mfao(m, c.a, c.p, c.bias, c.floor))
+    expected = np.clip(c.a * (np.asarray(m, np.float64) + c.bias) ** c.p, c.floor, 1.0)
+    np.testing.assert_allclose(v, expected, rtol=1e-5)
+    assert np.all(np.diff(v) >= 0)
+    # Strictly increasing between the floor and the saturation; a larger M never darkens.
+    low = ao.mfao(m, 1.0, 0.5, 0.0, 0.0)
+    assert np.all(np.diff(np.asarray(low)) > 0)
+    assert float(ao.mfao(jnp.float32(jnp.inf), c.a, c.p, c.bias, c.floor)) == 1.0
+    assert float(ao.mfao(jnp.float32(0.0), 1.0, 0.3, 0.0, 0.05)) == pytest.approx(0.05)
+
+
+def test_mfao_at_a_torus_follows_its_closed_form_medial_field():
+    R, r = 0.35, 0.12
+    field = field_from_scene(scenes.torus(R, r))
+    c = ao.AOConstants(a=1.5, p=0.3, epsilon=0.01)
+    # Inner equator (normal towards the axis): M⁺ = the distance from the surface to the axis, R − r.
+    # Outer equator: the spoke never meets the medial axis, M⁺ = ∞, nothing occludes.
+    pos = jnp.asarray([[R - r, 0.0, 0.0], [R + r, 0.0, 0.0], [0.0, -(R - r), 0.0]], jnp.float32)
+    nrm = jnp.asarray([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], jnp.float32)
+    v = np.asarray(ao.mfao_at(field, None, pos, nrm, constants=c))
+    inner = min(1.0, 1.5 * (R - r + c.bias) ** 0.3)
+    np.testing.assert_allclose(v, [inner, 1.0, inner], rtol=1e-4)
+    assert inner < 1.0
+    # It is jit-able with the field static and the constants as plain numbers.
+    v_jit = jax.jit(lambda p, n: ao.mfao_at(field, None, p, n, constants=c))(pos, nrm)
+    np.testing.assert_allclose(np.asarray(v_jit), v, rtol=1e-6)
+
+
+def _floor_and_wall():
+    floor = trimesh.creation.box(extents=(4.0, 0.2, 4.0))
+    floor.apply_translation((0.0, -0.1, 0.0))
+    wall = trimesh.creation.box(extents=(0.2, 2.0, 4.0))
+    wall.apply_translation((-0.1, 1.0, 0.0))
+    return ExactMesh(mesh_from_trimesh(trimesh.util.concatenate([floor, wall])))
+
+
+def test_reference_ao_is_uniform_hemisphere_visibility():
+    exact = _floor_and_wall()
+    # On the floor at the foot of a (10× larger) wall, facing up: the wall blocks half the hemisphere.
+    # Far from it, and on top of the wall, the hemisphere is open. Uniform sampling: σ ≈ 0.5/√n.
+    pts = np.array([[0.02, 0.0, 0.0], [1.9, 0.0, 1.9], [-0.1, 2.0, 0.0]])
+    _, _, face = exact.unsigned_distance(pts)
+    vis = ao.reference_ao(exact, pts, face, samples=1024)
+    assert vis[0] == pytest.approx(0.5, abs=0.08)
+    assert vis[1] > 0.8
+    assert vis[2] == pytest.approx(1.0, abs=1e-9)
+    assert ao.reference_ao(exact, np.zeros((0, 3)), np.zeros(0, np.int64)).shape == (0,)
+
+
+def _corner_field():
+    def sdf(x):
+        def box(c, h):
+            lead = (1,) * (x.ndim - 1)
+            q = jnp.abs(x - jnp.asarray(c, jnp.float32).reshape(lead + (3,))) - jnp.asarray(h, jnp.float32).reshape(lead + (3,))
+            m = jnp.maximum(q, 0.0)  # the +1e-20 keeps the gradient finite inside, where m = 0
+            return jnp.sqrt(jnp.sum(m * m, axis=-1) + 1e-20) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+        return jnp.minimum(box((0.0, -0.1, 0.0), (2.0, 0.1, 2.0)), box((-0.1, 1.0, 0.0), (0.1, 1.0, 2.0)))
+    # MFAO is not under test here; an unbounded M (MFAO = 1) completes the field.
+    return field_from_functions("corner", sdf, medial=lambda x: jnp.full(x.shape[:-1], jnp.inf, jnp.float32))
+
+
+def test_ssao_and_reference_darken_the_corner(key):
+    """A floor meeting a wall, seen from above: both AO estimates are darker at the foot of the wall than
+    out on the floor, and SSAO leaves an open plane almost unoccluded."""
+    from dmf.tracers import Tracer, trace
+
+    exact = _floor_and_wall()
+    cam = look_at((0.8, 1.2, 0.0), (0.5, 0.0, 0.0), up=(0.0, 0.0, -1.0), fov_degrees=60.0, width=32)
+    views = ao.ao_images(_corner_field(), None, exact, cam, ao.AOConstants(1.5, 0.3, 0.01), key, samples=128,
+                         ssao_radius=0.3)
+    mask = views["mask"]
+    assert mask.mean() > 0.9
+    x = views["reference_position"][..., 0]
+    near, far = mask & (x < 0.15) & (x > 0.0), mask & (x > 0.7)
+    assert near.sum() > 5 and far.sum() > 5
+    for k in ("ssao", "reference"):
+        assert views[k][near].mean() < views[k][far].mean() - 0.1, k
+    assert np.all((views["ssao"] >= 0) & (views["ssao"] <= 1))
+    # An open plane: SSAO ≈ 1 away from the image border.
+    plane = field_from_functions("plane", lambda x: x[..., 1])
+    cam2 = look_at((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), fov_degrees=60.0, width=16)
+    from dmf.camera import camera_rays
+
+    o, d = camera_rays(cam2)
+    res = trace(plane, None, o, d, Tracer("sphere", t_max=5.0))
+    ss = ao.ssao(res.position.reshape(16, 16, 3), res.normal.reshape(16, 16, 3), res.hit.reshape(16, 16), cam2, key)
+    assert float(jnp.min(ss)) > 0.95
+
+
+def test_metrics_and_view_consistency(key):
+    ref = np.asarray(jax.random.uniform(key, (16, 16)))
+    mask = np.ones((16, 16), bool)
+    same = ao.image_metrics(ref, ref, mask)
+    assert same["mae"] == 0 and same["ssim"] == pytest.approx(1.0) and same["pearson"] == pytest.approx(1.0)
+    worse = ao.image_metrics(np.clip(ref + 0.2, 0, 1), ref, mask)
+    assert worse["mae"] > 0.1 and worse["ssim"] < 1.0
+    # A view-independent AO (a function of position) is consistent between views; per-pixel noise is not.
+    cams = [look_at((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), width=16),
+            look_at((0.1, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), width=16)]
+    from dmf.camera import camera_rays
+
+    pos, hits = [], []
+    for cam in cams:
+        o, d = (np.asarray(v, np.float64) for v in camera_rays(cam))
+        t = -o[:, 1] / d[:, 1]
+        pos.append((o + t[:, None] * d).reshape(16, 16, 3))
+        hits.append(np.ones((16, 16), bool))
+    f = [0.5 + 0.5 * np.sin(3 * p[..., 0]) for p in pos]
+    c = ao.view_consistency(f[0], pos[0], hits[0], f[1], pos[1], hits[1], cams[1], tolerance=0.05)
+    noise = [np.asarray(jax.random.uniform(k, (16, 16))) for k in jax.random.split(key)]
+    n = ao.view_consistency(noise[0], pos[0], hits[0], noise[1], pos[1], hits[1], cams[1], tolerance=0.05)
+    assert c["points"] > 100 and c["mean_abs_difference"] < 0.05 < n["mean_abs_difference"]
+
+
+def test_fit_recovers_constants_and_reports_the_release(key):
+    m = np.asarray(jax.random.uniform(key, (2000,), jnp.float32, 0.0, 0.6), np.float64)
+    truth = ao.AOConstants(1.3, 0.4, 0.01)
+    ref = np.asarray(ao.mfao(jnp.asarray(m, jnp.float32), truth.a, truth.p, truth.bias, truth.floor), np.float64)
+    fitted, report = ao.fit_constants({0.01: m, 0.02: m * 1.5 + 0.1}, ref)
+    assert fitted.epsilon == 0.01
+    assert fitted.a == pytest.approx(1.3, rel=0.02) and fitted.p == pytest.approx(0.4, abs=0.01)
+    assert len(report["candidates"]) == 2
+
+
+def _stub_model(tmp_path):
+    from dmf import model_io, network, train
+
+    params = network.init(jax.random.PRNGKey(0), train.preset("quick").network)
+    model_io.save_model(tmp_path / "model", params, {"dim": 3, "normalization": {"center": [0.0, 0.0, 0.0], "scale": 1.0}})
+    return tmp_path / "model"
+
+
+def test_ao_command_writes_images_metrics_and_calibration(tmp_path, monkeypatch, capsys):
+    """The command's plumbing on a torus: the analytic field stands in for the trained network."""
+    from dmf.cli import main
+    from dmf.exr import read_exr
+    from dmf.fields import Field
+
+    torus = scenes.torus(0.35, 0.12)
+    analytic = field_from_scene(torus)
+    stub = Field(name="stub", sdf=analytic.sdf, medial=analytic.medial)
+    monkeypatch.setattr("dmf.fields.field_from_network", lambda: stub)
+    model = _stub_model(tmp_path)
+    mesh = tmp_path / "torus.ply"
+    trimesh.creation.torus(0.35, 0.12, major_sections=32, minor_sections=16).export(mesh)
+    out = tmp_path / "ao"
+    assert main(["ao", "calibrate", str(model), "--mesh", str(mesh), "--points", "256", "--samples", "32"]) == 0
+    stored = json.loads((model / "ao.json").read_text())
+    assert set(stored["constants"]) == {"a", "p", "epsilon", "bias", "floor"}
+    assert stored["calibrated"]["mse"] <= stored["release"]["mse"] + 1e-9
+    assert main(["ao", str(model), "--mesh", str(mesh), "--out", str(out), "--res", "16", "--samples", "16"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["constants"]["which"] == "calibrated"
+    assert {"mfao", "ssao"} <= set(metrics["mean"])
+    assert (out / "ao.png").is_file()
+    channels, _ = read_exr(out / "view0.exr")
+    assert {"mfao", "ssao", "reference", "mask"} <= set(channels)
+    assert main(["ao", str(model), "--mesh", str(mesh), "--out", str(out), "--res", "4"]) == 2
+    assert main(["ao", "calibrate", str(model), str(model), "--mesh", str(mesh)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "--res must be" in err

@@ -1,0 +1,176 @@
+"""Furthest sphere sampling against a brute-force eq. 12, a capsule rebuilt from its closed-form medial
+field, the inside constraint, the proxy distances against closed forms, the metrics, and `dmf proxies`."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from dmf import proxies, scenes
+from dmf.fields import field_from_scene
+
+
+def _brute_force_eq12(c, r, k, eps, valid=None):
+    """Eq. 12 as written: each pick maximises the min normalised separation to all earlier picks."""
+    c, r = np.asarray(c, np.float64), np.asarray(r, np.float64)
+    valid = np.ones(len(r), bool) if valid is None else np.asarray(valid)
+    chosen = [int(np.argmax(np.where(valid, r, -np.inf)))]
+    while len(chosen) < k:
+        best, arg = -np.inf, -1
+        for n in range(len(r)):
+            if not valid[n] or n in chosen:
+                continue
+            s = min(np.linalg.norm(c[n] - c[m]) / (r[n] + r[m] + eps) for m in chosen)
+            if s > best:
+                best, arg = s, n
+        chosen.append(arg)
+    return np.array(chosen)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_greedy_selection_equals_brute_force_eq12(key, dim):
+    kc, kr, kv = jax.random.split(key, 3)
+    c = jax.random.uniform(kc, (60, dim), jnp.float32, -1.0, 1.0)
+    r = jax.random.uniform(kr, (60,), jnp.float32, 0.01, 0.3)
+    idx = np.asarray(proxies.furthest_sphere_sampling(c, r, 12, epsilon=1e-3))
+    np.testing.assert_array_equal(idx, _brute_force_eq12(c, r, 12, 1e-3))
+    assert idx[0] == int(np.argmax(np.asarray(r)))  # the documented first pick: the largest sphere
+    assert len(set(idx.tolist())) == 12
+    valid = np.asarray(jax.random.bernoulli(kv, 0.5, (60,)))
+    idx_v = np.asarray(proxies.furthest_sphere_sampling(c, r, 8, epsilon=1e-3, valid=jnp.asarray(valid)))
+    np.testing.assert_array_equal(idx_v, _brute_force_eq12(c, r, 8, 1e-3, valid))
+    assert valid[idx_v].all()
+
+
+def _capsule_candidates(n=768, seed=0):
+    sc = scenes.capsule(half_length=0.5, radius=0.2)
+    lo, hi = np.array(sc.bounds[0]), np.array(sc.bounds[1])
+    sdf = lambda x: np.asarray(sc.sdf(jnp.asarray(x, jnp.float32)), np.float64)  # noqa: E731
+    pts = proxies.interior_points(sdf, n, lo, hi, seed, walkers=32, burn=60, thin=3)
+    c, r = proxies.learned_candidates(field_from_scene(sc).medial, None, pts.astype(np.float32))
+    return sc, sdf, lo, hi, pts, c, r
+
+
+def test_capsule_is_rebuilt_from_a_few_medial_spheres():
+    sc, sdf, lo, hi, pts, c, r = _capsule_candidates()
+    assert np.all(sdf(pts) < 0)
+    # The capsule's medial axis is its segment and M⁻ its radius: every centre lies on the segment.
+    np.testing.assert_allclose(r, 0.2, rtol=1e-5)
+    assert np.abs(c[:, :2]).max() < 1e-5 and np.abs(c[:, 2]).max() <= 0.5 + 1e-5
+    q, diag = proxies.evaluation_points(lo, hi, 20000, seed=1)
+    exact = sdf(q)
+    errors = {}
+    for k in (2, 6, 12):
+        s = proxies.select_proxies(c, r, k, "furthest", inside_sdf=sdf)
+        errors[k] = proxies.proxy_error(proxies.union_of_spheres_sdf(s.centers, s.radii, q), exact, diag)
+        assert s.floats == 4 * k
+    # The second sphere is the candidate furthest from the first (equal radii: plain distance); six spheres
+    # spread along the segment and are almost the capsule.
+    s2 = proxies.select_proxies(c, r, 2, "furthest")
+    gap = np.linalg.norm(s2.centers[1] - s2.centers[0])
+    assert gap == pytest.approx(np.linalg.norm(c - s2.centers[0], axis=1).max(), rel=1e-6) and gap > 0.5
+    # Six balls of radius 0.2 spaced 0.2 apart leave cusps 0.027 deep between them; twelve, 0.007.
+    assert errors[6]["mae_percent"] < 0.3 and errors[6]["iou"] > 0.9
+    assert errors[12]["mae_percent"] < 0.1 and errors[12]["iou"] > 0.97
+    assert errors[12]["mae_percent"] < errors[6]["mae_percent"] < errors[2]["mae_percent"]
+    z = np.sort(proxies.select_proxies(c, r, 6, "furthest").centers[:, 2])
+    assert np.diff(z).max() < 0.35  # no gap much larger than the even spacing 0.2
+
+
+def test_inside_constraint_shrinks_spheres_into_the_solid(key):
+    sc, sdf, lo, hi, pts, c, r = _capsule_candidates(256, seed=2)
+    # A learned field that overestimates M by 30% gives spheres that poke out; the constraint fixes them.
+    fat = r * 1.3
+    assert np.max(fat + sdf(c)) > 0.05
+    s = proxies.select_proxies(c, fat, 8, "furthest", inside_sdf=sdf)
+    assert np.max(s.radii + sdf(s.centers)) <= 1e-6
+    rand = proxies.select_proxies(c, fat, 8, "random", seed=3, inside_sdf=sdf)
+    assert np.max(rand.radii + sdf(rand.centers)) <= 1e-6
+    with pytest.raises(proxies.DmfInputError):
+        proxies.select_proxies(c, r, 1000, "furthest")
+
+
+def test_proxy_distances_match_closed_forms(key):
+    q = np.asarray(jax.random.uniform(key, (500, 3), jnp.float32, -1.0, 1.0), np.float64)
+    centers = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    radii = np.array([0.3, 0.2])
+    expected = np.min(np.linalg.norm(q[:, None] - centers[None], axis=-1) - radii[None], axis=1)
+    np.testing.assert_allclose(proxies.union_of_spheres_sdf(centers, radii, q), expected, atol=1e-5)
+    # A fully occupied grid is its box: the exact box SDF inside and outside.
+    lo, hi = np.array([-0.5, -0.3, -0.2]), np.array([0.5, 0.3, 0.2])
+    full = proxies.voxel_grid(lambda x: np.ones(len(x), bool), lo, hi, 4)
+    d = np.abs(q - (lo + hi) / 2) - (hi - lo) / 2
+    box = np.linalg.norm(np.maximum(d, 0), axis=1) + np.minimum(d.max(axis=1), 0)
+    np.testing.assert_allclose(proxies.voxel_sdf(full, q), box, atol=1e-5)
+    # A hollow 3³ grid: the centre of the empty cell is half a cell from the cavity walls.
+    inside = lambda x: np.linalg.norm(x, axis=1) > 0.1  # noqa: E731
+    hollow = proxies.voxel_grid(inside, -np.ones(3) * 0.3, np.ones(3) * 0.3, 3)
+    assert hollow.occupied.sum() == 26
+    np.testing.assert_allclose(proxies.voxel_sdf(hollow, np.zeros((1, 3))), [0.1], atol=1e-6)
+    np.testing.assert_allclose(proxies.voxel_sdf(hollow, np.array([[0.0, 0.0, 0.15]])), [-0.05], atol=1e-6)
+    # The oriented box of a rotated box's corners is that box.
+    rot = np.linalg.qr(np.asarray(jax.random.normal(key, (3, 3)), np.float64))[0]
+    half = np.array([0.4, 0.2, 0.1])
+    corners = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T * half @ rot + 0.3
+    centre, rotation, h = proxies.oriented_box(corners)
+    np.testing.assert_allclose(np.sort(h), np.sort(half), atol=1e-6)
+    np.testing.assert_allclose(proxies.oriented_box_sdf(centre, rotation, h, corners), 0.0, atol=1e-6)
+    assert proxies.oriented_box_sdf(centre, rotation, h, np.array([[0.3, 0.3, 0.3]]))[0] == pytest.approx(-0.1)
+
+
+def test_error_metrics():
+    phi = (np.arange(100) - 49.5) / 50  # ±0.01, ±0.03, …: no value on a sign boundary after the shift
+    assert proxies.proxy_error(phi, phi, 2.0) == {"mae_percent": 0.0, "iou": 1.0}
+    e = proxies.proxy_error(phi + 0.02, phi, 2.0)
+    assert e["mae_percent"] == pytest.approx(1.0) and e["iou"] == pytest.approx(49 / 50)
+
+
+def test_learned_candidates_on_a_network(key):
+    """The trained-model path: the network's medial spheres, shapes and finiteness (untrained weights)."""
+    from dmf import network, train
+
+    params = network.init(key, train.preset("quick").network)
+    sdf_fn, medial_fn = proxies.network_functions(params)
+    x = np.asarray(jax.random.uniform(key, (100, 3), jnp.float32, -0.3, 0.3))
+    c, r = proxies.learned_candidates(medial_fn, params, x)
+    assert c.shape == (100, 3) and r.shape == (100,) and np.all(np.isfinite(c)) and np.all(r >= np.abs(sdf_fn(x)) - 1e-6)
+
+
+def test_proxies_command(tmp_path, monkeypatch, capsys):
+    """The command end to end, with a closed-form capsule field standing in for the trained network, and a
+    non-trivial normalisation so that mesh coordinates are checked."""
+    from dmf import model_io, network, train
+    from dmf.cli import main
+    from dmf.exact import ExactMesh
+    from dmf.mesh import load_mesh
+
+    sc = scenes.capsule(half_length=0.3, radius=0.15)
+    field = field_from_scene(sc)
+    sdf = lambda x: np.asarray(sc.sdf(jnp.asarray(x, jnp.float32)), np.float64)  # noqa: E731
+    monkeypatch.setattr(proxies, "network_functions", lambda params: (sdf, field.medial))
+    center, scale = np.array([1.0, 2.0, 3.0]), 0.5
+    params = network.init(jax.random.PRNGKey(0), train.preset("quick").network)
+    model_io.save_model(tmp_path / "m", params, {"dim": 3, "normalization": {"center": center.tolist(), "scale": scale}})
+    mesh = trimesh.creation.capsule(height=0.6, radius=0.15, count=[24, 24])  # axis z, like the scene
+    mesh.apply_scale(1 / scale)
+    mesh.apply_translation(center)
+    mesh.export(tmp_path / "capsule.ply")
+    out = tmp_path / "s.json"
+    assert main(["proxies", str(tmp_path / "m"), "--spheres", "6", "--out", str(out), "--mesh",
+                 str(tmp_path / "capsule.ply"), "--points", "512", "--eval-points", "20000"]) == 0
+    result = json.loads(out.read_text())
+    s = np.asarray(result["spheres"])
+    assert s.shape == (6, 4) and result["K"] == 6 and result["N"] == 512 and "exact" in result["inside"]
+    # Mesh coordinates: centres on the capsule's axis through `center`; radii ≤ 0.15/scale (shrunk into the mesh).
+    np.testing.assert_allclose(s[:, :2], np.broadcast_to(center[:2], (6, 2)), atol=1e-3)
+    assert np.all(s[:, 3] <= 0.15 / scale + 1e-6) and np.all(s[:, 3] > 0.2)
+    exact = ExactMesh(load_mesh(tmp_path / "capsule.ply"))
+    assert np.max(s[:, 3] + exact.signed_distance(s[:, :3])[0]) <= 1e-6
+    assert result["error"]["mae_percent"] < 1.0 and result["error"]["iou"] > 0.9
+    assert main(["proxies", str(tmp_path / "m"), "--spheres", "0", "--out", str(out)]) == 2
+    assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--inside", "exact"]) == 2
+    assert main(["proxies", str(tmp_path / "nope"), "--spheres", "4", "--out", str(tmp_path / "t.json")]) == 2
+    assert not (tmp_path / "t.json").exists()
+    assert "Traceback" not in capsys.readouterr().err
