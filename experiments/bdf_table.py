@@ -1,0 +1,287 @@
+"""The BDF paper's table: ST time per frame and RT, ET, BDF as % of ST, at caps 32 and 1000, shadows off/on.
+
+    python -m experiments.bdf_table [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR] [--res N]
+                                    [--repeats R] [--grid N]
+
+Scenes: Spheres, Gears, Mountain (analytic `dmf.scenes`, their exact or conservative BDFs) and Bunny mesh,
+Skull mesh (discrete N³ SDF grid and the conservatively corrected BDF grid, `dmf.grids.mesh_grids`, from
+bunny_20k and skull_20k; grids are cached under --models/grids). Any mesh path also works.
+
+Tracers: ST (sphere), RT (relaxed, ω = 1.6), ET (enhanced, ω = 0.88), BDF (backface), ε = 1e-4. Each
+(scene, tracer, cap, shadows) is compiled once (`jax.jit` of `dmf.render.render_rays`, the full per-pixel
+render: marching, Newton refinement, normal, shading, and with shadows a second trace towards the light),
+then timed over --repeats frames at a fixed resolution; we quote the median time per frame (seconds) and the
+mean iterations per pixel (primary + shadow rays). RT/ET/BDF are given as % of ST's time and iterations.
+`agreement` is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
+Target: BDF ≤ 80% of ST's time and ≤ 70% of its iterations on every scene (paper: 71–91% in time).
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from experiments import common
+
+NAME = "bdf_table"
+ANALYTIC = ("spheres", "gears", "mountain")
+MESH_SCENES = {"bunny": "bunny_20k.ply", "skull": "skull_20k.ply"}
+QUICK_MESH_SCENES = {"bunny": "bunny_2k.ply"}
+LABELS = {"spheres": "Spheres", "gears": "Gears", "mountain": "Mountain", "bunny": "Bunny mesh", "skull": "Skull mesh"}
+TRACERS = {"ST": "sphere", "RT": "relaxed", "ET": "enhanced", "BDF": "backface"}
+CAPS = (32, 1000)
+EPSILON = 1e-4
+DEPTH_TOLERANCE = 1e-3
+# ALGORITHMS.md §6: (ST s, RT %, ET %, BDF %) without and with shadows.
+PAPER = {
+    ("spheres", 32): ((0.43, 105, 109, 86), (0.66, 105, 114, 85)),
+    ("spheres", 1000): ((0.77, 92, 93, 77), (1.14, 87, 89, 75)),
+    ("gears", 32): ((0.28, 104, 104, 89), (0.39, 103, 105, 87)),
+    ("gears", 1000): ((0.37, 92, 89, 86), (0.5, 90, 90, 84)),
+    ("mountain", 32): ((0.36, 100, 106, 78), (0.55, 93, 104, 75)),
+    ("mountain", 1000): ((0.49, 86, 96, 71), (0.67, 84, 96, 72)),
+    ("bunny", 32): ((0.25, 100, 100, 88), (0.33, 101, 102, 86)),
+    ("bunny", 1000): ((0.32, 92, 86, 86), (0.39, 92, 90, 85)),
+    ("skull", 32): ((0.23, 104, 104, 91), (0.31, 106, 106, 90)),
+    ("skull", 1000): ((0.45, 84, 82, 89), (0.51, 88, 94, 90)),
+}
+
+
+def settings(args) -> dict:
+    # Quick mode drops the shadow columns: each (tracer, cap, shadows) is its own compile, and compiles dominate.
+    quick = {"resolution": 32, "repeats": 3, "grid": 24, "caps": list(CAPS), "shadows": [False]}
+    full = {"resolution": 256, "repeats": 5, "grid": 64, "caps": list(CAPS), "shadows": [False, True]}
+    cfg = dict(quick if args.quick else full)
+    for k in ("resolution", "repeats", "grid"):
+        v = getattr(args, k if k != "resolution" else "res")
+        if v is not None:
+            cfg[k] = int(v)
+    return cfg
+
+
+def mesh_source(spec, cfg, args):
+    """(field, params, bounds) of a mesh scene: SDF + corrected BDF grids, cached by mesh hash and N."""
+    from dmf import atomic, grids
+    from dmf.exact import ExactMesh
+    from dmf.fields import field_from_grid
+    from dmf.mesh import load_normalized_mesh
+    import jax.numpy as jnp
+
+    n = cfg["grid"]
+    mesh, _ = load_normalized_mesh(spec.path)
+    # The key holds dmf/grids.py's own hash: a changed correction algorithm must not reuse old grids.
+    code = common.file_sha256(grids.__file__)[:8]
+    cache = args.models / "grids" / f"{common.file_sha256(spec.path)[:12]}-n{n}-{code}.npz"
+    if cache.is_file():
+        g = atomic.load_npz(cache)
+        common.say(f"using the cached grids {cache}")
+        info = {"cached": True}
+    else:
+        common.say(f"building {n}³ SDF and corrected BDF grids of {spec.path} ({len(mesh.faces)} faces)")
+        grid, info = grids.mesh_grids(ExactMesh(mesh), n, correct=True, progress=True)
+        g = {k: np.asarray(grid[k]) for k in ("sdf", "bdf", "lo", "hi")}
+        atomic.save_npz(cache, g)
+        info = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
+    params = {k: jnp.asarray(g[k], jnp.float32) for k in ("sdf", "bdf", "lo", "hi")}
+    lo, hi = mesh.bounds
+    return field_from_grid("bdf"), params, (lo, hi), info
+
+
+def scene_source(spec, cfg, args):
+    if spec.path is None:
+        from dmf import scenes
+        from dmf.fields import field_from_scene
+
+        scene = scenes.get_scene(spec.name)
+        return field_from_scene(scene), None, scene.bounds, {}
+    return mesh_source(spec, cfg, args)
+
+
+def time_config(field, params, origins, directions, tracer, light, shadows: bool, repeats: int):
+    """(median seconds per frame, compile seconds, outputs) of the jitted full render of these rays."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmf.render import render_rays
+
+    o, d = jnp.asarray(origins, jnp.float32), jnp.asarray(directions, jnp.float32)
+    fn = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
+    t0 = time.perf_counter()
+    compiled = fn.lower(field, params, o, d, tracer, light, shadows=shadows, chunk_size=len(o)).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(field, params, o, d, tracer, light))  # warm
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(field, params, o, d, tracer, light))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), compile_s, {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+
+
+def agreement(ref: dict, out: dict) -> float:
+    a, b = ref["hit"], out["hit"]
+    both = a & b
+    gap = np.where(both, np.where(both, ref["depth"], 0.0) - np.where(both, out["depth"], 0.0), 0.0)
+    return float(np.mean((~a & ~b) | (both & (np.abs(gap) <= DEPTH_TOLERANCE))))
+
+
+def run_scene(spec, cfg, args) -> dict:
+    import jax.numpy as jnp
+
+    from dmf.camera import camera_rays
+    from dmf.exr import write_preview_png, write_render_exr
+    from dmf.render import default_light
+    from dmf.tracers import Tracer
+
+    field, params, bounds, info = scene_source(spec, cfg, args)
+    cams, centre, distance = common.framed_views(bounds, 1, cfg["resolution"])
+    cam = cams[0]
+    origins, directions = (np.asarray(a) for a in camera_rays(cam))
+    radius = float(np.linalg.norm(np.subtract(bounds[1], bounds[0]))) / 2
+    light = default_light(cam)
+    rows = {}
+    configs = [(cap, shadows, label) for cap in cfg["caps"] for shadows in cfg["shadows"] for label in TRACERS]
+    for cap, shadows, label in common.progress(configs, f"{spec.name} configs"):
+        tracer = Tracer(TRACERS[label], epsilon=EPSILON, t_max=distance + 2 * radius, max_iterations=cap)
+        seconds, compile_s, out = time_config(field, params, origins, directions, tracer, light, shadows,
+                                              cfg["repeats"])
+        iters = out["iterations"].astype(np.float64)
+        if shadows:
+            iters = iters + out["shadow_iterations"]
+        rows[(cap, shadows, label)] = {"seconds": seconds, "compile_s": round(compile_s, 3),
+                                       "iterations": float(iters.mean()),
+                                       "primary_iterations": float(out["iterations"].mean()),
+                                       "hit_fraction": float(out["hit"].mean()), "out": out}
+        if cap == max(cfg["caps"]):
+            images = common.images_of({k: v for k, v in out.items()}, cam)
+            meta = {"camera": cam.as_dict(), "tracer": TRACERS[label], "cap": cap, "shadows": shadows,
+                    "scene": spec.name, "units": "field units (normalised for meshes)"}
+            stem = f"{spec.name}_{label}_cap{cap}{'_shadows' if shadows else ''}"
+            write_render_exr(args.out / "renders" / f"{stem}.exr", images, meta)
+            if label == "BDF":
+                write_preview_png(args.out / "renders" / f"{stem}.png", images["rgb"], images["alpha"])
+    table = {}
+    for cap in cfg["caps"]:
+        for shadows in cfg["shadows"]:
+            st = rows[(cap, shadows, "ST")]
+            entry = {"ST": {"seconds": st["seconds"], "iterations": st["iterations"], "compile_s": st["compile_s"],
+                            "hit_fraction": st["hit_fraction"]}}
+            for label in ("RT", "ET", "BDF"):
+                r = rows[(cap, shadows, label)]
+                entry[label] = {"seconds": r["seconds"], "iterations": r["iterations"], "compile_s": r["compile_s"],
+                                "time_percent": 100 * r["seconds"] / st["seconds"],
+                                "iterations_percent": 100 * r["iterations"] / st["iterations"],
+                                "hit_fraction": r["hit_fraction"],
+                                "agreement": agreement(st["out"], r["out"])}
+            table[f"cap{cap}_{'shadows' if shadows else 'noshadows'}"] = entry
+    return {"label": LABELS.get(spec.name, spec.name), "table": table, "source": str(spec.path or "analytic"),
+            "grid": cfg["grid"] if spec.path is not None else None, "grid_info": info}
+
+
+def targets_met(row: dict) -> bool:
+    return all(e["BDF"]["time_percent"] <= 80 and e["BDF"]["iterations_percent"] <= 70 for e in row["table"].values())
+
+
+def markdown(results: dict, cfg: dict) -> str:
+    out = []
+    rows = []
+    for name, r in results["scenes"].items():
+        for cap in cfg["caps"]:
+            cells = [r["label"], cap]
+            for shadows in ("noshadows", "shadows"):
+                e = r["table"].get(f"cap{cap}_{shadows}")
+                if e is None:
+                    cells += ["–"] * 4
+                    continue
+                cells.append(f"{e['ST']['seconds']:.4f}")
+                cells += [f"{e[k]['time_percent']:.0f}%" for k in ("RT", "ET", "BDF")]
+            paper = PAPER.get((name, cap))
+            cells.append(" / ".join(f"{p[0]} {p[1]}% {p[2]}% {p[3]}%" for p in paper) if paper else "–")
+            rows.append(cells)
+    out.append("### Time per frame: ST (s) and RT, ET, BDF as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
+                                "paper ST RT ET BDF (no shadows / shadows)"], rows))
+    rows = []
+    for name, r in results["scenes"].items():
+        for cap in cfg["caps"]:
+            cells = [r["label"], cap]
+            for shadows in ("noshadows", "shadows"):
+                e = r["table"].get(f"cap{cap}_{shadows}")
+                if e is None:
+                    cells += ["–"] * 4
+                    continue
+                cells.append(f"{e['ST']['iterations']:.2f}")
+                cells += [f"{e[k]['iterations_percent']:.0f}%" for k in ("RT", "ET", "BDF")]
+            e = r["table"][f"cap{cap}_noshadows"]
+            cells.append(" ".join(f"{e[k]['agreement']:.4f}" for k in ("RT", "ET", "BDF")))
+            rows.append(cells)
+    out.append("\n### Mean iterations per pixel: ST and RT, ET, BDF as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
+                                "agreement with ST (RT ET BDF)"], rows))
+    met = {r["label"]: targets_met(r) for r in results["scenes"].values()}
+    out.append(f"\nMedian over {cfg['repeats']} warm frames at {cfg['resolution']}² (one orbit view, azimuth 30°, "
+               f"elevation 20°), ε = {EPSILON}; mesh scenes use {cfg['grid']}³ grids (BDF: conservatively corrected). "
+               "Paper times are GPU milliseconds-scale frames on their hardware: compare the percentages, not the "
+               f"seconds. Target (BDF ≤ 80% time and ≤ 70% iterations in every column) met: "
+               + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in met.items()) + ".\n")
+    return "".join(out)
+
+
+def plot(results: dict, out) -> None:
+    plt = common.pyplot()
+    names = list(results["scenes"])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
+    for ax, cap in zip(axes, results["settings"]["caps"]):
+        x = np.arange(len(names))
+        for k, label in enumerate(("RT", "ET", "BDF")):
+            vals = [results["scenes"][n]["table"][f"cap{cap}_noshadows"][label]["time_percent"] for n in names]
+            ax.bar(x + (k - 1) * 0.26, vals, 0.24, label=f"ours {label}")
+        paper = [PAPER[(n, cap)][0][3] if (n, cap) in PAPER else np.nan for n in names]
+        ax.scatter(x + 0.26, paper, marker="_", s=250, color="k", zorder=3, label="paper BDF")
+        ax.axhline(100, color="grey", lw=0.8)
+        ax.axhline(80, color="tab:red", lw=0.8, ls="--", label="target BDF 80%")
+        ax.set_xticks(x, [results["scenes"][n]["label"] for n in names], rotation=15)
+        ax.set_title(f"time as % of ST, cap {cap}, no shadows", fontsize=9)
+    axes[0].set_ylabel("% of ST time per frame")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    common.save_figure(fig, out / "bdf_table.png")
+
+
+def run(args) -> int:
+    t0 = time.perf_counter()
+    cfg = settings(args)
+    if cfg["resolution"] < 8 or cfg["repeats"] < 1 or cfg["grid"] < 8:
+        raise common.DmfInputError("--res must be >= 8, --repeats >= 1 and --grid >= 8")
+    known = {**MESH_SCENES, **(QUICK_MESH_SCENES if args.quick else {})}
+    default = ["spheres", "bunny"] if args.quick else list(ANALYTIC) + list(MESH_SCENES)
+    specs = common.resolve_scenes(args.scenes, known, default, analytic=ANALYTIC,
+                                  builtin_dir=args.models / "builtin")
+    results = {"scenes": {}, "settings": cfg}
+    for spec in specs:
+        common.say(f"{NAME}: {spec.name}")
+        row = run_scene(spec, cfg, args)
+        results["scenes"][spec.name] = row
+        e = row["table"]["cap1000_noshadows"]
+        common.say(f"{NAME}: {spec.name}: ST {e['ST']['seconds'] * 1e3:.1f} ms, BDF {e['BDF']['time_percent']:.0f}% "
+                   f"time, {e['BDF']['iterations_percent']:.0f}% iterations (cap 1000, no shadows)")
+    results["paper"] = {f"{k[0]}_cap{k[1]}": {"noshadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[0])),
+                                               "shadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[1]))}
+                        for k, v in PAPER.items()}
+    plot(results, args.out)
+    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+    common.say(f"{NAME}: wrote {args.out}/results.json, results.md, bdf_table.png and renders/")
+    return 0
+
+
+def parser():
+    p = common.experiment_parser(NAME, __doc__)
+    p.add_argument("--res", type=int, default=None, help="image width and height (default 256; quick 32)")
+    p.add_argument("--repeats", type=int, default=None, help="timed frames per configuration (default 5; quick 3)")
+    p.add_argument("--grid", type=int, default=None, help="mesh grid resolution N³ (default 64; quick 24)")
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(common.main(NAME, parser(), run))
