@@ -1,15 +1,19 @@
 """Physics proxies from a medial field: furthest sphere sampling (paper eq. 12, ALGORITHMS.md §4).
 
     centers, radii = medial_spheres(field.medial, params, interior_points)       # one evaluation per point
-    keep = furthest_sphere_sampling(centers, radii, k)                           # greedy, eq. 12
+    keep = furthest_sphere_sampling(interior_points, radii, k)                   # greedy, eq. 12
     phi = union_of_spheres_sdf(centers[keep], radii[keep], query_points)
 
 Everything here is dimension-generic (points (N, d), d = 2 or 3; a sphere costs d + 1 floats). The JAX
 parts (sphere mapping, selection, the proxy distances) are pure and jitted; the numpy edge builds the
 baselines (voxel grid, convex hull, oriented box) and the metrics against exact distances.
 
-Eq. 12's first pick is undefined (the min over an empty set); we start from the largest sphere, which
-is the one a physics engine would miss most, and break every tie by the lowest index (jnp.argmax).
+Eq. 12 measures the separation between the *sample points* x_n (each carries its medial sphere's radius
+r_n), not between the sphere centres: many points on one spoke share a centre, and the centres crowd
+onto the branches of a faceted mesh's medial axis that run into every convex corner with r → 0, which
+the separation ‖c_n − c_m‖/(r_n + r_m) then favours. Its first pick is undefined (the min over an empty
+set); we start from the largest sphere, the one a physics engine would miss most, and break every tie by
+the lowest index (jnp.argmax).
 """
 from __future__ import annotations
 
@@ -57,18 +61,19 @@ def medial_spheres(medial_fn: Callable, params, points: jax.Array) -> tuple[jax.
 
 
 @functools.partial(jax.jit, static_argnames=("k",))
-def furthest_sphere_sampling(centers: jax.Array, radii: jax.Array, k: int,
+def furthest_sphere_sampling(points: jax.Array, radii: jax.Array, k: int,
                              epsilon: float = SEPARATION_EPSILON, valid: jax.Array | None = None) -> jax.Array:
-    """Indices of k spheres picked greedily by eq. 12: x* = argmax_n min_m ‖c_n − c_m‖/(r_n + r_m + ε).
+    """Indices of k spheres picked greedily by eq. 12: x* = argmax_n min_m ‖x_n − x_m‖/(r_n + r_m + ε),
+    with x_n the sample points and r_n = M(x_n) their medial radii.
 
     The first pick is the largest radius. ``valid`` (bool (N,)) excludes candidates; at least k must be
     valid. O(N·k) work in a fori_loop that carries each candidate's running minimum."""
-    n = centers.shape[0]
+    n = points.shape[0]
     valid = jnp.ones((n,), bool) if valid is None else valid
     eps = jnp.asarray(epsilon, radii.dtype)
 
     def separation(j):
-        d = jnp.sqrt(jnp.sum((centers - centers[j][None, :]) ** 2, axis=-1))
+        d = jnp.sqrt(jnp.sum((points - points[j][None, :]) ** 2, axis=-1))
         return d / (radii + radii[j] + eps)
 
     first = jnp.argmax(jnp.where(valid, radii, -jnp.inf))
@@ -274,10 +279,13 @@ def exact_candidates(exact, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return np.where(ok[:, None], center, 0.0), np.where(ok, m, 0.0)
 
 
-def select_proxies(centers, radii, k: int, selection: str = "furthest", seed: int = 0,
-                   inside_sdf: Callable[[np.ndarray], np.ndarray] | None = None) -> Spheres:
-    """K spheres from the candidates, by eq. 12 ('furthest') or at random ('random'); with `inside_sdf`,
-    each candidate is first shrunk to lie inside that field (r ≤ −Φ(c)) and the empty ones are dropped."""
+def select_proxies(points, centers, radii, k: int, selection: str = "furthest", seed: int = 0,
+                   inside_sdf: Callable[[np.ndarray], np.ndarray] | None = None,
+                   epsilon: float = SEPARATION_EPSILON) -> Spheres:
+    """K spheres from the candidates (sample points, their medial centres and radii), by eq. 12
+    ('furthest') or at random ('random'); with `inside_sdf`, each candidate is first shrunk to lie inside
+    that field (r ≤ −Φ(c)) and the empty ones are dropped. The selection sees the shrunk radii."""
+    points = np.asarray(points, np.float64)
     centers, radii = np.asarray(centers, np.float64), np.asarray(radii, np.float64)
     valid = radii > MIN_RADIUS
     if inside_sdf is not None:
@@ -286,8 +294,8 @@ def select_proxies(centers, radii, k: int, selection: str = "furthest", seed: in
     if int(valid.sum()) < k:
         raise DmfInputError(f"only {int(valid.sum())} usable medial spheres for {k} proxies; sample more points")
     if selection == "furthest":
-        idx = furthest_sphere_sampling(jnp.asarray(centers, jnp.float32), jnp.asarray(radii, jnp.float32), k,
-                                       valid=jnp.asarray(valid))
+        idx = furthest_sphere_sampling(jnp.asarray(points, jnp.float32), jnp.asarray(radii, jnp.float32), k,
+                                       epsilon=epsilon, valid=jnp.asarray(valid))
     elif selection == "random":
         idx = random_sphere_selection(jax.random.PRNGKey(seed), len(radii), k, valid=jnp.asarray(valid))
     else:

@@ -62,21 +62,21 @@ def test_capsule_is_rebuilt_from_a_few_medial_spheres():
     q, diag = proxies.evaluation_points(lo, hi, 20000, seed=1)
     exact = sdf(q)
     errors = {}
-    for k in (2, 6, 12):
-        s = proxies.select_proxies(c, r, k, "furthest", inside_sdf=sdf)
+    for k in (2, 8, 12):
+        s = proxies.select_proxies(pts, c, r, k, "furthest", inside_sdf=sdf)
         errors[k] = proxies.proxy_error(proxies.union_of_spheres_sdf(s.centers, s.radii, q), exact, diag)
         assert s.floats == 4 * k
-    # The second sphere is the candidate furthest from the first (equal radii: plain distance); six spheres
-    # spread along the segment and are almost the capsule.
-    s2 = proxies.select_proxies(c, r, 2, "furthest")
-    gap = np.linalg.norm(s2.centers[1] - s2.centers[0])
-    assert gap == pytest.approx(np.linalg.norm(c - s2.centers[0], axis=1).max(), rel=1e-6) and gap > 0.5
-    # Six balls of radius 0.2 spaced 0.2 apart leave cusps 0.027 deep between them; twelve, 0.007.
-    assert errors[6]["mae_percent"] < 0.3 and errors[6]["iou"] > 0.9
-    assert errors[12]["mae_percent"] < 0.1 and errors[12]["iou"] > 0.97
-    assert errors[12]["mae_percent"] < errors[6]["mae_percent"] < errors[2]["mae_percent"]
-    z = np.sort(proxies.select_proxies(c, r, 6, "furthest").centers[:, 2])
-    assert np.diff(z).max() < 0.35  # no gap much larger than the even spacing 0.2
+    # With equal radii the second pick is the sample point furthest from the first; six spheres spread
+    # along the segment and are almost the capsule.
+    i, j = np.asarray(proxies.furthest_sphere_sampling(jnp.asarray(pts, jnp.float32), jnp.asarray(r, jnp.float32), 2))
+    assert np.linalg.norm(pts[j] - pts[i]) == pytest.approx(np.linalg.norm(pts - pts[i], axis=1).max(), rel=1e-5)
+    # Eight balls of radius 0.2 along a segment of length 1 leave shallow cusps between them (0.02 deep at
+    # an even spacing of 0.14); twelve, shallower still.
+    assert errors[8]["mae_percent"] < 0.3 and errors[8]["iou"] > 0.94
+    assert errors[12]["mae_percent"] < 0.15 and errors[12]["iou"] > 0.97
+    assert errors[12]["mae_percent"] < errors[8]["mae_percent"] < errors[2]["mae_percent"]
+    z = np.sort(proxies.select_proxies(pts, c, r, 8, "furthest").centers[:, 2])
+    assert z[0] < -0.49 and z[-1] > 0.49 and np.diff(z).max() < 0.25  # both ends, no large gap
 
 
 def test_inside_constraint_shrinks_spheres_into_the_solid(key):
@@ -84,12 +84,12 @@ def test_inside_constraint_shrinks_spheres_into_the_solid(key):
     # A learned field that overestimates M by 30% gives spheres that poke out; the constraint fixes them.
     fat = r * 1.3
     assert np.max(fat + sdf(c)) > 0.05
-    s = proxies.select_proxies(c, fat, 8, "furthest", inside_sdf=sdf)
+    s = proxies.select_proxies(pts, c, fat, 8, "furthest", inside_sdf=sdf)
     assert np.max(s.radii + sdf(s.centers)) <= 1e-6
-    rand = proxies.select_proxies(c, fat, 8, "random", seed=3, inside_sdf=sdf)
+    rand = proxies.select_proxies(pts, c, fat, 8, "random", seed=3, inside_sdf=sdf)
     assert np.max(rand.radii + sdf(rand.centers)) <= 1e-6
     with pytest.raises(proxies.DmfInputError):
-        proxies.select_proxies(c, r, 1000, "furthest")
+        proxies.select_proxies(pts, c, r, 1000, "furthest")
 
 
 def test_proxy_distances_match_closed_forms(key):

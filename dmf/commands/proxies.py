@@ -109,7 +109,7 @@ def run(args) -> int:
     points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
     centers, radii = proxies.learned_candidates(medial_fn, params, points.astype(np.float32))
     inside_fn = {"exact": shape.sdf if shape else None, "learned": sdf_fn, "none": None}[inside]
-    spheres = proxies.select_proxies(centers, radii, args.spheres, args.selection, args.seed, inside_fn)
+    spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn)
 
     result = {
         "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
