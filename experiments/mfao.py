@@ -1,0 +1,177 @@
+"""The MFAO figure: medial-field ambient occlusion beside SSAO and ray-traced AO, with metrics and view consistency.
+
+    python -m experiments.mfao [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR]
+
+For each mesh (default bunny, armadillo, horse at 20k faces): train the preset (cached), fit MFAO's a, p, ε
+against embree AO at surface points of the mesh (`dmf.ambient_occlusion.calibrate`), then render two orbit
+views 40° apart (`dmf.ambient_occlusion.ao_images`): MFAO with the calibrated and with the release's constants
+(a = 2.5, p = 0.3, ε = 0.01), SSAO from the depth buffer, and the ray-traced reference (libigl embree on the
+exact mesh). Metrics against the reference over pixels where both surfaces are hit: MAE, SSIM, Pearson.
+View consistency: |ΔAO| at the same surface points seen from both views (MFAO is view-independent by
+construction; SSAO is not). The paper compares these visually; it prints no numbers to put beside ours.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from experiments import common
+
+NAME = "mfao"
+MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
+          "lucy": "lucy_20k.ply", "spot": "spot.ply"}
+QUICK_MESHES = {"bunny": "bunny_2k.ply", "armadillo": "armadillo_2k.ply", "spot": "spot_2k.ply"}
+METHODS = ("mfao", "mfao_release", "ssao")
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return {"preset": "quick", "resolution": 32, "samples": 32, "calibration_points": 256}
+    return {"preset": "default", "resolution": 160, "samples": 256, "calibration_points": 4096}
+
+
+def run_scene(spec, args, cfg) -> tuple[dict, list]:
+    import jax
+
+    from dmf import ambient_occlusion as ao
+    from dmf import train
+    from dmf.exr import write_exr
+    from dmf.fields import field_from_network
+
+    geometry = train.MeshGeometry(spec.path)
+    exact = geometry.exact
+    model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
+                                 show_progress=not args.quiet)
+    field, params = field_from_network(), model.params
+    medial_at, normal_at = ao.field_medial_numpy(field, params)
+    common.say(f"{NAME}: {spec.name}: calibrating on {cfg['calibration_points']} surface points")
+    points, faces = ao.calibration_points(exact, cfg["calibration_points"], args.seed)
+    reference = ao.reference_ao(exact, points, faces, cfg["samples"])
+    constants, report = ao.calibrate(medial_at, points, normal_at(points), reference)
+    cams, _, distance = common.framed_views((geometry.lo, geometry.hi), 9, cfg["resolution"])
+    cameras = [cams[0], cams[1]]  # 40° apart in azimuth
+    views = []
+    for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
+        v = ao.ao_images(field, params, exact, cam, constants, jax.random.PRNGKey(args.seed + i),
+                         samples=cfg["samples"])
+        v["mfao_release"] = np.where(v["hit"], np.asarray(jax.jit(
+            lambda p, n: ao.mfao_at(field, params, p, n, constants=ao.RELEASE_CONSTANTS))(
+                v["position"].reshape(-1, 3).astype(np.float32),
+                v["normal"].reshape(-1, 3).astype(np.float32))).reshape(v["hit"].shape), 0.0)
+        views.append(v)
+        ch = {k: np.asarray(v[k], np.float32) for k in METHODS + ("reference",)}
+        ch["mask"] = v["mask"].astype(np.float32)
+        ch["hit"] = v["hit"].astype(np.float32)
+        for axis, name in enumerate("XYZ"):
+            ch[f"P.{name}"] = np.where(v["hit"], v["position"][..., axis], 0.0).astype(np.float32)
+            ch[f"N.{name}"] = v["normal"][..., axis].astype(np.float32)
+        write_exr(args.out / "renders" / f"{spec.name}_view{i}.exr", ch,
+                  {"camera": cam.as_dict(), "constants": constants.as_dict(), "units": "normalised"})
+    per_view = [{k: ao.image_metrics(v[k], v["reference"], v["mask"]) for k in METHODS} for v in views]
+    tol = 2.0 * distance * float(cameras[0].tan_half_fov) / cfg["resolution"]
+    consistency = {}
+    for k in METHODS + ("reference",):
+        pos_key, hit_key = ("reference_position", "mask") if k == "reference" else ("position", "mask")
+        consistency[k] = ao.view_consistency(views[0][k], views[0][pos_key], views[0][hit_key], views[1][k],
+                                             views[1][pos_key], views[1][hit_key], cameras[1], tol)
+    mean = {k: {m: float(np.nanmean([r[k][m] for r in per_view])) for m in ("mae", "ssim", "pearson")}
+            for k in METHODS}
+    row = {"metrics": mean, "views": per_view, "view_consistency": consistency, "tolerance": tol,
+           "constants": {"calibrated": constants.as_dict(), "release": ao.RELEASE_CONSTANTS.as_dict()},
+           "calibration": {"calibrated": report["calibrated"], "release": report["release"],
+                           "spearman_raw_m": report["spearman_raw_m"]},
+           "mesh": str(spec.path), "model": str(model.directory), "model_cached": model.cached,
+           "train_s": model.train_seconds}
+    return row, views
+
+
+def figure(name, views, row, out) -> None:
+    plt = common.pyplot()
+    cols = ("mfao", "mfao_release", "ssao", "reference")
+    titles = {"mfao": "MFAO (calibrated)", "mfao_release": "MFAO (release constants)", "ssao": "SSAO",
+              "reference": "ray-traced (embree)"}
+    fig, axes = plt.subplots(2, len(cols), figsize=(3 * len(cols), 6.2), squeeze=False)
+    for i, v in enumerate(views):
+        for j, k in enumerate(cols):
+            ax = axes[i, j]
+            ax.imshow(np.where(v["mask"], v[k], 1.0), cmap="gray", vmin=0, vmax=1)
+            t = f"{titles[k]}, view {i}"
+            if k != "reference":
+                m = row["views"][i][k]
+                t += f"\nMAE {m['mae']:.3f} SSIM {m['ssim']:.2f} r {m['pearson']:.2f}"
+            ax.set_title(t, fontsize=8)
+            ax.axis("off")
+    fig.tight_layout()
+    common.save_figure(fig, out / f"mfao_{name}.png")
+
+
+def consistency_figure(results, out) -> None:
+    plt = common.pyplot()
+    names = list(results["scenes"])
+    keys = METHODS + ("reference",)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(names), 3.5))
+    x = np.arange(len(names))
+    for k, key in enumerate(keys):
+        vals = [results["scenes"][n]["view_consistency"][key]["mean_abs_difference"] for n in names]
+        ax.bar(x + (k - 1.5) * 0.2, vals, 0.19, label=key)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("mean |ΔAO| between views 40° apart")
+    ax.set_title("view consistency (same surface points)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    common.save_figure(fig, out / "view_consistency.png")
+
+
+def markdown(results, cfg) -> str:
+    rows = []
+    for name, r in results["scenes"].items():
+        for k in METHODS:
+            m = r["metrics"][k]
+            c = r["view_consistency"][k]
+            rows.append([name, k, f"{m['mae']:.3f}", f"{m['ssim']:.3f}", f"{m['pearson']:.3f}",
+                         f"{c['mean_abs_difference']:.4f}", f"{c['p95_abs_difference']:.4f}"])
+        c = r["view_consistency"]["reference"]
+        rows.append([name, "reference", "–", "–", "–", f"{c['mean_abs_difference']:.4f}", f"{c['p95_abs_difference']:.4f}"])
+    cal = [f"{n}: a = {r['constants']['calibrated']['a']:.3f}, p = {r['constants']['calibrated']['p']:.3f}, "
+           f"ε = {r['constants']['calibrated']['epsilon']:g}" for n, r in results["scenes"].items()]
+    return (common.md_table(["scene", "AO", "MAE", "SSIM", "Pearson", "view |ΔAO| mean", "p95"], rows)
+            + f"\nAgainst embree AO ({cfg['samples']} rays per pixel) at {cfg['resolution']}², mean over 2 views; "
+              "view consistency at the same surface points in two views 40° apart (the reference's own value is "
+              "its Monte Carlo noise). Calibrated constants: " + "; ".join(cal) + ". The paper shows MFAO beside "
+              "SSAO visually and prints no metric.\n")
+
+
+def run(args) -> int:
+    t0 = time.perf_counter()
+    cfg = settings(args.quick)
+    known = {**MESHES, **(QUICK_MESHES if args.quick else {})}
+    default = ["bunny"] if args.quick else ["bunny", "armadillo", "horse"]
+    specs = common.resolve_scenes(args.scenes, known, default, builtin_dir=args.models / "builtin",
+                                  quick_fallback=["torus"] if args.quick else [])
+    results = {"scenes": {}, "settings": cfg}
+    for spec in specs:
+        common.say(f"{NAME}: {spec.name} ({spec.path})")
+        row, views = run_scene(spec, args, cfg)
+        results["scenes"][spec.name] = row
+        figure(spec.name, views, row, args.out)
+        m = row["metrics"]
+        common.say(f"{NAME}: {spec.name}: Pearson MFAO {m['mfao']['pearson']:.3f} (release {m['mfao_release']['pearson']:.3f}), "
+                   f"SSAO {m['ssao']['pearson']:.3f}; view |ΔAO| MFAO "
+                   f"{row['view_consistency']['mfao']['mean_abs_difference']:.4f}, SSAO "
+                   f"{row['view_consistency']['ssao']['mean_abs_difference']:.4f}")
+    consistency_figure(results, args.out)
+    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+    common.say(f"{NAME}: wrote {args.out}/results.json, results.md and the figures")
+    return 0
+
+
+def parser():
+    p = common.experiment_parser(NAME, __doc__)
+    p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(common.main(NAME, parser(), run))
