@@ -195,7 +195,10 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
     need_medial = w.maximality or w.inscription or w.orthogonality or w.medial_inner or w.medial_outer
     if need_medial:
         xm = batch["medial"]
-        out_m, grad_m_sdf = _value_and_input_grad(params, xm)
+        if w.inscription or w.orthogonality:
+            out_m, grad_m_sdf = _value_and_input_grad(params, xm)
+        else:  # supervision and maximality need values only: skip the input gradient's double backprop
+            out_m, grad_m_sdf = network.apply(params, xm), None
         m = jnp.where(out_m.sdf < 0, out_m.medial_inner, out_m.medial_outer)
         if w.maximality:
             terms["maximality"] = maximality(m, out_m.sdf)

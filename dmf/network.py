@@ -3,14 +3,18 @@
 Architecture (ALGORITHMS.md §1, after the official release): optional learnable Fourier features, an MLP
 backbone with softplus(βz)/β, and four heads (Φ, predicted gradient g, M⁻, M⁺).
 
-Medial heads. The true M satisfies M ≥ |Φ|, so both medial heads predict only the *excess* over |Φ|:
+Medial heads. The true M satisfies M ≥ |Φ| and is constant along each spoke, so each medial head predicts
+a spoke-constant radius h and the network returns a smooth max of h and |Φ|:
 
-    M⁻ = |Φ| + softplus(h⁻)                 (inside: the interior medial radius is always finite)
-    M⁺ = |Φ| + cap · sigmoid(h⁺)            (outside: the true M⁺ is ∞ on many spokes)
+    M⁻ = |Φ| + softplus(k (h⁻ − |Φ|)) / k,   h⁻ = softplus(z⁻)          (inside: always finite)
+    M⁺ = |Φ| + softplus(k (h⁺ − |Φ|)) / k,   h⁺ = cap · sigmoid(z⁺)     (outside: the true M⁺ is ∞ on many spokes)
 
-so maximality (M ≥ |Φ|) holds by construction and M⁺ is finite and bounded by |Φ| + cap, which keeps a
-medial sphere tracer safe where the exterior spoke never meets the medial axis. ``cap`` is a few times
-the scene size (normalised units, largest extent 1); it is stored in the params as a constant.
+so maximality (M ≥ |Φ|) holds by construction, M ≈ max(h, |Φ|) (within ln2/k), and M⁺ ≤ |Φ| + cap stays
+finite, which keeps a medial sphere tracer safe where the exterior spoke never meets the medial axis.
+``cap`` is a few times the scene size (normalised units, largest extent 1) and k (``medial_sharpness``) is
+large; both are stored in the params as constants. (A first version predicted the excess M − |Φ|
+directly; that target is linear along the spokes rather than constant, and after training ∇M stayed
+almost parallel to ∇Φ — orthogonality RMS 0.997 on bunny_20k.)
 
 ``apply(params, x)`` infers every shape from ``params``; the constants (softplus β, exterior cap,
 Fourier amplitude) live in ``params["constants"]`` as arrays and are wrapped in ``stop_gradient``, so a
@@ -39,6 +43,7 @@ class NetworkConfig:
     head_depth: int = 2
     softplus_beta: float = 100.0
     exterior_cap: float = 3.0  # M⁺ ≤ |Φ| + cap, normalised units
+    medial_sharpness: float = 200.0  # k of the smooth max(h, |Φ|)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -103,6 +108,7 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
         "softplus_beta": jnp.asarray(config.softplus_beta, jnp.float32),
         "exterior_cap": jnp.asarray(config.exterior_cap, jnp.float32),
         "fourier_amplitude": jnp.asarray(config.fourier_amplitude, jnp.float32),
+        "medial_sharpness": jnp.asarray(config.medial_sharpness, jnp.float32),
     }
     return params
 
@@ -126,6 +132,7 @@ def config_from_params(params: Params) -> NetworkConfig:
         softplus_beta=float(c["softplus_beta"]),
         exterior_cap=float(c["exterior_cap"]),
         fourier_amplitude=float(c["fourier_amplitude"]),
+        medial_sharpness=float(c["medial_sharpness"]),
     )
 
 
@@ -171,12 +178,17 @@ def apply(params: Params, x: jax.Array) -> NetworkOutput:
     heads = params["heads"]
     sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
     grad = _mlp(heads["grad"], h, beta, final_linear=True)
-    excess_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True)[..., 0])
-    excess_outer = consts["exterior_cap"] * jax.nn.sigmoid(
+    radius_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True)[..., 0])
+    radius_outer = consts["exterior_cap"] * jax.nn.sigmoid(
         _mlp(heads["medial_outer"], h, beta, final_linear=True)[..., 0]
     )
     abs_sdf = jnp.abs(sdf)
-    return NetworkOutput(sdf, grad, abs_sdf + excess_inner, abs_sdf + excess_outer)
+    k = consts["medial_sharpness"]
+
+    def at_least_abs_sdf(radius):
+        return abs_sdf + jax.nn.softplus(k * (radius - abs_sdf)) / k
+
+    return NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer))
 
 
 def make_network(config: NetworkConfig) -> tuple[Callable, Callable]:

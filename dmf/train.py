@@ -88,6 +88,7 @@ class TrainConfig:
     medial_batch: int = 1024
     curvature_batch: int = 0  # 0: the curvature term is skipped
     lbfgs_batch_scale: int = 4  # the LBFGS batch is this many times the step batch
+    lbfgs_rotate: int = 100  # LBFGS iterations per fixed batch; then a new batch and a fresh LBFGS state
     pool_surface: int = 200_000
     pool_volume: int = 200_000
     pool_medial: int = 50_000
@@ -98,6 +99,7 @@ class TrainConfig:
     box_pad: float = 0.1
     checkpoint_every: int = 200
     log_every: int = 10
+    time_budget_s: float | None = None  # wall seconds for the loop (pools and compile included); None: no limit
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -130,22 +132,30 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
                                   width=32, depth=2, head_width=16, head_depth=1),
             weights=LossWeights(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0,
                                 inscription=50.0, curvature=0.0),
+            # PolyakSGD: one value-and-gradient per step and a third of ArmijoSGD's compile time, which is
+            # what the tests pay for; it trains this tiny net well enough (loss ÷13 in 300 steps on a sphere).
+            solver="polyak", learning_rate=1e-2,
             steps=100, surface_batch=256, volume_batch=256, medial_batch=128,
             pool_surface=4096, pool_volume=4096, pool_medial=1024,
             noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, checkpoint_every=25,
         )
     if name == "default":
+        # Exact-geometry supervision (volume SDF from the exact SDF, M from the exact medial field), pools
+        # precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50 iterations: per
+        # iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k (BUILD_NOTES).
+        # The wall-time budget keeps the command under 10 minutes on a loaded machine.
         return TrainConfig(
             network=NetworkConfig(dim=dim, fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0,
                                   width=128, depth=4, head_width=64, head_depth=1),
             weights=LossWeights(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0,
                                 eikonal=1.0, gradient_head=1.0, surface_regulariser=0.0, curvature=0.0,
                                 maximality=100.0, inscription=0.0, orthogonality=0.0,
-                                medial_inner=300.0, medial_outer=30.0),
-            steps=1500, lbfgs_steps=0, solver="armijo", learning_rate=1e-2, momentum=0.9,
+                                medial_inner=1000.0, medial_outer=10.0),
+            steps=0, lbfgs_steps=3000, lbfgs_batch_scale=2, lbfgs_rotate=50,
             surface_batch=2048, volume_batch=2048, medial_batch=2048,
-            pool_surface=200_000, pool_volume=200_000, pool_medial=60_000,
-            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, checkpoint_every=250,
+            pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
+            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, checkpoint_every=100,
+            time_budget_s=560.0,
         )
     if name == "paper":
         return TrainConfig(
@@ -319,6 +329,7 @@ class TrainResult:
     log: list[dict]
     seconds: float
     pool_seconds: float
+    steps_done: int = 0
 
 
 def _state_terms(state):
@@ -336,11 +347,13 @@ def train(
     pools: dict | None = None,
     stop_after: int | None = None,
     log: list[dict] | None = None,
+    time_budget_s: float | None = None,
 ) -> TrainResult:
     """Train a medial field on the geometry. Resumes from ``checkpoint_path`` if it exists and ``resume``.
 
-    ``stop_after`` ends the run early after that global step (a checkpoint is written there); it is what a
-    time-budgeted benchmark uses."""
+    ``stop_after`` ends the run early after that global step (a checkpoint is written there).
+    ``time_budget_s`` (default: the config's) ends the run once this call has run that long; the result
+    is then not a function of the seed alone, so the resume test uses a preset without one."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
@@ -358,6 +371,10 @@ def train(
     fun = make_objective(config, jpools, constants)
     solver = make_solver(config, fun)
     lbfgs_key = jax.random.fold_in(k_data, 2**30)
+
+    def lbfgs_batch_key(step):
+        # One fixed batch per block of lbfgs_rotate iterations: LBFGS needs a deterministic objective.
+        return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
     lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale)) if config.lbfgs_steps else None
 
     def progress_of(step):
@@ -368,13 +385,15 @@ def train(
         return solver.update(trainable, state, jax.random.fold_in(k_data, step), progress_of(step))
 
     @jax.jit
-    def lbfgs_update(trainable, state):
-        return lbfgs.update(trainable, state, lbfgs_key, jnp.float32(1.0))
+    def lbfgs_update(trainable, state, batch_key):
+        return lbfgs.update(trainable, state, batch_key, jnp.float32(1.0))
 
-    def init_state(phase, trainable):
+    lbfgs_init = jax.jit(lambda trainable, batch_key: lbfgs.init_state(trainable, batch_key, jnp.float32(1.0))) if lbfgs else None
+
+    def init_state(phase, trainable, step=0):
         if phase == "sgd":
             return solver.init_state(trainable, jax.random.fold_in(k_data, 0), progress_of(0))
-        return lbfgs.init_state(trainable, lbfgs_key, jnp.float32(1.0))
+        return lbfgs_init(trainable, lbfgs_batch_key(step))
 
     step = 0
     phase = "sgd" if config.steps > 0 else "lbfgs"
@@ -382,7 +401,7 @@ def train(
     log = [] if log is None else log
     if checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists():
         ck_phase = str(atomic.load_npz(checkpoint_path)["phase"])
-        template = init_state(ck_phase, trainable)
+        template = init_state(ck_phase, trainable, config.steps)
         loaded, state, step, _, phase = load_checkpoint(checkpoint_path, template)
         trainable, _ = _split_constants({**loaded, "constants": constants})
         log[:] = [row for row in log if row["step"] <= step]
@@ -391,17 +410,26 @@ def train(
     bar = tqdm(total=total_steps, initial=step, disable=not show_progress, desc="train", unit="step",
                dynamic_ncols=True, file=None)
     t_loop = time.perf_counter()
+    steps_done = 0
+    last_saved = step
+    budget = config.time_budget_s if time_budget_s is None else time_budget_s
     elapsed_before = log[-1]["seconds"] if log else 0.0
     try:
         while step < end:
+            if budget is not None and time.perf_counter() - t0 > budget:
+                end = step
+                break  # out of time (the last state is checkpointed below)
             if phase == "sgd" and step >= config.steps:
                 phase = "lbfgs"
-                state = init_state(phase, trainable)
+                state = init_state(phase, trainable, step)
+            elif phase == "lbfgs" and step > config.steps and (step - config.steps) % max(config.lbfgs_rotate, 1) == 0:
+                state = init_state(phase, trainable, step)
             if phase == "sgd":
                 trainable, state = sgd_update(trainable, state, jnp.asarray(step, jnp.int32))
             else:
-                trainable, state = lbfgs_update(trainable, state)
+                trainable, state = lbfgs_update(trainable, state, lbfgs_batch_key(step))
             step += 1
+            steps_done += 1
             bar.update(1)
             if step % config.log_every == 0 or step == end:
                 terms = {k: float(v) for k, v in _state_terms(state).items()}
@@ -415,10 +443,18 @@ def train(
             if checkpoint_path is not None and (step % config.checkpoint_every == 0 or step == end):
                 save_checkpoint(checkpoint_path, {**trainable, "constants": constants}, state, step,
                                 np.asarray(k_data), phase)
+                last_saved = step
                 write_log(pathlib.Path(checkpoint_path).parent / "train_log.csv", log)
+        if steps_done and (not log or log[-1]["step"] != step):
+            terms = {k: float(v) for k, v in _state_terms(state).items()}
+            log.append({"step": step, "loss": float(getattr(state, "value", np.nan)), **terms,
+                        "seconds": round(elapsed_before + time.perf_counter() - t_loop, 3)})
+        if steps_done and checkpoint_path is not None and last_saved != step:
+            save_checkpoint(checkpoint_path, {**trainable, "constants": constants}, state, step, np.asarray(k_data), phase)
+            write_log(pathlib.Path(checkpoint_path).parent / "train_log.csv", log)
     finally:
         bar.close()
-    return TrainResult({**trainable, "constants": constants}, log, time.perf_counter() - t0, pool_seconds)
+    return TrainResult({**trainable, "constants": constants}, log, time.perf_counter() - t0, pool_seconds, steps_done)
 
 
 LOG_COLUMNS = ("step", "loss") + losses.TERMS + ("seconds",)

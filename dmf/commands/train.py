@@ -20,8 +20,15 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing DIR/checkpoint.npz")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds of wall time for the main phase (pools included); then LBFGS, if any")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _remaining(budget, t0):
+    """The budget counts from the command's start, so the pools' time comes out of it."""
+    return None if budget is None else budget - (time.perf_counter() - t0)
 
 
 def run(args) -> int:
@@ -49,7 +56,8 @@ def run(args) -> int:
     print(f"dmf train: building sample pools for {args.source}", file=sys.stderr)
     pools = train.build_pools(geometry, config, args.seed)
     result = train.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
-                         resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log)
+                         resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log,
+                         time_budget_s=_remaining(args.time_budget if args.time_budget is not None else config.time_budget_s, t0))
     config_dict = {
         "network": network.config_from_params(result.params).as_dict(),
         "preset": args.preset,
@@ -65,6 +73,7 @@ def run(args) -> int:
     last = result.log[-1] if result.log else {}
     atomic.save_json(out / "metrics.json", {
         "steps": config.steps + config.lbfgs_steps,
+        "steps_done": result.steps_done,
         "param_count": network.param_count(result.params),
         "wall_s": round(time.perf_counter() - t0, 3),
         "pool_s": round(result.pool_seconds, 3),

@@ -1,0 +1,81 @@
+"""Quality of the trained medial field on the DMF table's scenes, against the exact ground truth.
+
+    python -m benchmarks.train_quality [--preset default] [--scenes bunny_20k ...] [--budget-s 600] [--out runs/bench]
+
+For each scene it runs `dmf train` (as a subprocess, so each scene's wall time is that of the command a user
+runs) then `dmf eval`, and prints one table row per scene plus the median over scenes. `--budget-s` stops
+the main phase of a run after that many seconds of wall time (used for the fixed-budget `paper` row).
+Quote the machine and its load (printed) with the figures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+DMF_SCENES = ["armadillo_20k", "bunny_20k", "horse_20k", "lucy_20k", "mechanical1_20k", "rocker-arm"]
+TARGETS = {"sdf_mae_near": 2e-3, "medial_mae_inner": 2e-2, "medial_median_outer": 5e-2, "maximality_violation": 0.02}
+COLUMNS = ["sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner", "medial_median_outer", "maximality_violation",
+           "orthogonality_rms", "chamfer"]
+
+
+def run_scene(scene: str, preset: str, out: pathlib.Path, steps: int | None, budget_s: float | None, seed: int) -> dict:
+    mesh = MESHES / f"{scene}.ply"
+    model = out / f"{scene}_{preset}"
+    cmd = [sys.executable, "-m", "dmf.cli", "train", str(mesh), "--preset", preset, "--out", str(model),
+           "--seed", str(seed), "--no-resume", "--quiet"]
+    if steps is not None:
+        cmd += ["--steps", str(steps)]
+    if budget_s is not None:
+        cmd += ["--time-budget", str(budget_s)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    train_s = time.perf_counter() - t0
+    subprocess.run([sys.executable, "-m", "dmf.cli", "eval", str(model)], check=True)
+    metrics = json.loads((model / "eval.json").read_text())
+    trained = json.loads((model / "metrics.json").read_text())
+    return {"scene": scene, "train_wall_s": round(train_s, 1), "steps": trained.get("steps_done", trained["steps"]),
+            **{k: metrics[k] for k in COLUMNS}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--scenes", nargs="+", default=DMF_SCENES)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--budget-s", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/bench")
+    args = ap.parse_args(argv)
+    out = pathlib.Path(args.out)
+    print(f"machine: {os.cpu_count()} CPUs; load before: {os.getloadavg()}", flush=True)
+    rows = []
+    for scene in args.scenes:
+        row = run_scene(scene, args.preset, out, args.steps, args.budget_s, args.seed)
+        row["load_after"] = round(os.getloadavg()[0], 2)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    header = ["scene", "train_wall_s", "steps"] + COLUMNS
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for r in rows:
+        print("| " + " | ".join(f"{r[h]:.4g}" if isinstance(r[h], float) else str(r[h]) for h in header) + " |")
+    med = {k: float(np.median([r[k] for r in rows])) for k in COLUMNS + ["train_wall_s"]}
+    print("| median | " + f"{med['train_wall_s']:.4g} | | " + " | ".join(f"{med[k]:.4g}" for k in COLUMNS) + " |")
+    for k, t in TARGETS.items():
+        print(f"target {k} <= {t}: " + ", ".join(f"{r['scene']} {'ok' if r[k] <= t else 'MISS'}" for r in rows))
+    from dmf import atomic
+
+    atomic.save_json(out / f"train_quality_{args.preset}.json", {"rows": rows, "median": med})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
