@@ -26,18 +26,21 @@ from dmf.mesh import load_mesh, mesh_from_trimesh, normalization_of, normalize_m
 DEFAULT_KS = (8, 16, 32, 64, 128, 256, 512)
 
 
-def sphere_errors(points, centers, radii, ks, q, phi, diag, inside_sdf, seeds):
+def sphere_errors(points, centers, radii, ks, q, phi, diag, inside_sdf, seeds, epsilons):
     rows = []
     for k in ks:
-        row = {"K": int(k), "floats": 4 * int(k)}
-        s = proxies.select_proxies(points, centers, radii, k, "furthest", inside_sdf=inside_sdf)
-        row["furthest"] = proxies.proxy_error(proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)
+        row = {"K": int(k), "floats": 4 * int(k), "furthest_by_epsilon": {}}
+        for eps in epsilons:
+            s = proxies.select_proxies(points, centers, radii, k, "furthest", inside_sdf=inside_sdf, epsilon=eps)
+            row["furthest_by_epsilon"][str(eps)] = proxies.proxy_error(
+                proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)
+        row["furthest"] = row["furthest_by_epsilon"][str(epsilons[0])]
         rand = [proxies.proxy_error(proxies.union_of_spheres_sdf(*proxies.select_proxies(
             points, centers, radii, k, "random", seed=sd, inside_sdf=inside_sdf), q), phi, diag) for sd in seeds]
         row["random"] = {m: float(np.median([r[m] for r in rand])) for m in ("mae_percent", "iou")}
         rows.append(row)
-        print(f"  K={k:4d}  furthest {row['furthest']['mae_percent']:.3f}%  random {row['random']['mae_percent']:.3f}%",
-              flush=True)
+        eps_txt = "  ".join(f"eps {e}: {v['mae_percent']:.3f}%" for e, v in row["furthest_by_epsilon"].items())
+        print(f"  K={k:4d}  furthest {eps_txt}  random {row['random']['mae_percent']:.3f}%", flush=True)
     return rows
 
 
@@ -82,6 +85,8 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=8192, help="interior sample points N")
     ap.add_argument("--eval-points", type=int, default=200_000)
     ap.add_argument("--random-seeds", type=int, default=3)
+    ap.add_argument("--epsilons", type=float, nargs="+", default=[proxies.SEPARATION_EPSILON, 1e-3],
+                    help="ε of eq. 12 to evaluate; the first is the plotted one (default 0.3 1e-3)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/proxies_error")
     args = ap.parse_args(argv)
@@ -106,7 +111,7 @@ def main(argv=None):
     seeds = list(range(args.random_seeds))
     results = {"mesh": str(pathlib.Path(args.mesh).resolve()), "model": args.model, "N": args.points,
                "eval_points": args.eval_points, "box_pad": proxies.BOX_PAD, "seed": args.seed,
-               "random_seeds": seeds, "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
+               "random_seeds": seeds, "epsilons": args.epsilons, "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
                "error": "mean |Φ_proxy − Φ_exact| over uniform points of the padded box, % of its diagonal"}
     margin = 0.05 * float(np.max(hi - lo))
 
@@ -115,18 +120,19 @@ def main(argv=None):
     pts = proxies.interior_points(exact_sdf, args.points, lo - margin, hi + margin, args.seed)
     c, r = proxies.exact_candidates(exact, pts)
     results["ground_truth_candidates_s"] = time.perf_counter() - t0
-    results["ground_truth"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, None, seeds)
+    results["ground_truth"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, None, seeds, args.epsilons)
 
     if params is not None:
         print("learned: emcee on the learned Φ, learned medial spheres, shrunk into the mesh", flush=True)
         t0 = time.perf_counter()
-        sdf_fn, medial_fn = proxies.network_functions(params)
+        sdf_fn, net_field = proxies.network_functions(params)
         pts = proxies.interior_points(sdf_fn, args.points, lo - margin, hi + margin, args.seed)
-        c, r = proxies.learned_candidates(medial_fn, params, pts.astype(np.float32))
+        c, r = proxies.learned_candidates(net_field, params, pts.astype(np.float32))
         results["learned_candidates_s"] = time.perf_counter() - t0
         results["learned_inside_violation_before_shrink"] = float(np.max(r + exact_sdf(c)))
-        results["learned"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, exact_sdf, seeds)
-        unshrunk = proxies.select_proxies(pts, c, r, 64 if 64 in args.ks else args.ks[0], "furthest")
+        results["learned"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, exact_sdf, seeds, args.epsilons)
+        unshrunk = proxies.select_proxies(pts, c, r, 64 if 64 in args.ks else args.ks[0], "furthest",
+                                          epsilon=args.epsilons[0])
         results["learned_unshrunk_furthest"] = {"K": len(unshrunk.radii), **proxies.proxy_error(
             proxies.union_of_spheres_sdf(unshrunk.centers, unshrunk.radii, q), phi, diag)}
 

@@ -1,6 +1,6 @@
 """Physics proxies from a medial field: furthest sphere sampling (paper eq. 12, ALGORITHMS.md §4).
 
-    centers, radii = medial_spheres(field.medial, params, interior_points)       # one evaluation per point
+    centers, radii = medial_spheres(field, params, interior_points)             # one evaluation per point
     keep = furthest_sphere_sampling(interior_points, radii, k)                   # greedy, eq. 12
     phi = union_of_spheres_sdf(centers[keep], radii[keep], query_points)
 
@@ -28,9 +28,12 @@ from jax import lax
 from dmf.errors import DmfInputError
 from dmf.fields import unit
 
-# ε of eq. 12, in normalised units: keeps the normalised separation finite for zero-radius spheres and
-# is far below any radius that matters at our scale (largest extent 1).
-SEPARATION_EPSILON = 1e-3
+# ε of eq. 12, in normalised units (largest extent 1). A tiny ε only keeps the separation finite, and
+# then the many small spheres of thin parts win every pick; an ε comparable to the large radii turns the
+# selection towards even coverage with a mild preference for small spheres. With the exact medial field,
+# N = 8192, K = 16/64/256 (BUILD_NOTES.md): ε = 1e-3 gives 3.09/1.41/0.18% MAE on spot, 4.93/1.27/0.52
+# on armadillo, 3.57/1.59/0.63 on bunny; ε = 0.3 gives 2.29/1.22/0.45 (armadillo), 2.76/1.01/0.42 (bunny).
+SEPARATION_EPSILON = 0.3
 # Proxy-error points are uniform in the shape's bounding box padded by this fraction of its largest extent.
 BOX_PAD = 0.1
 # Spheres shrunk below this radius (normalised units) by the inside constraint are dropped as candidates.
@@ -49,14 +52,18 @@ class Spheres(NamedTuple):
 
 # ---- medial spheres and their selection (JAX) -----------------------------------------------------------
 
-def medial_spheres(medial_fn: Callable, params, points: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Each point's medial sphere: centre proj_M(x) = x + sign(Φ)(M − |Φ|)·ĝ (eq. 5) and radius M.
+def medial_spheres(field, params, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Each point's medial sphere: centre proj_M(x) = x + sign(Φ)(M − |Φ|)·∇Φ/‖∇Φ‖ (eq. 5) and radius M.
 
-    ``medial_fn(params, x) -> (Φ, g, M)`` is a `dmf.fields.Field.medial`; g only gives the direction.
+    ``field`` is a `dmf.fields.Field` with a medial function. The direction is the autodiff ∇Φ, not the
+    field's g: a network's gradient head is a tracing aid and may be off by tens of degrees where the
+    eikonal/gradient-head terms are not yet small, which throws the centre off the axis by (M − |Φ|)·sin θ.
     M below |Φ| (a learned field violating maximality) is raised to |Φ|: x's own distance ball is empty."""
-    phi, g, m = medial_fn(params, points)
+    field.require("medial")
+    phi, grad = field.sdf_and_grad(params, points)
+    _, _, m = field.medial(params, points)
     m = jnp.maximum(m, jnp.abs(phi))
-    centers = points + (jnp.sign(phi) * (m - jnp.abs(phi)))[..., None] * unit(g)
+    centers = points + (jnp.sign(phi) * (m - jnp.abs(phi)))[..., None] * unit(grad)
     return centers, m
 
 
@@ -252,20 +259,21 @@ def padded_to_power_of_two(fn: Callable[[np.ndarray], np.ndarray], minimum: int 
 
 # ---- pipelines ----------------------------------------------------------------------------------------
 
-def network_functions(params) -> tuple[Callable[[np.ndarray], np.ndarray], Callable]:
-    """(Φ as a batched numpy function, Field.medial) of a trained `dmf.network` model, in normalised units."""
+def network_functions(params) -> tuple[Callable[[np.ndarray], np.ndarray], object]:
+    """(Φ as a batched numpy function, the `dmf.fields.Field`) of a trained `dmf.network` model, in normalised units."""
     from dmf import network
     from dmf.fields import field_from_network
 
     sdf = jax.jit(network.sdf)
-    return (lambda x: _chunked(lambda q: sdf(params, q), x)), field_from_network().medial
+    return (lambda x: _chunked(lambda q: sdf(params, q), x)), field_from_network()
 
 
-def learned_candidates(medial_fn: Callable, params, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Medial spheres of interior points from a field (one evaluation per point), as numpy."""
+def learned_candidates(field, params, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Medial spheres of interior points from a field (one evaluation and one gradient per point), as numpy."""
+
     @jax.jit
     def step(q):
-        c, r = medial_spheres(medial_fn, params, q)
+        c, r = medial_spheres(field, params, q)
         return jnp.concatenate([c, r[:, None]], axis=1)
 
     out = _chunked(step, points)

@@ -49,7 +49,7 @@ def _capsule_candidates(n=768, seed=0):
     lo, hi = np.array(sc.bounds[0]), np.array(sc.bounds[1])
     sdf = lambda x: np.asarray(sc.sdf(jnp.asarray(x, jnp.float32)), np.float64)  # noqa: E731
     pts = proxies.interior_points(sdf, n, lo, hi, seed, walkers=32, burn=60, thin=3)
-    c, r = proxies.learned_candidates(field_from_scene(sc).medial, None, pts.astype(np.float32))
+    c, r = proxies.learned_candidates(field_from_scene(sc), None, pts.astype(np.float32))
     return sc, sdf, lo, hi, pts, c, r
 
 
@@ -132,9 +132,9 @@ def test_learned_candidates_on_a_network(key):
     from dmf import network, train
 
     params = network.init(key, train.preset("quick").network)
-    sdf_fn, medial_fn = proxies.network_functions(params)
+    sdf_fn, net_field = proxies.network_functions(params)
     x = np.asarray(jax.random.uniform(key, (100, 3), jnp.float32, -0.3, 0.3))
-    c, r = proxies.learned_candidates(medial_fn, params, x)
+    c, r = proxies.learned_candidates(net_field, params, x)
     assert c.shape == (100, 3) and r.shape == (100,) and np.all(np.isfinite(c)) and np.all(r >= np.abs(sdf_fn(x)) - 1e-6)
 
 
@@ -149,7 +149,7 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     sc = scenes.capsule(half_length=0.3, radius=0.15)
     field = field_from_scene(sc)
     sdf = lambda x: np.asarray(sc.sdf(jnp.asarray(x, jnp.float32)), np.float64)  # noqa: E731
-    monkeypatch.setattr(proxies, "network_functions", lambda params: (sdf, field.medial))
+    monkeypatch.setattr(proxies, "network_functions", lambda params: (sdf, field))
     center, scale = np.array([1.0, 2.0, 3.0]), 0.5
     params = network.init(jax.random.PRNGKey(0), train.preset("quick").network)
     model_io.save_model(tmp_path / "m", params, {"dim": 3, "normalization": {"center": center.tolist(), "scale": scale}})

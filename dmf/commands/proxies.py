@@ -32,6 +32,8 @@ def register(sub) -> None:
     p.add_argument("--inside", choices=("exact", "learned", "none"), default=None,
                    help="shrink spheres to lie inside the exact (needs --mesh) or learned Φ (default: exact "
                         "with --mesh, else learned)")
+    p.add_argument("--epsilon", type=float, default=None,
+                   help="ε of eq. 12 in normalised units (default 0.3, proxies.SEPARATION_EPSILON)")
     p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
     p.set_defaults(func=run)
 
@@ -87,6 +89,8 @@ def run(args) -> int:
         raise DmfInputError(f"--spheres must be at least 1, got {args.spheres}")
     if args.points < max(2 * args.spheres, 128):
         raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
+    if args.epsilon is not None and not args.epsilon >= 0:
+        raise DmfInputError(f"--epsilon must be non-negative, got {args.epsilon}")
     if args.eval_points < 1000:
         raise DmfInputError(f"--eval-points must be at least 1000, got {args.eval_points}")
     inside = args.inside or ("exact" if args.mesh else "learned")
@@ -97,7 +101,7 @@ def run(args) -> int:
     norm = load_normalization(config)
     dim = int(config.get("dim", config.get("network", {}).get("dim", 3)))
     shape = ExactShape(args.mesh, norm, dim) if args.mesh else None
-    sdf_fn, medial_fn = proxies.network_functions(params)
+    sdf_fn, net_field = proxies.network_functions(params)
     if shape is not None:
         margin = 0.05 * float(np.max(shape.hi - shape.lo))
         lo, hi = shape.lo - margin, shape.hi + margin
@@ -107,16 +111,18 @@ def run(args) -> int:
 
     print(f"dmf proxies: sampling {args.points} interior points (emcee)", file=sys.stderr)
     points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
-    centers, radii = proxies.learned_candidates(medial_fn, params, points.astype(np.float32))
+    centers, radii = proxies.learned_candidates(net_field, params, points.astype(np.float32))
     inside_fn = {"exact": shape.sdf if shape else None, "learned": sdf_fn, "none": None}[inside]
-    spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn)
+    epsilon = proxies.SEPARATION_EPSILON if args.epsilon is None else float(args.epsilon)
+    spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn,
+                                     epsilon=epsilon)
 
     result = {
         "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
                                   axis=1).tolist(),
         "model": str(pathlib.Path(args.model).resolve()),
         "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
-        "floats": spheres.floats, "selection": args.selection,
+        "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
         "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside],
         "units": "mesh", "dmf_version": __version__,
     }
