@@ -35,6 +35,13 @@ import numpy as np
 MESHES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"
 
 
+def _compiled(fn, *args):
+    """AOT-compile fn for args; returns (callable, compile seconds) so timed runs exclude compilation."""
+    t0 = time.perf_counter()
+    c = jax.jit(fn).lower(*args).compile()
+    return c, time.perf_counter() - t0
+
+
 def _timed(fn, repeats):
     times = []
     out = None
@@ -159,14 +166,15 @@ def network_section(args, repeats):
     eps, t_max, cap = 1e-4, 4.0, 100
     for kind in ("sphere", "relaxed", "enhanced", "medial"):
         tr = Tracer(kind, epsilon=eps, t_max=t_max, max_iterations=cap, lanes=args.lanes)
-        march = jax.jit(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes))
-        t0 = time.perf_counter()
-        _, hit, iters = jax.block_until_ready(march(params, origins, directions))
-        compile_s = time.perf_counter() - t0
+        march, compile_s = _compiled(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes),
+                                     params, origins, directions)
         march_s, (_, hit, iters) = _timed(lambda: march(params, origins, directions), repeats)
-        full = jax.jit(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk))
-        jax.block_until_ready(full(params, origins, directions))
-        full_s, _ = _timed(lambda: full(params, origins, directions), repeats)
+        if kind in ("sphere", "medial"):
+            full, _ = _compiled(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk),
+                                params, origins, directions)
+            full_s, _ = _timed(lambda: full(params, origins, directions), repeats)
+        else:
+            full_s = float("nan")
         evals = int(np.asarray(iters).sum())
         rec = {"march_s": march_s, "march_rays_per_s": n / march_s, "render_s": full_s, "render_rays_per_s": n / full_s,
                "compile_s": compile_s, "iterations_mean": float(np.asarray(iters).mean()),
@@ -179,16 +187,15 @@ def network_section(args, repeats):
               f"hit {rec['hit_fraction']:.3f}", file=sys.stderr)
     # The same sphere tracer as vmapped per-ray while loops (each chunk runs until its slowest ray is done).
     tr = Tracer("sphere", epsilon=eps, t_max=t_max, max_iterations=cap, lanes=0)
-    vm = jax.jit(lambda p, o, d: render_rays(field, p, o, d, tr, chunk_size=args.chunk))
-    jax.block_until_ready(vm(params, origins, directions))
+    vm, _ = _compiled(lambda p, o, d: render_rays(field, p, o, d, tr, chunk_size=args.chunk), params, origins, directions)
     vm_s, _ = _timed(lambda: vm(params, origins, directions), repeats)
     results["sphere_vmapped_while_render_s"] = vm_s
     # The baseline: 100 fixed steps for every ray.
-    base = jax.jit(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk))
-    jax.block_until_ready(base(params, origins, directions))
-    base_s, t_base = _timed(lambda: base(params, origins, directions), repeats)
+    base, _ = _compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk), params, origins, directions)
+    base_s, _ = _timed(lambda: base(params, origins, directions), repeats)
     results["baseline_fixed_100_s"] = base_s
     results["baseline_flops_fraction_of_peak"] = 100 * n * flops / base_s / peak
+    results["sphere_vmapped_while_speedup_vs_fixed_100"] = base_s / vm_s
     for kind, rec in results["tracers"].items():
         rec["speedup_vs_fixed_100_march"] = base_s / rec["march_s"]
         rec["speedup_vs_fixed_100_render"] = base_s / rec["render_s"]
@@ -225,28 +232,30 @@ def grid_section(args, repeats):
         rec = {"generation": info, "caps": {}}
         views = [orbit(az, 20.0, 2.0, width=args.grid_res) for az in (0.0, 90.0, 180.0, 270.0)]
         for cap in (32, 1000):
-            it = {"sdf": [], "raw": [], "corrected": []}
+            it = {"sdf": [], "raw": [], "raw_band": [], "corrected": []}
             quality = []
             for cam in views:
                 kw = dict(epsilon=1e-4, t_max=4.0, max_iterations=cap)
                 ims = render_jit(field_from_grid("sdf"), grid, cam, Tracer("sphere", **kw))
                 imr = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, "bdf_raw"), cam, Tracer("backface", **kw))
                 imc = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, "bdf"), cam, Tracer("backface", **kw))
-                for key, im in (("sdf", ims), ("raw", imr), ("corrected", imc)):
+                imb = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, "bdf_raw_band"), cam, Tracer("backface", **kw))
+                for key, im in (("sdf", ims), ("raw", imr), ("raw_band", imb), ("corrected", imc)):
                     it[key].append(float(np.asarray(im["iterations"]).mean()))
                 hs, hc = np.asarray(ims["hit"]), np.asarray(imc["hit"])
                 both = hs & hc
                 cos = np.clip(np.sum(np.asarray(ims["normal"])[both] * np.asarray(imc["normal"])[both], -1), -1, 1)
                 quality.append({"iou": float((hs & hc).sum() / (hs | hc).sum()),
                                 "median_normal_deg": float(np.median(np.degrees(np.arccos(cos)))),
-                                "iou_raw": float((hs & np.asarray(imr["hit"])).sum() / (hs | np.asarray(imr["hit"])).sum())})
+                                "iou_raw": float((hs & np.asarray(imr["hit"])).sum() / (hs | np.asarray(imr["hit"])).sum()),
+                                "iou_raw_band": float((hs & np.asarray(imb["hit"])).sum() / (hs | np.asarray(imb["hit"])).sum())})
             means = {k: float(np.mean(v)) for k, v in it.items()}
-            gain = means["sdf"] - means["raw"]
-            lost = (means["corrected"] - means["raw"]) / gain if gain > 0 else None
-            rec["caps"][cap] = {"iterations_mean": means, "per_view": it, "raw_gain_lost": lost, "quality": quality}
-            print(f"grid {n}³ cap {cap}: iterations sdf {means['sdf']:.2f}, raw bdf {means['raw']:.2f}, corrected "
-                  f"{means['corrected']:.2f}; share of the raw gain lost: "
-                  f"{'n/a' if lost is None else f'{lost:.0%}'}; IoU {min(q['iou'] for q in quality):.4f}, "
+            gain = means["sdf"] - means["raw_band"]
+            lost = (means["corrected"] - means["raw_band"]) / gain if gain > 0 else None
+            rec["caps"][cap] = {"iterations_mean": means, "per_view": it, "raw_band_gain_lost": lost, "quality": quality}
+            print(f"grid {n}³ cap {cap}: iterations sdf {means['sdf']:.2f}, raw bdf {means['raw']:.2f}, raw bdf with "
+                  f"the SDF band {means['raw_band']:.2f}, corrected {means['corrected']:.2f}; share of the raw (banded) "
+                  f"gain lost: {'n/a' if lost is None else f'{lost:.0%}'}; IoU {min(q['iou'] for q in quality):.4f}, "
                   f"median normal {max(q['median_normal_deg'] for q in quality):.3f}° "
                   f"(raw IoU {min(q['iou_raw'] for q in quality):.4f})", file=sys.stderr)
         print(f"grid {n}³ generation: sdf {info['sdf_s']:.1f} s, raw bdf {info['raw_bdf_s']:.1f} s, correction "
@@ -266,7 +275,7 @@ def main(argv=None):
     p.add_argument("--grids", type=int, nargs="*", default=[64])
     p.add_argument("--grid-mesh", default="bunny_20k.ply")
     p.add_argument("--grid-res", type=int, default=256)
-    p.add_argument("--subdivisions", type=int, default=1)
+    p.add_argument("--subdivisions", type=int, default=2)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     results = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "jax": jax.__version__,

@@ -309,6 +309,10 @@ def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool =
         corrected = np.where(flagged, whole_cell, np.minimum(corrected, cap))
     out = dict(grid)
     out["bdf"] = jnp.asarray(corrected, jnp.float32)
+    if "bdf_raw" in grid:
+        # For measuring what the correction costs: exact samples outside the band, the SDF in it (same surface,
+        # but not conservative).
+        out["bdf_raw_band"] = jnp.asarray(np.where(touches_band, sdf, np.asarray(grid["bdf_raw"], np.float64)), jnp.float32)
     info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
             "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
             "cell_radius": r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),

@@ -243,13 +243,30 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
         refill = finished & (candidate < n)
         lane_ray = jnp.where(refill, candidate, lane_ray)
         next_ray = jnp.minimum(next_ray + jnp.sum(finished.astype(jnp.int32)), n)
-        state = jax.tree_util.tree_map(lambda a, z: select(refill, z, a), new, lane_init)
+        fresh = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, lane_ray.shape + jnp.shape(a)), init)
+        state = jax.tree_util.tree_map(lambda a, z: select(refill, z, a), new, fresh)
         return lane_ray, state, still | refill, next_ray, res_t, res_hit, res_it
 
     carry = (jnp.arange(b, dtype=jnp.int32), lane_init, jnp.ones((b,), bool), jnp.int32(b),
              jnp.zeros((n,), jnp.float32), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
-    out = jax.lax.while_loop(lambda c: jnp.any(c[2]), loop_body, carry)
-    return out[4], out[5], out[6]
+    # Once the queue is empty the pool drains: a few rays near their iteration cap would keep every lane
+    # busy. So the pool shrinks by 8× whenever the queue is empty and the active rays fit (compacted first).
+    sizes = [b]
+    while sizes[-1] >= 512:
+        sizes.append(sizes[-1] // 8)
+    for size, next_size in zip(sizes, sizes[1:] + [0]):
+        def cond(c, next_size=next_size):
+            active = c[2]
+            drained = (c[3] >= n) & (jnp.sum(active.astype(jnp.int32)) <= next_size)
+            return jnp.any(active) & ~drained
+
+        carry = jax.lax.while_loop(cond, loop_body, carry)
+        if next_size:
+            lane_ray, state, active = carry[:3]
+            keep = jnp.argsort(~active, stable=True)[:next_size]  # the active lanes first
+            state = jax.tree_util.tree_map(lambda a: a[keep], state)
+            carry = (lane_ray[keep], state, active[keep]) + carry[3:]
+    return carry[4], carry[5], carry[6]
 
 
 def _finish(field: Field, params, origins, directions, t, hit, iters, tr: Tracer) -> TraceResult:

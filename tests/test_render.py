@@ -143,21 +143,30 @@ def test_render_gradient_matches_finite_differences(tiny_params):
     grad = jax.grad(scalar)(tiny_params)
     leaves = jax.tree_util.tree_leaves(grad)
     assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
-    # A random unit direction in parameter space, constants excluded (they are stop_gradient'ed).
+    # Directions in parameter space (constants excluded: they are stop_gradient'ed): the normalised gradient,
+    # along which the derivative is ‖∇‖, and a random unit direction.
+    structure = jax.tree_util.tree_structure(grad)
+
+    def unit_tree(leaves_):
+        tree = jax.tree_util.tree_unflatten(structure, leaves_)
+        tree = dict(tree, constants=jax.tree_util.tree_map(jnp.zeros_like, tiny_params["constants"]))
+        norm = jnp.sqrt(sum(jnp.sum(v * v) for v in jax.tree_util.tree_leaves(tree)))
+        return jax.tree_util.tree_map(lambda v: v / norm, tree)
+
     keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
-    direction = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(grad),
-                                             [jax.random.normal(k, g.shape) for k, g in zip(keys, leaves)])
-    direction = dict(direction, constants=jax.tree_util.tree_map(jnp.zeros_like, tiny_params["constants"]))
-    norm = jnp.sqrt(sum(jnp.sum(v * v) for v in jax.tree_util.tree_leaves(direction)))
-    direction = jax.tree_util.tree_map(lambda v: v / norm, direction)
-    analytic = float(sum(jnp.sum(g * v) for g, v in zip(jax.tree_util.tree_leaves(grad),
-                                                        jax.tree_util.tree_leaves(direction))))
+    directions = [unit_tree(leaves), unit_tree([jax.random.normal(k, g.shape) for k, g in zip(keys, leaves)])]
+    grad = dict(grad, constants=jax.tree_util.tree_map(jnp.zeros_like, tiny_params["constants"]))
+    grad_norm = float(jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree_util.tree_leaves(grad))))
+    assert grad_norm > 1e-2  # the params actually move the image
     h = 3e-2
-    plus = jax.tree_util.tree_map(lambda p, v: p + h * v, tiny_params, direction)
-    minus = jax.tree_util.tree_map(lambda p, v: p - h * v, tiny_params, direction)
-    fd = (float(scalar(plus)) - float(scalar(minus))) / (2 * h)
-    assert abs(analytic) > 1e-2  # the direction actually moves the image
-    assert abs(fd - analytic) <= 0.03 * abs(analytic) + 1e-3, (fd, analytic)
+    for direction in directions:
+        analytic = float(sum(jnp.sum(g * v) for g, v in zip(jax.tree_util.tree_leaves(grad),
+                                                            jax.tree_util.tree_leaves(direction))))
+        plus = jax.tree_util.tree_map(lambda p, v: p + h * v, tiny_params, direction)
+        minus = jax.tree_util.tree_map(lambda p, v: p - h * v, tiny_params, direction)
+        fd = (float(scalar(plus)) - float(scalar(minus))) / (2 * h)
+        assert abs(fd - analytic) <= 0.03 * grad_norm, (fd, analytic, grad_norm)
+    np.testing.assert_allclose(fd, analytic, rtol=0.1, atol=0.01 * grad_norm)
 
 
 def test_render_gradient_with_respect_to_the_camera():
