@@ -100,10 +100,12 @@ def fitted_default_network(seed: int = 0, n_points: int = 12000):
     grad = spoke * np.sign(phi)[:, None]
     cap = float(params["constants"]["exterior_cap"])
     m, _, _ = exact.medial_field(x, cap=cap)
-    excess = np.clip(np.nan_to_num(m - np.abs(phi), posinf=cap), 1e-3, None)
+    # dmf.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
+    radius = np.clip(np.nan_to_num(m, posinf=cap), 1e-3, None)
+    outer = np.clip(radius / cap, 1e-3, 0.999)
     targets = {"sdf": phi[:, None], "grad": grad,
-               "medial_inner": np.log(np.expm1(np.clip(excess, 1e-3, 5.0)))[:, None],
-               "medial_outer": np.log(np.clip(excess / cap, 1e-3, 0.999) / (1 - np.clip(excess / cap, 1e-3, 0.999)))[:, None]}
+               "medial_inner": np.log(np.expm1(np.clip(radius, 1e-3, 5.0)))[:, None],
+               "medial_outer": np.log(outer / (1 - outer))[:, None]}
     weights = {"sdf": np.ones(len(x)), "grad": np.ones(len(x)), "medial_inner": (phi < 0).astype(float),
                "medial_outer": (phi > 0).astype(float)}
     beta = float(params["constants"]["softplus_beta"])

@@ -287,7 +287,8 @@ def _hidden(layers, h, beta, drop_last):
 def tiny_sphere_network():
     """A small dmf.network fitted to a sphere of radius 0.35: its random backbone and head hidden layers are kept
     as features and every head's output layer is solved by ridge least squares (seconds, unlike an optimiser on
-    this shared CPU). Targets: Φ, the gradient head = x/|x|, M⁻ = R inside, M⁺ = |Φ| + 0.99·cap outside."""
+    this shared CPU). Targets: Φ, the gradient head = x/|x|, M⁻ = R inside, M⁺ = 0.99·cap outside (the true M⁺
+    of a sphere is ∞)."""
     from dmf import network
 
     config = network.NetworkConfig(fourier_features=0, width=64, depth=2, head_width=64, head_depth=1,
@@ -297,11 +298,11 @@ def tiny_sphere_network():
     phi = np.linalg.norm(x, axis=-1) - 0.35
     beta = float(params["constants"]["softplus_beta"])
     h = _hidden(params["backbone"], jnp.asarray(x, jnp.float32), beta, drop_last=False)
+    # dmf.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
     targets = {
         "sdf": phi[:, None],
         "grad": x / np.linalg.norm(x, axis=-1, keepdims=True),
-        # softplus⁻¹ of the excess over |Φ| (M⁻ = |Φ| + softplus(h)); clamped where the target is outside.
-        "medial_inner": np.log(np.expm1(np.clip(0.35 - np.abs(phi), 1e-3, None)))[:, None],
+        "medial_inner": np.full((len(x), 1), np.log(np.expm1(0.35))),
     }
     heads = dict(params["heads"])
     for name, target in targets.items():
