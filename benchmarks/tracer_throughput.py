@@ -61,13 +61,13 @@ def matmul_peak(repeats: int) -> float:
     return 2 * 2048 ** 3 / t
 
 
-def forward_flops(params) -> int:
-    """2·fan_in·fan_out per dense layer over the backbone and all four heads, plus the Fourier projection
-    (B's apply always evaluates every head, whichever the tracer needs)."""
+def forward_flops(params, heads=("sdf", "grad", "medial_inner", "medial_outer")) -> int:
+    """2·fan_in·fan_out per dense layer of the Fourier projection, the backbone and the given heads. The
+    sphere-type tracers read only Φ, and XLA drops the unused heads, so they cost the backbone + Φ head."""
     total = 0
     for leaf_path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         names = [getattr(k, "key", "") for k in leaf_path]
-        if names[-1] in ("w", "B") and leaf.ndim == 2:
+        if names[-1] in ("w", "B") and leaf.ndim == 2 and (names[0] != "heads" or names[1] in heads):
             total += 2 * leaf.shape[0] * leaf.shape[1]
     return int(total)
 
@@ -161,12 +161,16 @@ def network_section(args, repeats):
     cam = orbit(30.0, 20.0, 1.6, fov_degrees=40.0, width=args.res)
     origins, directions = camera_rays(cam)
     n = origins.shape[0]
-    flops = forward_flops(params)
+    flops_all = forward_flops(params)
+    flops_sdf = forward_flops(params, heads=("sdf",))
     peak = matmul_peak(repeats)
-    print(f"matmul peak {peak / 1e9:.1f} GFLOP/s; network forward {flops} FLOP/point", file=sys.stderr)
-    results = {"network": info, "rays": n, "forward_flops_per_point": flops, "matmul_peak_flops": peak, "tracers": {}}
+    print(f"matmul peak {peak / 1e9:.1f} GFLOP/s; network forward {flops_all} FLOP/point ({flops_sdf} for Φ only)",
+          file=sys.stderr)
+    results = {"network": info, "rays": n, "forward_flops_per_point": flops_all, "forward_flops_sdf_only": flops_sdf,
+               "matmul_peak_flops": peak, "tracers": {}}
     eps, t_max, cap = 1e-4, 4.0, 100
     for kind in ("sphere", "relaxed", "enhanced", "medial"):
+        flops = flops_all if kind == "medial" else flops_sdf
         tr = Tracer(kind, epsilon=eps, t_max=t_max, max_iterations=cap, lanes=args.lanes)
         march, compile_s = _compiled(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes),
                                      params, origins, directions)
@@ -196,7 +200,7 @@ def network_section(args, repeats):
     base, _ = _compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk), params, origins, directions)
     base_s, _ = _timed(lambda: base(params, origins, directions), repeats)
     results["baseline_fixed_100_s"] = base_s
-    results["baseline_flops_fraction_of_peak"] = 100 * n * flops / base_s / peak
+    results["baseline_flops_fraction_of_peak"] = 100 * n * flops_sdf / base_s / peak
     results["sphere_vmapped_while_speedup_vs_fixed_100"] = base_s / vm_s
     for kind, rec in results["tracers"].items():
         rec["speedup_vs_fixed_100_march"] = base_s / rec["march_s"]
