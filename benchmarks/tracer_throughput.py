@@ -52,13 +52,24 @@ def _timed(fn, repeats):
     return float(np.median(times)), out
 
 
-def matmul_peak(repeats: int) -> float:
-    a = jax.random.normal(jax.random.PRNGKey(0), (2048, 2048), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (2048, 2048), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    f(a, b).block_until_ready()
-    t, _ = _timed(lambda: f(a, b), max(repeats, 5))
-    return 2 * 2048 ** 3 / t
+_MATMUL = {}
+
+
+def matmul_peak(runs: int = 5) -> float:
+    """Dense-matmul FLOP/s of a jitted 2048² float32 matmul: the best of `runs` (the least contended one on a
+    shared machine). Measured again beside every timed item, since the machine's load changes."""
+    if not _MATMUL:
+        a = jax.random.normal(jax.random.PRNGKey(0), (2048, 2048), jnp.float32)
+        b = jax.random.normal(jax.random.PRNGKey(1), (2048, 2048), jnp.float32)
+        f = jax.jit(lambda x, y: x @ y)
+        f(a, b).block_until_ready()
+        _MATMUL.update(f=f, a=a, b=b)
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        _MATMUL["f"](_MATMUL["a"], _MATMUL["b"]).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return 2 * 2048 ** 3 / min(times)
 
 
 def forward_flops(params, heads=("sdf", "grad", "medial_inner", "medial_outer")) -> int:
@@ -163,7 +174,7 @@ def network_section(args, repeats):
     n = origins.shape[0]
     flops_all = forward_flops(params)
     flops_sdf = forward_flops(params, heads=("sdf",))
-    peak = matmul_peak(repeats)
+    peak = matmul_peak()
     print(f"matmul peak {peak / 1e9:.1f} GFLOP/s; network forward {flops_all} FLOP/point ({flops_sdf} for Φ only)",
           file=sys.stderr)
     results = {"network": info, "rays": n, "forward_flops_per_point": flops_all, "forward_flops_sdf_only": flops_sdf,
@@ -174,7 +185,9 @@ def network_section(args, repeats):
         tr = Tracer(kind, epsilon=eps, t_max=t_max, max_iterations=cap, lanes=args.lanes)
         march, compile_s = _compiled(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes),
                                      params, origins, directions)
+        peak_here = matmul_peak()
         march_s, (_, hit, iters) = _timed(lambda: march(params, origins, directions), repeats)
+        peak_here = max(peak_here, matmul_peak())
         if kind in ("sphere", "medial"):
             full, _ = _compiled(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk),
                                 params, origins, directions)
@@ -186,7 +199,7 @@ def network_section(args, repeats):
                "compile_s": compile_s, "iterations_mean": float(np.asarray(iters).mean()),
                "iterations_hit_mean": float(np.asarray(iters)[np.asarray(hit)].mean()),
                "hit_fraction": float(np.asarray(hit).mean()), "evaluations": evals,
-               "march_flops_fraction_of_peak": evals * flops / march_s / peak}
+               "matmul_peak_beside": peak_here, "march_flops_fraction_of_peak": evals * flops / march_s / peak_here}
         results["tracers"][kind] = rec
         print(f"{kind:9s} march {n / march_s:9.0f} rays/s ({march_s:.2f} s, {rec['march_flops_fraction_of_peak']:.1%} of peak), "
               f"render {n / full_s:9.0f} rays/s, iterations {rec['iterations_mean']:.2f} (hit {rec['iterations_hit_mean']:.2f}), "
@@ -198,9 +211,12 @@ def network_section(args, repeats):
     results["sphere_vmapped_while_render_s"] = vm_s
     # The baseline: 100 fixed steps for every ray.
     base, _ = _compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk), params, origins, directions)
+    peak_here = matmul_peak()
     base_s, _ = _timed(lambda: base(params, origins, directions), repeats)
+    peak_here = max(peak_here, matmul_peak())
     results["baseline_fixed_100_s"] = base_s
-    results["baseline_flops_fraction_of_peak"] = 100 * n * flops_sdf / base_s / peak
+    results["baseline_matmul_peak_beside"] = peak_here
+    results["baseline_flops_fraction_of_peak"] = 100 * n * flops_sdf / base_s / peak_here
     results["sphere_vmapped_while_speedup_vs_fixed_100"] = base_s / vm_s
     for kind, rec in results["tracers"].items():
         rec["speedup_vs_fixed_100_march"] = base_s / rec["march_s"]
