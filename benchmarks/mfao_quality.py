@@ -85,7 +85,7 @@ def main(argv=None):
 
     consistency = {}
     (c0, v0, im0), (c1, v1, im1) = views[0], views[1]
-    tol = 2.0 * distance * float(c0.tan_half_fov) / args.res
+    tol = 0.5 * 2.0 * distance * float(c0.tan_half_fov) / args.res  # half a pixel footprint
     for k in im0:
         exact_surface = k.startswith("mfao_exact")
         pk = "reference_position" if exact_surface else "position"

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import json
 import pathlib
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -229,7 +230,10 @@ def fit_constants(m_by_epsilon: dict[float, np.ndarray], reference: np.ndarray,
         mj = jnp.asarray(np.minimum(np.asarray(m, np.float64), 1e6), jnp.float32)  # ∞ → large: MFAO = 1
         losses = _grid_losses(thetas, mj, ref, bias, floor)
         i, j = np.unravel_index(int(jnp.argmin(losses)), losses.shape)
-        theta = solver.run(thetas[i, j], m=mj, ref=ref, bias=bias, floor=floor).params
+        with warnings.catch_warnings():
+            # jaxopt hands scipy a gradient that Nelder–Mead ignores, and says so on every call.
+            warnings.filterwarnings("ignore", message=".*does not use gradient information.*", category=RuntimeWarning)
+            theta = solver.run(thetas[i, j], m=mj, ref=ref, bias=bias, floor=floor).params
         if not float(_fit_loss(theta, mj, ref, bias, floor)) <= float(losses[i, j]):
             theta = thetas[i, j]
         a, p = float(jnp.exp(theta[0])), float(theta[1])
@@ -271,6 +275,17 @@ def load_constants(model_dir) -> tuple[AOConstants, str]:
 
 # ---- side-by-side images of one view (the `dmf ao` command) ---------------------------------------------
 
+def _trace_impl(field, params, origins, directions, tracer, chunk_size):
+    from dmf.tracers import trace_chunked
+
+    return trace_chunked(field, params, origins, directions, tracer, chunk_size=chunk_size)
+
+
+# Module-level jits (field and tracer are static pytrees): repeated views and calls share one compile.
+_traced = jax.jit(_trace_impl, static_argnames=("chunk_size",))
+_mfao_jit = jax.jit(mfao_at)
+
+
 def ao_images(field, params, exact, camera, constants: AOConstants, key, samples: int = 256,
               ssao_radius: float = 0.1, exact_mfao: bool = False, chunk: int = 16384) -> dict[str, np.ndarray]:
     """One view, in the field's (normalised) frame: the field traced by sphere tracing gives the MFAO and
@@ -278,19 +293,19 @@ def ao_images(field, params, exact, camera, constants: AOConstants, key, samples
     `exact_mfao`, also MFAO with the mesh's ground-truth medial field at the reference hits.
     `mask` is where both surfaces were hit."""
     from dmf.camera import camera_rays
-    from dmf.tracers import Tracer, trace_chunked
+    from dmf.tracers import Tracer
 
     h, w = camera.height, camera.width
     origins, directions = camera_rays(camera)
     dist = float(np.linalg.norm(np.asarray(camera.eye)))
     tracer = Tracer("sphere", epsilon=1e-4, t_max=dist + 2.0, max_iterations=128)
-    res = jax.jit(trace_chunked, static_argnames=("chunk_size",))(field, params, origins, directions, tracer,
-                                                                  chunk_size=min(chunk, h * w))
+    res = _traced(field, params, origins, directions, tracer, chunk_size=min(chunk, h * w))
     hit = np.asarray(res.hit).reshape(h, w)
     pos = np.asarray(res.position).reshape(h, w, 3)
     nrm = np.asarray(res.normal).reshape(h, w, 3)
-    ao_fn = jax.jit(lambda p, n: mfao_at(field, params, p, n, constants=constants))
-    mf = np.where(hit, np.asarray(ao_fn(jnp.asarray(pos.reshape(-1, 3)), jnp.asarray(nrm.reshape(-1, 3)))).reshape(h, w), 0.0)
+    mf = np.asarray(_mfao_jit(field, params, jnp.asarray(pos.reshape(-1, 3)), jnp.asarray(nrm.reshape(-1, 3)),
+                              constants=constants)).reshape(h, w)
+    mf = np.where(hit, mf, 0.0)
     ss = np.asarray(ssao(jnp.asarray(pos, jnp.float32), jnp.asarray(nrm, jnp.float32), jnp.asarray(hit), camera, key,
                          radius=ssao_radius))
     o, d = np.asarray(origins, np.float64), np.asarray(directions, np.float64)

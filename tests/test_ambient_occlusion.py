@@ -12,7 +12,7 @@ from dmf import ambient_occlusion as ao
 from dmf import scenes
 from dmf.camera import look_at
 from dmf.exact import ExactMesh
-from dmf.fields import field_from_functions, field_from_scene
+from dmf.fields import field_from_scene
 from dmf.mesh import mesh_from_trimesh
 
 
@@ -68,44 +68,46 @@ def test_reference_ao_is_uniform_hemisphere_visibility():
     assert ao.reference_ao(exact, np.zeros((0, 3)), np.zeros(0, np.int64)).shape == (0,)
 
 
-def _corner_field():
-    def sdf(x):
-        def box(c, h):
-            lead = (1,) * (x.ndim - 1)
-            q = jnp.abs(x - jnp.asarray(c, jnp.float32).reshape(lead + (3,))) - jnp.asarray(h, jnp.float32).reshape(lead + (3,))
-            m = jnp.maximum(q, 0.0)  # the +1e-20 keeps the gradient finite inside, where m = 0
-            return jnp.sqrt(jnp.sum(m * m, axis=-1) + 1e-20) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
-        return jnp.minimum(box((0.0, -0.1, 0.0), (2.0, 0.1, 2.0)), box((-0.1, 1.0, 0.0), (0.1, 1.0, 2.0)))
-    # MFAO is not under test here; an unbounded M (MFAO = 1) completes the field.
-    return field_from_functions("corner", sdf, medial=lambda x: jnp.full(x.shape[:-1], jnp.inf, jnp.float32))
+def _corner_gbuffer(cam, with_wall=True):
+    """Closed-form G-buffer of the floor y = 0 (x > 0) meeting the wall x = 0 (y < 2): the first of the two
+    planes each camera ray meets, with its normal."""
+    from dmf.camera import camera_rays
+
+    o, d = (np.asarray(v, np.float64) for v in camera_rays(cam))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(d[:, 1] < 0, -o[:, 1] / d[:, 1], np.inf)
+        t_wall = np.where(d[:, 0] < 0, -o[:, 0] / d[:, 0], np.inf)
+    t_floor = np.where((o[:, 0] + t_floor * d[:, 0]) >= 0, t_floor, np.inf)
+    t_wall = np.where(((o[:, 1] + t_wall * d[:, 1]) <= 2.0) & with_wall, t_wall, np.inf)
+    wall = t_wall < t_floor
+    t = np.minimum(t_floor, t_wall)
+    pos = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+    nrm = np.where(wall[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    h, w = cam.height, cam.width
+    return (jnp.asarray(pos.reshape(h, w, 3), jnp.float32), jnp.asarray(nrm.reshape(h, w, 3), jnp.float32),
+            jnp.asarray(np.isfinite(t).reshape(h, w)), pos, wall)
 
 
 def test_ssao_and_reference_darken_the_corner(key):
     """A floor meeting a wall, seen from above: both AO estimates are darker at the foot of the wall than
-    out on the floor, and SSAO leaves an open plane almost unoccluded."""
-    from dmf.tracers import Tracer, trace
-
+    out on the floor, and SSAO leaves an open plane unoccluded."""
     exact = _floor_and_wall()
     cam = look_at((0.8, 1.2, 0.0), (0.5, 0.0, 0.0), up=(0.0, 0.0, -1.0), fov_degrees=60.0, width=32)
-    views = ao.ao_images(_corner_field(), None, exact, cam, ao.AOConstants(1.5, 0.3, 0.01), key, samples=128,
-                         ssao_radius=0.3)
-    mask = views["mask"]
-    assert mask.mean() > 0.9
-    x = views["reference_position"][..., 0]
-    near, far = mask & (x < 0.15) & (x > 0.0), mask & (x > 0.7)
+    pos, nrm, hit, pos_np, wall = _corner_gbuffer(cam)
+    assert bool(jnp.all(hit))
+    ss = np.asarray(ao.ssao(pos, nrm, hit, cam, key, radius=0.3)).reshape(-1)
+    _, _, face = exact.unsigned_distance(pos_np)
+    ref = ao.reference_ao(exact, pos_np, face, samples=128)
+    x = pos_np[:, 0]
+    near, far = ~wall & (x < 0.15), ~wall & (x > 0.7)
     assert near.sum() > 5 and far.sum() > 5
-    for k in ("ssao", "reference"):
-        assert views[k][near].mean() < views[k][far].mean() - 0.1, k
-    assert np.all((views["ssao"] >= 0) & (views["ssao"] <= 1))
-    # An open plane: SSAO ≈ 1 away from the image border.
-    plane = field_from_functions("plane", lambda x: x[..., 1])
-    cam2 = look_at((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), fov_degrees=60.0, width=16)
-    from dmf.camera import camera_rays
-
-    o, d = camera_rays(cam2)
-    res = trace(plane, None, o, d, Tracer("sphere", t_max=5.0))
-    ss = ao.ssao(res.position.reshape(16, 16, 3), res.normal.reshape(16, 16, 3), res.hit.reshape(16, 16), cam2, key)
-    assert float(jnp.min(ss)) > 0.95
+    for name, v in (("ssao", ss), ("reference", ref)):
+        assert v[near].mean() < v[far].mean() - 0.1, name
+        assert np.all((v >= 0) & (v <= 1)), name
+    # The floor alone: SSAO sees an open plane.
+    pos_f, nrm_f, hit_f, _, _ = _corner_gbuffer(cam, with_wall=False)
+    open_ss = ao.ssao(pos_f, nrm_f, hit_f, cam, key, radius=0.3)
+    assert float(jnp.min(open_ss)) > 0.95
 
 
 def test_metrics_and_view_consistency(key):

@@ -154,8 +154,9 @@ def run_render(args, model_dir) -> int:
         row = {k: ao.image_metrics(v[k], v["reference"], v["mask"]) for k in methods}
         row["camera"] = cam.as_dict()
         metrics["views"].append(row)
-    # Same surface points in both views: within a pixel footprint at the framing distance.
-    tol = 2.0 * distance * float(cameras[0].tan_half_fov) / args.res
+    # Same surface points in both views: within half a pixel footprint at the framing distance, so that the
+    # nearest-pixel lookup adds little spatial mismatch to the view dependence being measured.
+    tol = 0.5 * 2.0 * distance * float(cameras[0].tan_half_fov) / args.res
     metrics["view_consistency"] = {}
     for k in methods + ["reference"]:
         pos_key = "reference_position" if k in ("reference", "mfao_exact") else "position"
