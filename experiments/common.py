@@ -101,13 +101,14 @@ def builtin_mesh(name: str, directory: pathlib.Path) -> pathlib.Path:
 
 def resolve_scenes(entries: Sequence[str] | None, known: dict[str, str], default: Sequence[str], *,
                    quick_fallback: Sequence[str] = (), builtin_dir: pathlib.Path | None = None,
-                   base: pathlib.Path = MESHES, suffixes=(".ply", ".obj", ".off", ".stl"),
+                   base: pathlib.Path | None = None, suffixes=(".ply", ".obj", ".off", ".stl"),
                    analytic: Sequence[str] = ()) -> list[SceneSpec]:
     """Scene names (keys of `known`: file names under `base`, or `analytic` names) or paths → SceneSpecs.
 
     A known scene whose file is missing (../shared absent) is skipped with a message; if nothing is left,
     the `quick_fallback` built-in meshes are used (quick mode) or the run stops with one line. A bad entry
     (neither a known name nor an existing file of the right kind) is a `DmfInputError`."""
+    base = MESHES if base is None else base
     names = list(default) if entries is None else list(entries)
     specs: list[SceneSpec] = []
     skipped: list[str] = []

@@ -32,6 +32,11 @@ def settings(quick: bool) -> dict:
     return {"preset": "default", "resolution": 160, "samples": 256, "calibration_points": 4096}
 
 
+def _nanmean(values) -> float:
+    v = np.asarray(values, np.float64)
+    return float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else float("nan")
+
+
 def run_scene(spec, args, cfg) -> tuple[dict, list]:
     import jax
 
@@ -76,7 +81,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, list]:
         pos_key, hit_key = ("reference_position", "mask") if k == "reference" else ("position", "mask")
         consistency[k] = ao.view_consistency(views[0][k], views[0][pos_key], views[0][hit_key], views[1][k],
                                              views[1][pos_key], views[1][hit_key], cameras[1], tol)
-    mean = {k: {m: float(np.nanmean([r[k][m] for r in per_view])) for m in ("mae", "ssim", "pearson")}
+    mean = {k: {m: _nanmean([r[k][m] for r in per_view]) for m in ("mae", "ssim", "pearson")}
             for k in METHODS}
     row = {"metrics": mean, "views": per_view, "view_consistency": consistency, "tolerance": tol,
            "constants": {"calibrated": constants.as_dict(), "release": ao.RELEASE_CONSTANTS.as_dict()},

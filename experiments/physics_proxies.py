@@ -4,7 +4,7 @@
 
 Scenes: 3D meshes (default bunny = bunny_20k, armadillo = armadillo_20k) and 2D silhouettes (default
 maple and octopus from ../shared/shapes2d); a .png path is a 2D scene, any other path a mesh. For each:
-train the preset (cached), draw N interior points of the learned solid (emcee), map each to its learned
+train the preset (cached), draw N uniform points inside the exact solid (rejection), map each to its learned
 medial sphere (one evaluation), and pick K spheres by eq. 12 (`dmf.proxies`), shrunk to lie inside the
 exact shape. Baselines (`dmf.proxies`): K random learned spheres; eq. 12 on the *exact* medial spheres
 (3D); voxel occupancy grids (one float per cell); the oriented bounding box (3D, 10 floats).
@@ -36,7 +36,7 @@ REFERENCE_EXACT = {16: (2.87, 3.84), 64: (0.97, 1.19), 256: (0.23, 0.21)}
 
 def settings(quick: bool) -> dict:
     if quick:
-        return {"preset": "quick", "points": 1024, "eval_points": 20000, "spheres": [4, 16, 64],
+        return {"preset": "quick", "points": 512, "eval_points": 10000, "spheres": [8, 32],
                 "voxels3d": [4, 8], "voxels2d": [8, 16], "render": 48}
     return {"preset": "default", "points": 8192, "eval_points": 200000, "spheres": [8, 16, 32, 64, 128, 256],
             "voxels3d": [4, 6, 8, 12, 16], "voxels2d": [4, 8, 16, 32], "render": 192}
@@ -80,6 +80,23 @@ def resolve(args) -> list:
     return specs
 
 
+def interior_points(exact_sdf, n: int, lo, hi, seed: int) -> np.ndarray:
+    """n points uniform in the exact solid, by rejection from the box.
+
+    Eq. 12 places its N points "throughout the volume"; the exact volume keeps the candidates independent of
+    how well the learned Φ has converged (a poor learned Φ still decides the spheres through M and ∇Φ)."""
+    rng = np.random.default_rng(seed)
+    got, total = [], 0
+    for _ in range(64):
+        x = rng.uniform(lo, hi, (max(4 * n, 1024), lo.shape[0]))
+        x = x[exact_sdf(x) < 0]
+        got.append(x)
+        total += len(x)
+        if total >= n:
+            return np.concatenate(got)[:n]
+    raise common.DmfInputError(f"only {total} interior points found in the box; is the shape closed?")
+
+
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     from dmf import proxies, train
 
@@ -88,12 +105,11 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)
     params = model.params
-    sdf_fn, medial_fn = proxies.network_functions(params)
+    _, net_field = proxies.network_functions(params)
     lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))
     margin = 0.05 * float(np.max(hi - lo))
-    common.say(f"{NAME}: {spec.name}: {cfg['points']} interior points (emcee)")
-    points = proxies.interior_points(sdf_fn, cfg["points"], lo - margin, hi + margin, args.seed)
-    centers, radii = proxies.learned_candidates(medial_fn, params, points.astype(np.float32))
+    points = interior_points(geometry.signed_distance, cfg["points"], lo - margin, hi + margin, args.seed)
+    centers, radii = proxies.learned_candidates(net_field, params, points.astype(np.float32))
     q, diag = proxies.evaluation_points(lo, hi, cfg["eval_points"], args.seed + 1)
     phi_exact = geometry.signed_distance(q)
     exact_sdf = geometry.signed_distance
@@ -106,16 +122,16 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     exact_candidates = None
     if dim == 3:
         methods["furthest (exact M)"] = []
-        inside = exact_sdf(points) < 0
-        exact_candidates = proxies.exact_candidates(geometry.exact, points[inside])
+        # Every candidate point is inside the exact solid already (rejection sampling).
+        exact_candidates = (points,) + tuple(proxies.exact_candidates(geometry.exact, points))
     for k in common.progress(cfg["spheres"], f"{spec.name} sphere counts"):
-        for label, cand, selection in (("furthest (learned M)", (centers, radii), "furthest"),
-                                       ("random (learned M)", (centers, radii), "random"),
+        for label, cand, selection in (("furthest (learned M)", (points, centers, radii), "furthest"),
+                                       ("random (learned M)", (points, centers, radii), "random"),
                                        ("furthest (exact M)", exact_candidates, "furthest")):
             if label not in methods:
                 continue
             try:
-                s = proxies.select_proxies(cand[0], cand[1], k, selection, args.seed, inside_sdf=exact_sdf)
+                s = proxies.select_proxies(*cand, k, selection, args.seed, inside_sdf=exact_sdf)
             except common.DmfInputError as e:
                 common.say(f"{NAME}: {spec.name}: {label} K={k}: {e}")
                 continue
@@ -193,8 +209,10 @@ def render_proxies(spec, extra, cfg, out) -> None:
     c, r = jnp.asarray(s.centers, jnp.float32), jnp.asarray(s.radii, jnp.float32)
 
     def union_sdf(x):
-        d = jnp.sqrt(jnp.maximum(jnp.sum((x[..., None, :] - c) ** 2, axis=-1), 1e-30))
-        return jnp.min(d - r, axis=-1)
+        lead = (1,) * (x.ndim - 1)
+        diff = x[..., None, :] - c.reshape(lead + c.shape)
+        d = jnp.sqrt(jnp.maximum(jnp.sum(diff ** 2, axis=-1), 1e-30))
+        return jnp.min(d - r.reshape(lead + r.shape), axis=-1)
 
     g = extra["geometry"]
     bounds = (g.lo, g.hi)
