@@ -1,8 +1,10 @@
-"""`dmf demo`: the main job on a built-in shape, with no file argument.
+"""`dmf demo`: the main job, end to end on a built-in shape, with no file argument.
 
-A posed torus mesh (built in code) is the source. The demo computes its exact fields on a slice
-through the tube — signed distance, medial field and backface distance — checks them against the
-torus's closed forms, writes the slice as EXR (channels by name) with a PNG figure, and prints a summary.
+1. Ground truth: the exact fields of a torus mesh built in code (signed distance, medial field, backface
+   distance) on a slice through its tube, checked against the torus's closed forms (slice.exr, slice.png).
+2. Training: `dmf train` with the quick preset on that mesh (model/).
+3. Rendering: `dmf render` with sphere tracing and with medial sphere tracing (EXR + PNG preview + stats),
+   then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
 """
 from __future__ import annotations
 
@@ -14,12 +16,20 @@ import numpy as np
 from dmf.atomic import atomic_path, save_json
 
 MAJOR, MINOR = 1.0, 0.35
+# The quick preset, with a short LBFGS phase after SGD: 600 SGD steps alone leave the tiny net without a
+# clean zero set (sdf_mae_near 0.036, no hits), 200 + 400 LBFGS reach 0.0037 on this torus.
+DEMO_STEPS = 200
+DEMO_LBFGS_STEPS = 400
+VIEW = ("30", "35", "1.7")
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on a built-in shape (no arguments needed)")
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--res", type=int, default=96, help="slice resolution (default 96)")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"SGD steps (default {DEMO_STEPS})")
+    p.add_argument("--lbfgs-steps", type=int, default=DEMO_LBFGS_STEPS, help=f"LBFGS steps after SGD (default {DEMO_LBFGS_STEPS})")
+    p.add_argument("--render-res", type=int, default=160, help="render resolution (default 160²)")
     p.set_defaults(func=run)
 
 
@@ -45,6 +55,108 @@ def closed_form_torus(x: np.ndarray):
 
 
 def run(args) -> int:
+    from dmf.errors import DmfInputError
+
+    if args.steps < 0 or args.lbfgs_steps < 0 or args.steps + args.lbfgs_steps < 1:
+        raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
+    if not 16 <= args.render_res <= 4096:
+        raise DmfInputError(f"--render-res must be within 16..4096, got {args.render_res}")
+    t_start = time.perf_counter()
+    out = pathlib.Path(args.out)
+    ground_truth = exact_fields_slice(args, out)
+    train_and_render(args, out, ground_truth, t_start)
+    return 0
+
+
+def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float) -> None:
+    import json
+
+    import trimesh
+
+    from dmf.cli import main as cli
+    from dmf.exr import read_exr
+
+    mesh = builtin_torus()
+    mesh_path = out / "torus.ply"
+    with atomic_path(mesh_path, suffix=".ply") as tmp:
+        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
+    model = out / "model"
+    print(f"\n[2/3] training the quick preset on {mesh_path} ({args.steps} SGD + {args.lbfgs_steps} LBFGS steps)")
+    t0 = time.perf_counter()
+    _check(cli(["train", str(mesh_path), "--preset", "quick", "--steps", str(args.steps),
+                "--lbfgs-steps", str(args.lbfgs_steps), "--out", str(model), "--no-resume"]), "train")
+    t_train = time.perf_counter() - t0
+    print("[3/3] rendering with sphere tracing and medial sphere tracing")
+    images, stats = {}, {}
+    for tracer in ("sphere", "medial"):
+        exr = out / f"render_{tracer}.exr"
+        _check(cli(["render", "--model", str(model), "--tracer", tracer, "--res", str(args.render_res),
+                    "--view", *VIEW, "--out", str(exr), "--stats", str(out / f"render_{tracer}.json"),
+                    "--preview", str(out / f"render_{tracer}.png")]), "render")
+        images[tracer], _ = read_exr(exr)
+        stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
+    comparison = compare_tracers(images["sphere"], images["medial"])
+    summary = {"ground_truth": ground_truth, "train_seconds": t_train, "tracers": comparison,
+               "render_stats": stats, "total_seconds": time.perf_counter() - t_start}
+    _plot_iterations(out / "iterations.png", images["sphere"], images["medial"], comparison)
+    save_json(out / "summary.json", summary)
+    s, m = comparison["sphere"], comparison["medial"]
+    print("\n  tracer   mean iterations (hit pixels)  (all pixels)")
+    print(f"  sphere   {s['mean_iterations_hit']:8.2f}                  {s['mean_iterations_all']:8.2f}")
+    print(f"  medial   {m['mean_iterations_hit']:8.2f}                  {m['mean_iterations_all']:8.2f}")
+    print(f"  medial / sphere = {comparison['ratio_hit']:.2f} on hit pixels; depth agreement "
+          f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3)")
+    print(f"  wrote {out}/render_sphere.exr, render_medial.exr, iterations.png, summary.json "
+          f"({summary['total_seconds']:.0f} s in all)")
+
+
+def _check(rc: int, what: str) -> None:
+    if rc != 0:
+        from dmf.errors import DmfInputError
+
+        raise DmfInputError(f"demo: dmf {what} failed with exit code {rc}")
+
+
+def compare_tracers(sphere: dict, medial: dict) -> dict:
+    """Iterations of both tracers and their depth agreement, from EXR channels looked up by name."""
+    out = {}
+    for name, img in (("sphere", sphere), ("medial", medial)):
+        hit = img["trace.hit"] > 0.5
+        it = img["trace.iterations"]
+        out[name] = {"mean_iterations_hit": float(it[hit].mean()) if hit.any() else float("nan"),
+                     "mean_iterations_all": float(it.mean()), "hit_fraction": float(hit.mean())}
+    hs, hm = sphere["trace.hit"] > 0.5, medial["trace.hit"] > 0.5
+    both_hit = hs & hm
+    close = np.zeros_like(hs)
+    close[both_hit] = np.abs(sphere["Z"][both_hit] - medial["Z"][both_hit]) <= 1e-3 * max(1.0, float(np.max(sphere["Z"][hs], initial=1.0)))
+    out["depth_agreement"] = float(np.mean((~hs & ~hm) | close))
+    out["ratio_hit"] = out["medial"]["mean_iterations_hit"] / out["sphere"]["mean_iterations_hit"]
+    return out
+
+
+def _plot_iterations(path, sphere, medial, comparison):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vmax = float(max(np.percentile(sphere["trace.iterations"], 99), 1))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4), constrained_layout=True)
+    rgb = np.stack([medial["R"], medial["G"], medial["B"]], axis=-1)
+    axes[0].imshow(np.clip(rgb, 0, 1) ** (1 / 2.2))
+    axes[0].set_title("medial sphere tracing (shaded)")
+    for ax, img, name in ((axes[1], sphere, "sphere"), (axes[2], medial, "medial")):
+        im = ax.imshow(img["trace.iterations"], cmap="magma", vmin=0, vmax=vmax)
+        ax.set_title(f"{name} tracing: {comparison[name]['mean_iterations_hit']:.1f} iterations/hit pixel")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    for ax in axes:
+        ax.set_axis_off()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def exact_fields_slice(args, out: pathlib.Path) -> dict:
     from tqdm import tqdm
 
     from dmf.errors import DmfInputError
@@ -53,7 +165,6 @@ def run(args) -> int:
 
     if args.res < 8 or args.res > 2048:
         raise DmfInputError(f"--res must be within 8..2048, got {args.res}")
-    out = pathlib.Path(args.out)
     mesh = builtin_torus()
     exact = ExactMesh(mesh)
     # The x-z half-plane slice cuts the tube in two discs: interior, hole and outside are all on it.
@@ -96,15 +207,14 @@ def run(args) -> int:
         metadata={"source": summary["shape"], "slice": "y=0", "note": "medial = -1 where the spoke is unbounded"},
     )
     _plot(out / "slice.png", X, Z, img(sdf), img(medial), img(bdf))
-    save_json(out / "summary.json", summary)
-    print(f"dmf demo: exact fields of a {summary['shape']} on a {X.shape[1]}x{X.shape[0]} slice")
+    print(f"[1/3] dmf demo: exact fields of a {summary['shape']} on a {X.shape[1]}x{X.shape[0]} slice")
     print(f"  sdf max error vs closed form      {summary['sdf_max_error_vs_closed_form']:.2e}")
     print(f"  interior M p95 error (M⁻ = r)      {summary['medial_inner_p95_error']:.2e}")
     print(f"  exterior M median error (to axis)  {summary['medial_outer_median_error_steep_spokes']:.2e}")
     print(f"  BDF = SDF inside, BDF >= SDF outside: {summary['bdf_eq_sdf_inside'] and summary['bdf_ge_sdf_outside']}")
     print(f"  times: sdf {t_sdf:.2f}s, medial {t_medial:.2f}s, bdf {t_bdf:.2f}s")
-    print(f"  wrote {out / 'slice.exr'}, {out / 'slice.png'}, {out / 'summary.json'}")
-    return 0
+    print(f"  wrote {out / 'slice.exr'}, {out / 'slice.png'}")
+    return summary
 
 
 def _plot(path, X, Z, sdf, medial, bdf):
