@@ -258,19 +258,21 @@ def run(args) -> int:
     default = ["spheres", "bunny"] if args.quick else list(ANALYTIC) + list(MESH_SCENES)
     specs = common.resolve_scenes(args.scenes, known, default, analytic=ANALYTIC,
                                   builtin_dir=args.models / "builtin")
-    results = {"scenes": {}, "settings": cfg}
+    results = {"scenes": {}, "settings": cfg,
+               "paper": {f"{k[0]}_cap{k[1]}": {"noshadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[0])),
+                                               "shadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[1]))}
+                         for k, v in PAPER.items()}}
     for spec in specs:
         common.say(f"{NAME}: {spec.name}")
         row = run_scene(spec, cfg, args)
         results["scenes"][spec.name] = row
-        e = row["table"]["cap1000_noshadows"]
+        e = row["table"][f"cap{max(cfg['caps'])}_noshadows"]
         common.say(f"{NAME}: {spec.name}: ST {e['ST']['seconds'] * 1e3:.1f} ms, BDF {e['BDF']['time_percent']:.0f}% "
-                   f"time, {e['BDF']['iterations_percent']:.0f}% iterations (cap 1000, no shadows)")
-    results["paper"] = {f"{k[0]}_cap{k[1]}": {"noshadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[0])),
-                                               "shadows": dict(zip(("ST_s", "RT_%", "ET_%", "BDF_%"), v[1]))}
-                        for k, v in PAPER.items()}
-    plot(results, args.out)
-    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+                   f"time, {e['BDF']['iterations_percent']:.0f}% iterations (cap {max(cfg['caps'])}, no shadows)")
+        # Written after every scene, so a long default run leaves its finished rows if it is stopped.
+        results["complete"] = spec == specs[-1]
+        plot(results, args.out)
+        common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
     common.say(f"{NAME}: wrote {args.out}/results.json, results.md, bdf_table.png and renders/")
     return 0
 

@@ -192,7 +192,10 @@ def run(args) -> int:
                                       builtin_dir=args.models / "builtin")
     else:
         specs = common.resolve_scenes(args.scenes, SCENES, list(SCENES), builtin_dir=args.models / "builtin")
-    results, first = {"scenes": {}, "settings": cfg}, {}
+    results = {"scenes": {}, "settings": cfg,
+               "paper": {k: {"sphere": {"mean": v[0][0], "min": v[0][1], "max": v[0][2]},
+                             "medial": {"mean": v[1][0], "min": v[1][1], "max": v[1][2]}} for k, v in PAPER.items()}}
+    first = {}
     for spec in specs:
         common.say(f"{NAME}: {spec.name} ({spec.path})")
         row, images = run_scene(spec, args, cfg)
@@ -201,10 +204,10 @@ def run(args) -> int:
         common.say(f"{NAME}: {spec.name}: sphere {row['sphere']['mean']:.2f}, medial {row['medial']['mean']:.2f}, "
                    f"ratio {row['ratio']:.3f}, depth agreement {row['depth_agreement']:.4f}, "
                    f"tunnelling {100 * row['tunnelling']:.3f}%")
-    results["paper"] = {k: {"sphere": {"mean": v[0][0], "min": v[0][1], "max": v[0][2]},
-                            "medial": {"mean": v[1][0], "min": v[1][1], "max": v[1][2]}} for k, v in PAPER.items()}
-    plot(results, first, args.out)
-    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+        # Written after every scene, so a long default run leaves its finished rows if it is stopped.
+        results["complete"] = spec == specs[-1]
+        plot(results, first, args.out)
+        common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
     common.say(f"{NAME}: wrote {args.out}/results.json, results.md, tracing_iterations.png and renders/")
     return 0
 
