@@ -326,7 +326,7 @@ def ao_images(field, params, exact, camera, constants: AOConstants, key, samples
     return out
 
 
-CALIBRATION_EPSILONS = (0.0025, 0.005, 0.01, 0.02, 0.04)
+CALIBRATION_EPSILONS = (0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.12)
 
 
 def calibrate(medial_at: "callable", points: np.ndarray, normals: np.ndarray, reference: np.ndarray,

@@ -103,7 +103,7 @@ def _figure(path, views, metrics):
     for i, v in enumerate(views):
         for j, k in enumerate(names):
             ax = axes[i, j]
-            ax.imshow(np.where(v["mask"], v[k], 1.0), cmap="gray", vmin=0, vmax=1)
+            ax.imshow(np.where(v["mask"], v[k], 0.15), cmap="gray", vmin=0, vmax=1)  # dark background: AO is mostly near 1
             title = k
             m = metrics["views"][i].get(k)
             if m is not None and k != "reference":
