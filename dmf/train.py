@@ -132,9 +132,9 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
                                   width=32, depth=2, head_width=16, head_depth=1),
             weights=LossWeights(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0,
                                 inscription=50.0, curvature=0.0),
-            # PolyakSGD: one value-and-gradient per step and a third of ArmijoSGD's compile time, which is
-            # what the tests pay for; it trains this tiny net well enough (loss ÷13 in 300 steps on a sphere).
-            solver="polyak", learning_rate=1e-2,
+            # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
+            # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
+            solver="armijo", learning_rate=1e-2,
             steps=100, surface_batch=256, volume_batch=256, medial_batch=128,
             pool_surface=4096, pool_volume=4096, pool_medial=1024,
             noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, checkpoint_every=25,

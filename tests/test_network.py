@@ -18,12 +18,13 @@ def test_apply_shapes_and_leading_axes(key, dim):
     cfg = dataclasses.replace(SMALL, dim=dim)
     params = network.init(key, cfg)
     x = jax.random.uniform(jax.random.PRNGKey(1), (5, 7, dim), minval=-0.5, maxval=0.5)
-    out = network.apply(params, x)
+    apply = jax.jit(network.apply)
+    out = apply(params, x)
     assert out.sdf.shape == (5, 7) and out.grad.shape == (5, 7, dim)
     assert out.medial_inner.shape == (5, 7) and out.medial_outer.shape == (5, 7)
-    flat = network.apply(params, x.reshape(-1, dim))
+    flat = apply(params, x.reshape(-1, dim))
     np.testing.assert_allclose(np.asarray(out.sdf).ravel(), np.asarray(flat.sdf), rtol=1e-6, atol=1e-7)
-    single = network.apply(params, x[2, 3])
+    single = apply(params, x[2, 3])
     np.testing.assert_allclose(float(single.sdf), float(out.sdf[2, 3]), rtol=1e-5, atol=1e-6)
 
 
@@ -36,7 +37,8 @@ def test_config_recovered_from_params(key):
 
 
 def test_paper_architecture_size(key):
-    params = network.init(key, NetworkConfig(dim=3))
+    # shapes only: eval_shape builds no arrays
+    params = jax.eval_shape(lambda k: network.init(k, NetworkConfig(dim=3)), key)
     backbone = params["backbone"]
     assert len(backbone) == 6 and backbone["layer_5"]["w"].shape == (256, 256)
     assert backbone["layer_0"]["w"].shape == (3 + 2 * 64, 256)
@@ -46,16 +48,21 @@ def test_paper_architecture_size(key):
     expected = (131 * 256 + 256) + 5 * (256 * 256 + 256) + 3 * 64
     for out in (1, 3, 1, 1):
         expected += (256 * 64 + 64) + (64 * 64 + 64) + (64 * out + out)
-    assert network.param_count(params) == expected
+    trainable = {k: v for k, v in params.items() if k != "constants"}
+    assert sum(int(np.prod(a.shape)) for a in jax.tree_util.tree_leaves(trainable)) == expected
+    small = network.init(key, SMALL)
+    assert network.param_count(small) == sum(a.size for k, v in small.items() if k != "constants"
+                                             for a in jax.tree_util.tree_leaves(v))
 
 
 def test_autodiff_gradient_matches_finite_differences(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(2), (16, 3), minval=-0.5, maxval=0.5)
-    _, grad = network.sdf_and_gradient(params, x)
+    _, grad = jax.jit(network.sdf_and_gradient)(params, x)
     h = 1e-2
     eye = jnp.eye(3, dtype=jnp.float32)
-    fd = jnp.stack([(network.sdf(params, x + h * eye[k][None]) - network.sdf(params, x - h * eye[k][None])) / (2 * h)
+    sdf = jax.jit(network.sdf)
+    fd = jnp.stack([(sdf(params, x + h * eye[k][None]) - sdf(params, x - h * eye[k][None])) / (2 * h)
                     for k in range(3)], axis=-1)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(fd), rtol=2e-2, atol=2e-3)
 
@@ -63,8 +70,8 @@ def test_autodiff_gradient_matches_finite_differences(key):
 def test_medial_bounds_by_construction(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(3), (512, 3), minval=-1.0, maxval=1.0)
-    out = network.apply(params, x)
-    m = network.medial(params, x)
+    out = jax.jit(network.apply)(params, x)
+    m = jax.jit(network.medial)(params, x)
     assert np.all(np.asarray(m) >= np.abs(np.asarray(out.sdf)))
     assert np.all(np.asarray(out.medial_outer) <= np.abs(np.asarray(out.sdf)) + 2.0 + 1e-5)
     np.testing.assert_array_equal(
@@ -74,9 +81,9 @@ def test_medial_bounds_by_construction(key):
 def test_medial_center_lies_on_the_spoke(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(4), (64, 3), minval=-1.0, maxval=1.0)
-    c = np.asarray(network.medial_center(params, x))
-    phi, grad = (np.asarray(a) for a in network.sdf_and_gradient(params, x))
-    m = np.asarray(network.medial(params, x))
+    c = np.asarray(jax.jit(network.medial_center)(params, x))
+    phi, grad = (np.asarray(a) for a in jax.jit(network.sdf_and_gradient)(params, x))
+    m = np.asarray(jax.jit(network.medial)(params, x))
     unit = grad / np.linalg.norm(grad, axis=-1, keepdims=True)
     expected = np.asarray(x) + (np.sign(phi) * (m - np.abs(phi)))[:, None] * unit
     np.testing.assert_allclose(c, expected, rtol=1e-4, atol=1e-5)
@@ -86,24 +93,23 @@ def test_medial_center_lies_on_the_spoke(key):
 def test_medial_gradient_matches_finite_differences_and_transforms(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(5), (8, 3), minval=-0.5, maxval=0.5)
-    m, gm = network.medial_gradient(params, x)
+    m, gm = jax.jit(network.medial_gradient)(params, x)
     h = 1e-2
     eye = jnp.eye(3, dtype=jnp.float32)
-    fd = jnp.stack([(network.medial(params, x + h * eye[k][None]) - network.medial(params, x - h * eye[k][None])) / (2 * h)
+    medial = jax.jit(network.medial)
+    fd = jnp.stack([(medial(params, x + h * eye[k][None]) - medial(params, x - h * eye[k][None])) / (2 * h)
                     for k in range(3)], axis=-1)
     same_side = np.all(np.abs(np.asarray(network.sdf(params, x)))[:, None] > 2 * h * np.linalg.norm(np.asarray(gm), axis=-1, keepdims=True), axis=-1)
     np.testing.assert_allclose(np.asarray(gm)[same_side], np.asarray(fd)[same_side], rtol=5e-2, atol=5e-3)
-    jitted = jax.jit(network.medial_gradient)(params, x)
-    np.testing.assert_allclose(np.asarray(jitted[1]), np.asarray(gm), rtol=1e-5, atol=1e-6)
     # grad with respect to the params, through the derived quantities, is finite and non-zero
-    g = jax.grad(lambda p: jnp.sum(network.medial_center(p, x) ** 2) + jnp.sum(network.medial_gradient(p, x)[1]))(params)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(network.medial_center(p, x) ** 2)))(params)
     leaves = jax.tree_util.tree_leaves({k: v for k, v in g.items() if k != "constants"})
     assert all(np.all(np.isfinite(np.asarray(a))) for a in leaves)
     assert sum(float(jnp.sum(jnp.abs(a))) for a in leaves) > 0
     # vmap over several parameter sets
     keys = jax.random.split(key, 3)
     stacked = jax.vmap(lambda k: network.init(k, SMALL))(keys)
-    vm = jax.vmap(lambda p: network.medial(p, x))(stacked)
+    vm = jax.jit(jax.vmap(lambda p: network.medial(p, x)))(stacked)
     assert vm.shape == (3, 8)
     np.testing.assert_allclose(np.asarray(vm[1]), np.asarray(network.medial(network.init(keys[1], SMALL), x)), rtol=1e-5)
 

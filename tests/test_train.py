@@ -83,7 +83,7 @@ def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
     ref = subprocess.Popen(cmd_a, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     victim = subprocess.Popen(cmd_b, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = tmp_path / "b" / "checkpoint.npz"
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # generous: a loaded shared CI machine compiles slowly
     while not checkpoint.exists() and victim.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
     victim.send_signal(signal.SIGKILL)
@@ -112,7 +112,10 @@ def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
               "orthogonality_rms", "chamfer", "timings"):
         assert k in metrics
     assert metrics["maximality_violation"] == 0.0  # M = |Φ| + softplus(·) by construction
-    assert metrics["sdf_mae_near"] < 0.1
+    # A tiny net after 200 steps: its zero set must be a sphere-like surface (Φ ≡ 0 or a diverged run has
+    # no zero crossing: chamfer = inf) and it must beat Φ ≡ 0 away from the surface.
+    assert metrics["chamfer"] < 0.1
+    assert metrics["sdf_mae_near"] < 0.06
 
 
 def test_cli_user_errors(tmp_path, capsys):
