@@ -67,3 +67,37 @@ def load_normalization(config_dict: dict):
     from dmf.mesh import Normalization
 
     return Normalization.from_dict(config_dict["normalization"])
+
+
+def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str, np.ndarray]:
+    """The trained field at points in *mesh* coordinates, in mesh units (for `dmf fields MODEL_DIR`).
+
+    Keys: sdf, grad (autodiff ∇Φ, unit-free), grad_head (the g head), medial (M), medial_inner,
+    medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates)."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmf import network
+
+    norm = load_normalization(config_dict)
+    x = norm.to_normalized(np.asarray(points, np.float64)).astype(np.float32)
+
+    @jax.jit
+    def fn(p):
+        out = network.apply(params, p)
+        phi, grad = network.sdf_and_gradient(params, p)
+        m = jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+        return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
+                "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
+
+    parts = []
+    for i in range(0, x.shape[0], chunk):
+        part = x[i:i + chunk]
+        pad = chunk - part.shape[0] if x.shape[0] > chunk else 0
+        padded = np.concatenate([part, np.repeat(part[-1:], pad, axis=0)]) if pad else part
+        parts.append({k: np.asarray(v)[: part.shape[0]] for k, v in fn(jnp.asarray(padded)).items()})
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    for k in ("sdf", "medial", "medial_inner", "medial_outer"):
+        out[k] = norm.length_to_mesh(out[k].astype(np.float64))
+    out["medial_center"] = norm.to_mesh(out["medial_center"].astype(np.float64))
+    return out

@@ -69,6 +69,15 @@ def test_checkpoint_and_model_roundtrip(tmp_path, key):
     x = jnp.full((2, 3), 0.1, jnp.float32)
     np.testing.assert_array_equal(np.asarray(network.apply(p2, x).sdf), np.asarray(network.apply(params, x).sdf))
     assert set(atomic.load_npz(tmp_path / "m" / "params.npz")) >= {"backbone/layer_0/w", "constants/exterior_cap"}
+    # fields at mesh-coordinate points: lengths scaled back by the normalisation
+    cfg = {"normalization": {"center": [1.0, 2.0, 3.0], "scale": 2.0}}
+    pts = np.array([[1.1, 2.0, 3.0], [0.8, 2.2, 2.9]])
+    f = model_io.fields_at(p2, cfg, pts)
+    xn = jnp.asarray((pts - np.array([1.0, 2.0, 3.0])) * 2.0, jnp.float32)
+    np.testing.assert_allclose(f["sdf"], np.asarray(network.apply(params, xn).sdf) / 2.0, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(f["medial"], np.asarray(network.medial(params, xn)) / 2.0, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(f["medial_center"], np.asarray(network.medial_center(params, xn)) / 2.0 + [1.0, 2.0, 3.0],
+                               rtol=1e-5, atol=1e-6)
 
 
 def _dmf(*args):
