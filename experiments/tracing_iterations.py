@@ -41,10 +41,16 @@ EPSILON = 1e-4
 MAX_ITERATIONS = 100
 
 
-def settings(quick: bool) -> dict:
-    if quick:
-        return {"preset": "quick", "views": 8, "resolution": 24}
-    return {"preset": "default", "views": 8, "resolution": 160}
+def settings(args) -> dict:
+    cfg = {"preset": "quick", "views": 8, "resolution": 24} if args.quick else \
+        {"preset": "default", "views": 8, "resolution": 160}
+    cfg["understep"] = 0.95
+    for key, value in (("views", args.views), ("resolution", args.res), ("understep", args.understep)):
+        if value is not None:
+            cfg[key] = value
+    if cfg["views"] < 8 or cfg["resolution"] < 8 or not 0 < cfg["understep"] <= 1:
+        raise common.DmfInputError("--views must be >= 8, --res >= 8 and --understep in (0, 1]")
+    return cfg
 
 
 def view_metrics(sphere: dict, medial: dict, exact_hit: np.ndarray, entered: np.ndarray) -> dict:
@@ -83,7 +89,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     centre = (lo + hi) / 2
     radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
     cameras, _, _ = common.framed_views((lo, hi), cfg["views"], cfg["resolution"])
-    tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=0.95)
+    tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=cfg["understep"])
                for k in ("sphere", "medial")}
     views, first_images = [], {}
     t_render = 0.0
@@ -149,7 +155,7 @@ def markdown(results: dict, cfg: dict) -> str:
     text = common.md_table(["scene", "ours ST", "ours medial", "ratio", "paper ST", "paper medial", "paper ratio",
                             "depth agreement", "tunnelling", "ST tunnelling", "target met"], rows)
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
-            f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep 0.95, "
+            f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "
             "mecha is mechanical1 (a stand-in; not comparable to the paper's mecha).\n")
 
@@ -186,7 +192,7 @@ def plot(results: dict, first: dict, out) -> None:
 
 def run(args) -> int:
     t0 = time.perf_counter()
-    cfg = settings(args.quick)
+    cfg = settings(args)
     if args.quick:
         specs = common.resolve_scenes(args.scenes, {**SCENES, **QUICK_SCENES}, ["bunny"], quick_fallback=["torus"],
                                       builtin_dir=args.models / "builtin")
@@ -215,6 +221,10 @@ def run(args) -> int:
 def parser():
     p = common.experiment_parser(NAME, __doc__)
     p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    p.add_argument("--views", type=int, default=None, help="orbit views K (default 8, at least 8)")
+    p.add_argument("--res", type=int, default=None, help="image width and height (default 160; quick 24)")
+    p.add_argument("--understep", type=float, default=None,
+                   help="medial step factor (default 0.95, the release's; sphere tracing takes full steps)")
     return p
 
 
