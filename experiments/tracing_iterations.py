@@ -180,7 +180,8 @@ def plot(results: dict, first: dict, out) -> None:
     ax.set_title("sphere vs medial tracing (bars: min–max over views)", fontsize=9)
     name0 = names[0]
     imgs = first[name0]
-    vmax = max(float(imgs["sphere"]["iterations"].max()), 1.0)
+    # The 99th percentile: a few grazing rays at the cap would otherwise darken the whole map.
+    vmax = max(float(np.percentile(imgs["sphere"]["iterations"], 99)), 1.0)
     both = np.concatenate([imgs["sphere"]["iterations"], imgs["medial"]["iterations"]], axis=1)
     im = axes[1].imshow(both, cmap="magma", vmin=0, vmax=vmax)
     axes[1].set_title(f"{name0} view 0 iterations: sphere | medial", fontsize=9)
