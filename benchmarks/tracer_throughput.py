@@ -153,6 +153,39 @@ def fixed_step_baseline(field, params, origins, directions, steps: int, chunk: i
     return jax.lax.map(chunk_fn, (origins.reshape(k, chunk, 3), directions.reshape(k, chunk, 3))).reshape(n)
 
 
+def interleaved_ratio(args, rounds: int):
+    """Ours (sphere and medial marching through the lane pool) against the fixed 100-step baseline, timed
+    alternately round after round on the same network and rays, so that a shared machine's changing load hits
+    both alike; the median of the per-round ratios."""
+    from dmf.camera import camera_rays, orbit
+    from dmf.fields import field_from_network
+    from dmf.tracers import Tracer, march_queue
+
+    params, info = fitted_default_network() if not args.model else (None, None)
+    if args.model:
+        from dmf.model_io import load_model
+
+        params, _ = load_model(args.model)
+    field = field_from_network()
+    origins, directions = camera_rays(orbit(30.0, 20.0, 1.6, fov_degrees=40.0, width=args.res))
+    fns = {"baseline": _compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, args.chunk),
+                                 params, origins, directions)[0]}
+    for kind in ("sphere", "medial"):
+        tr = Tracer(kind, epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=args.lanes)
+        fns[kind] = _compiled(lambda p, o, d, tr=tr: march_queue(field, p, o, d, tr, tr.lanes), params, origins, directions)[0]
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            t, _ = _timed(lambda: f(params, origins, directions), 1)
+            times[k].append(t)
+    ratios = {k: [b / t for b, t in zip(times["baseline"], times[k])] for k in ("sphere", "medial")}
+    out = {"rays": int(origins.shape[0]), "times": times, "ratios": ratios,
+           "median_ratio": {k: float(np.median(v)) for k, v in ratios.items()}}
+    print(f"interleaved over {rounds} rounds at {args.res}²: baseline/sphere x{out['median_ratio']['sphere']:.2f}, "
+          f"baseline/medial x{out['median_ratio']['medial']:.2f} ({times})", file=sys.stderr)
+    return out
+
+
 def network_section(args, repeats):
     from dmf.camera import camera_rays, orbit
     from dmf.fields import field_from_network
@@ -298,12 +331,16 @@ def main(argv=None):
     p.add_argument("--grid-mesh", default="bunny_20k.ply")
     p.add_argument("--grid-res", type=int, default=256)
     p.add_argument("--subdivisions", type=int, default=2)
+    p.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
+                   help="also time sphere/medial against the baseline alternately for ROUNDS rounds")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     results = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "jax": jax.__version__,
                "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()}
     if not args.skip_network:
         results["network"] = network_section(args, args.repeats)
+    if args.interleave:
+        results["interleaved"] = interleaved_ratio(args, args.interleave)
     if args.grids:
         results["grids"] = grid_section(args, args.repeats)
     results["load_average_end"] = os.getloadavg()
