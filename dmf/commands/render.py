@@ -54,6 +54,9 @@ def add_source_arguments(p) -> None:
     p.add_argument("--epsilon", type=float, default=1e-4, help="hit threshold in field units (default 1e-4)")
     p.add_argument("--understep", type=float, default=0.95, help="medial tracer step factor (default 0.95)")
     p.add_argument("--chunk", type=int, default=65536, help="rays per jitted chunk (default 65536)")
+    p.add_argument("--ao", choices=("none", "mfao"), default="none",
+                   help="add an 'ao' channel/array: medial-field AO (MODEL_DIR/ao.json constants if present, "
+                        "else the release's)")
 
 
 def load_source(args, need_bdf: bool) -> Source:
@@ -154,6 +157,20 @@ def trace_in_chunks(source: Source, tracer, origins: np.ndarray, directions: np.
     return outputs, {"compile_s": compile_s, "run_s": run_s}
 
 
+def medial_field_ao(source: Source, args, positions: np.ndarray, normals: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """MFAO at the hit points (field units), 0 on misses; the model's calibrated constants when it has them."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmf.ambient_occlusion import RELEASE_CONSTANTS, load_constants, mfao_at
+
+    source.field.require("medial")
+    constants = load_constants(args.model)[0] if getattr(args, "model", None) else RELEASE_CONSTANTS
+    ao = jax.jit(mfao_at)(source.field, source.params, jnp.asarray(positions, jnp.float32),
+                          jnp.asarray(normals, jnp.float32), constants=constants)
+    return np.where(hit, np.asarray(ao).reshape(hit.shape), 0.0).astype(np.float32)
+
+
 # ---- dmf render --------------------------------------------------------------------------------------
 
 def register(sub) -> None:
@@ -188,7 +205,7 @@ def run(args) -> int:
     if len(view) not in (2, 3):
         raise DmfInputError("--view takes AZIMUTH ELEVATION [DISTANCE]")
     source = load_source(args, need_bdf=args.tracer == "backface")
-    if args.tracer == "medial":
+    if args.tracer == "medial" or args.ao == "mfao":
         source.field.require("medial")
     centre, auto_distance = framing_distance(source.bounds, args.fov)
     distance = float(view[2]) if len(view) == 3 else auto_distance
@@ -204,6 +221,9 @@ def run(args) -> int:
                                    desc=f"render {width}x{height} {args.tracer}")
     images = {k: v.reshape((height, width) + v.shape[1:]) for k, v in out.items()}
     hit = images["hit"]
+    ao = None
+    if args.ao == "mfao":
+        ao = medial_field_ao(source, args, out["position"], out["normal"], hit.reshape(-1)).reshape(hit.shape)
     # Z and P in the source's units.
     images["depth"] = np.where(hit, source.length_to_source(images["depth"]), np.inf).astype(np.float32)
     images["position"] = np.where(hit[..., None], source.to_source(images["position"]), 0.0).astype(np.float32)
@@ -217,7 +237,7 @@ def run(args) -> int:
     metadata = {"camera": camera.as_dict(), "tracer": dataclasses.asdict(tracer), "field": source.field.name,
                 "source": source.description, "shadows": bool(args.shadows), "dmf_version": __version__,
                 "units": "source (mesh units for --model/--mesh)"}
-    write_render_exr(args.out, images, metadata)
+    write_render_exr(args.out, images, metadata, ao=ao)
     if args.preview:
         write_preview_png(args.preview, images["rgb"], images["hit"].astype(np.float32))
     if args.stats:

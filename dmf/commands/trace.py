@@ -58,7 +58,7 @@ def run(args) -> int:
         raise DmfInputError(f"--out must be an .npz file, got {args.out}")
     origins, directions = load_rays(args.rays)
     source = load_source(args, need_bdf=args.tracer == "backface")
-    if args.tracer == "medial":
+    if args.tracer == "medial" or args.ao == "mfao":
         source.field.require("medial")
     o = source.to_field(origins)
     scale = float(source.normalization.length_to_normalized(1.0))
@@ -80,6 +80,10 @@ def run(args) -> int:
         "normal": out["normal"].astype(np.float64),
         "iterations": out["iterations"].astype(np.int32),
     }
+    if args.ao == "mfao":
+        from dmf.commands.render import medial_field_ao
+
+        result["ao"] = medial_field_ao(source, args, out["position"], out["normal"], hit).astype(np.float64)
     save_npz(args.out, result)
     print(f"dmf: {args.out}: {len(hit)} rays, hit {hit.mean():.3f}, mean iterations {out['iterations'].mean():.2f}, "
           f"compile {timings['compile_s']:.2f} s, run {timings['run_s']:.2f} s", file=sys.stderr)
