@@ -65,3 +65,26 @@ def test_fields_unknown_scene_is_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown scene" in err[0]
     assert not (tmp_path / "f.npz").exists()
+
+
+def test_fields_model_dir_in_mesh_units(tmp_path):
+    """`dmf fields MODEL_DIR`: the learned field at mesh points equals the network at the normalised points."""
+    import jax
+
+    from dmf import network
+    from dmf.mesh import Normalization
+    from dmf.model_io import save_model
+    from dmf.train import preset
+
+    params = network.init(jax.random.PRNGKey(0), preset("quick").network)
+    norm = Normalization(center=np.array([10.0, -2.0, 3.0]), scale=0.25)
+    save_model(tmp_path / "m", params, {"normalization": norm.as_dict(), "preset": "quick"})
+    p = np.random.default_rng(2).uniform(-4, 4, (50, 3)) + norm.center
+    np.save(tmp_path / "p.npy", p)
+    assert main(["fields", str(tmp_path / "m"), "--points", str(tmp_path / "p.npy"), "--out", str(tmp_path / "f.npz")]) == 0
+    out = load_npz(tmp_path / "f.npz")
+    assert set(out) >= {"sdf", "closest", "medial", "medial_center", "grad"} and "bdf" not in out
+    q = norm.to_normalized(p).astype(np.float32)
+    phi = np.asarray(network.sdf(params, q), np.float64)
+    np.testing.assert_allclose(out["sdf"], phi / norm.scale, rtol=1e-4, atol=1e-5)
+    assert np.all(out["medial"] >= np.abs(out["sdf"]) * (1 - 1e-5))

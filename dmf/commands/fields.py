@@ -64,6 +64,17 @@ def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool =
     }
 
 
+def model_fields(directory, points: np.ndarray) -> dict[str, np.ndarray]:
+    """A trained model's fields at mesh-coordinate points: the mesh keys (no bdf: networks have none) plus grad."""
+    from dmf.model_io import fields_at, load_model
+
+    params, config = load_model(directory)
+    out = fields_at(params, config, points)
+    unit = out["grad"] / np.maximum(np.linalg.norm(out["grad"], axis=1, keepdims=True), 1e-12)
+    out["closest"] = points - out["sdf"][:, None] * unit  # one Newton step onto the learned zero set
+    return out
+
+
 def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndarray]:
     """Closed-form fields of an analytic scene; medial is NaN where the scene has no closed form."""
     import warnings
@@ -102,8 +113,6 @@ def run(args) -> int:
         raise DmfInputError(f"--cap must be positive, got {args.cap}")
     src = pathlib.Path(args.source)
     if src.is_dir():
-        from dmf.model_fields import model_fields
-
         out = model_fields(src, points)
     elif src.suffix.lower() in MESH_SUFFIXES or src.exists():
         out = mesh_fields(str(src), points, args.cap)
