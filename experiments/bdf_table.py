@@ -183,8 +183,8 @@ def targets_met(row: dict) -> bool:
     return all(e["BDF"]["time_percent"] <= 80 and e["BDF"]["iterations_percent"] <= 70 for e in row["table"].values())
 
 
-def markdown(results: dict, cfg: dict) -> str:
-    out = []
+def _table_rows(results: dict, cfg: dict, st_cell, percent_key: str, last_cell) -> list[list]:
+    """One row per (scene, cap): ST's value and RT/ET/BDF as % of ST, shadows off then on, then `last_cell`."""
     rows = []
     for name, r in results["scenes"].items():
         for cap in cfg["caps"]:
@@ -194,28 +194,29 @@ def markdown(results: dict, cfg: dict) -> str:
                 if e is None:
                     cells += ["–"] * 4
                     continue
-                cells.append(f"{e['ST']['seconds']:.4f}")
-                cells += [f"{e[k]['time_percent']:.0f}%" for k in ("RT", "ET", "BDF")]
-            paper = PAPER.get((name, cap))
-            cells.append(" / ".join(f"{p[0]} {p[1]}% {p[2]}% {p[3]}%" for p in paper) if paper else "–")
+                cells.append(st_cell(e["ST"]))
+                cells += [f"{e[k][percent_key]:.0f}%" for k in ("RT", "ET", "BDF")]
+            cells.append(last_cell(name, cap, r))
             rows.append(cells)
+    return rows
+
+
+def markdown(results: dict, cfg: dict) -> str:
+    out = []
+
+    def paper_cell(name, cap, r):
+        paper = PAPER.get((name, cap))
+        return " / ".join(f"{p[0]} {p[1]}% {p[2]}% {p[3]}%" for p in paper) if paper else "–"
+
+    def agreement_cell(name, cap, r):
+        e = r["table"][f"cap{cap}_noshadows"]
+        return " ".join(f"{e[k]['agreement']:.4f}" for k in ("RT", "ET", "BDF"))
+
+    rows = _table_rows(results, cfg, lambda st: f"{st['seconds']:.4f}", "time_percent", paper_cell)
     out.append("### Time per frame: ST (s) and RT, ET, BDF as % of ST\n\n")
     out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
                                 "paper ST RT ET BDF (no shadows / shadows)"], rows))
-    rows = []
-    for name, r in results["scenes"].items():
-        for cap in cfg["caps"]:
-            cells = [r["label"], cap]
-            for shadows in ("noshadows", "shadows"):
-                e = r["table"].get(f"cap{cap}_{shadows}")
-                if e is None:
-                    cells += ["–"] * 4
-                    continue
-                cells.append(f"{e['ST']['iterations']:.2f}")
-                cells += [f"{e[k]['iterations_percent']:.0f}%" for k in ("RT", "ET", "BDF")]
-            e = r["table"][f"cap{cap}_noshadows"]
-            cells.append(" ".join(f"{e[k]['agreement']:.4f}" for k in ("RT", "ET", "BDF")))
-            rows.append(cells)
+    rows = _table_rows(results, cfg, lambda st: f"{st['iterations']:.2f}", "iterations_percent", agreement_cell)
     out.append("\n### Mean iterations per pixel: ST and RT, ET, BDF as % of ST\n\n")
     out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
                                 "agreement with ST (RT ET BDF)"], rows))
