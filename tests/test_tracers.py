@@ -240,7 +240,8 @@ def test_tracers_never_nan(origin, direction, mode, kind):
     assert 1 <= int(res.iterations[0]) <= 64
 
 
-finite = st.floats(-1e3, 1e3, allow_nan=False, width=32)
+# XLA on CPU flushes subnormals to zero, so a subnormal Φ would "step" 0 < |Φ|: not a tracer property.
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False, width=32)
 
 
 @settings(max_examples=200, deadline=None)
