@@ -22,22 +22,27 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def load_points(path: str, dim: int = 3) -> np.ndarray:
+def load_array(path: str, columns: int, what: str) -> np.ndarray:
+    """A non-empty, finite, numeric (N, columns) .npy as float64 (no pickles); DmfInputError otherwise."""
     path = pathlib.Path(path)
-    if not path.exists():
-        raise DmfInputError(f"points file not found: {path}")
+    if not path.is_file():
+        raise DmfInputError(f"{what} file not found: {path}")
     try:
-        pts = np.load(path, allow_pickle=False)
+        arr = np.load(path, allow_pickle=False)
     except Exception as e:
-        raise DmfInputError(f"cannot read points {path}: {str(e).splitlines()[0][:200]}") from None
-    if not isinstance(pts, np.ndarray) or pts.ndim != 2 or pts.shape[1] != dim:
-        raise DmfInputError(f"points {path} must be an (N, {dim}) array, got shape {getattr(pts, 'shape', '?')}")
-    if not np.issubdtype(pts.dtype, np.number):
-        raise DmfInputError(f"points {path} must be numeric, got dtype {pts.dtype}")
-    pts = pts.astype(np.float64)
-    if not np.all(np.isfinite(pts)):
-        raise DmfInputError(f"points {path} contain NaN or inf")
-    return pts
+        raise DmfInputError(f"cannot read {what} {path}: {str(e).splitlines()[0][:200]}") from None
+    if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] != columns or len(arr) == 0:
+        raise DmfInputError(f"{what} {path} must be a non-empty (N, {columns}) array, got shape {getattr(arr, 'shape', '?')}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise DmfInputError(f"{what} {path} must be numeric, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise DmfInputError(f"{what} {path} contain NaN or inf")
+    return arr
+
+
+def load_points(path: str, dim: int = 3) -> np.ndarray:
+    return load_array(path, dim, "points")
 
 
 def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool = True) -> dict[str, np.ndarray]:

@@ -8,7 +8,6 @@ is scaled back by 1/scale). O holds t (inf on a miss), hit, position (the point 
 """
 from __future__ import annotations
 
-import pathlib
 import sys
 
 import numpy as np
@@ -28,20 +27,9 @@ def register(sub) -> None:
 
 
 def load_rays(path: str) -> tuple[np.ndarray, np.ndarray]:
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DmfInputError(f"rays file not found: {path}")
-    try:
-        rays = np.load(path, allow_pickle=False)
-    except Exception as e:
-        raise DmfInputError(f"cannot read rays {path}: {str(e).splitlines()[0][:200]}") from None
-    if not isinstance(rays, np.ndarray) or rays.ndim != 2 or rays.shape[1] != 6 or len(rays) == 0:
-        raise DmfInputError(f"rays {path} must be a non-empty (N, 6) array, got shape {getattr(rays, 'shape', '?')}")
-    if not np.issubdtype(rays.dtype, np.number):
-        raise DmfInputError(f"rays {path} must be numeric, got dtype {rays.dtype}")
-    rays = rays.astype(np.float64)
-    if not np.all(np.isfinite(rays)):
-        raise DmfInputError(f"rays {path} contain NaN or inf")
+    from dmf.commands.fields import load_array
+
+    rays = load_array(path, 6, "rays")
     o, d = rays[:, :3], rays[:, 3:]
     norm = np.linalg.norm(d, axis=1)
     bad = np.abs(norm - 1.0) > 1e-3
