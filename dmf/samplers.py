@@ -101,8 +101,17 @@ def _moves(lo, hi):
     ]
 
 
-def _box_log_prior(x, lo, hi):
-    return np.where(np.all((x >= lo) & (x <= hi), axis=-1), 0.0, -np.inf)
+def _in_box_log_prob(log_density: Callable[[np.ndarray], np.ndarray], lo, hi):
+    """A vectorised emcee log-probability: −∞ outside the box; the field is evaluated only at points inside it."""
+
+    def log_prob(x):
+        inside = np.all((x >= lo) & (x <= hi), axis=-1)
+        out = np.full(x.shape[0], -np.inf)
+        if inside.any():
+            out[inside] = log_density(x[inside])
+        return out
+
+    return log_prob
 
 
 def emcee_inside_uniform(
@@ -129,13 +138,7 @@ def emcee_inside_uniform(
     lo = np.asarray(lo, np.float64)
     hi = np.asarray(hi, np.float64)
 
-    def log_prob(x):
-        lp = _box_log_prior(x, lo, hi)
-        ok = np.isfinite(lp)
-        out = np.full(x.shape[0], -np.inf)
-        if ok.any():
-            out[ok] = np.where(np.asarray(sdf_fn(x[ok])) < 0, 0.0, -np.inf)
-        return out
+    log_prob = _in_box_log_prob(lambda x: np.where(np.asarray(sdf_fn(x)) < 0, 0.0, -np.inf), lo, hi)
 
     rng = np.random.default_rng(seed)
     p0 = start[rng.choice(start.shape[0], walkers, replace=False)]
@@ -164,15 +167,12 @@ def emcee_near_medial(
     lo = np.asarray(lo, np.float64)
     hi = np.asarray(hi, np.float64)
 
-    def log_prob(x):
-        lp = _box_log_prior(x, lo, hi)
-        ok = np.isfinite(lp)
-        out = np.full(x.shape[0], -np.inf)
-        if ok.any():
-            phi, m = field_fn(x[ok])
-            excess = np.asarray(m) - np.abs(np.asarray(phi))
-            out[ok] = np.where(np.isfinite(excess), -np.maximum(excess, 0.0) / width, -np.inf)
-        return out
+    def near_axis(x):
+        phi, m = field_fn(x)
+        excess = np.asarray(m) - np.abs(np.asarray(phi))
+        return np.where(np.isfinite(excess), -np.maximum(excess, 0.0) / width, -np.inf)
+
+    log_prob = _in_box_log_prob(near_axis, lo, hi)
 
     rng = np.random.default_rng(seed)
     p0 = start[rng.choice(start.shape[0], walkers, replace=start.shape[0] < walkers)]
