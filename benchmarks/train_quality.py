@@ -1,10 +1,14 @@
 """Quality of the trained medial field on the DMF table's scenes, against the exact ground truth.
 
     python -m benchmarks.train_quality [--preset default] [--scenes bunny_20k ...] [--budget-s 600] [--out runs/bench]
+                                       [--models out/models]
 
 For each scene it runs `dmf train` (as a subprocess, so each scene's wall time is that of the command a user
 runs) then `dmf eval`, and prints one table row per scene plus the median over scenes. `--budget-s` stops
 the main phase of a run after that many seconds of wall time (used for the fixed-budget `paper` row).
+With `--models DIR` the models come from (or go into) the experiments' model cache instead, trained in
+this process by `experiments.common.trained_model`, so `python -m experiments.tracing_iterations` run
+afterwards reuses them; the wall time is then the one recorded when the cached model was trained.
 Quote the machine and its load (printed) with the figures.
 """
 from __future__ import annotations
@@ -45,6 +49,19 @@ def run_scene(scene: str, preset: str, out: pathlib.Path, steps: int | None, bud
             **{k: metrics[k] for k in COLUMNS}}
 
 
+def run_cached_scene(scene: str, preset: str, models: pathlib.Path, seed: int) -> dict:
+    from dmf.train import load_geometry
+    from experiments import common
+
+    mesh = MESHES / f"{scene}.ply"
+    model = common.trained_model(load_geometry(mesh), mesh, preset, models, seed, show_progress=False)
+    subprocess.run([sys.executable, "-m", "dmf.cli", "eval", str(model.directory)], check=True)
+    metrics = json.loads((model.directory / "eval.json").read_text())
+    trained = json.loads((model.directory / "metrics.json").read_text())
+    return {"scene": scene, "train_wall_s": trained.get("wall_s"), "steps": int(trained["final"].get("step", -1)),
+            "model": str(model.directory), **{k: metrics[k] for k in COLUMNS}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="default")
@@ -53,12 +70,16 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench")
+    ap.add_argument("--models", default=None, help="use (and fill) this experiments model cache")
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
     print(f"machine: {os.cpu_count()} CPUs; load before: {os.getloadavg()}", flush=True)
     rows = []
     for scene in args.scenes:
-        row = run_scene(scene, args.preset, out, args.steps, args.budget_s, args.seed)
+        if args.models:
+            row = run_cached_scene(scene, args.preset, pathlib.Path(args.models), args.seed)
+        else:
+            row = run_scene(scene, args.preset, out, args.steps, args.budget_s, args.seed)
         row["load_after"] = round(os.getloadavg()[0], 2)
         rows.append(row)
         print(json.dumps(row), flush=True)

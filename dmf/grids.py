@@ -46,9 +46,12 @@ GridParams = dict[str, Any]
 # ---- lookup -----------------------------------------------------------------------------------------
 
 def trilinear(values: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> jax.Array:
-    """Trilinear interpolation of corner samples `values` (n, n, n) at x (..., 3), clamped to the box."""
+    """Trilinear interpolation of corner samples `values` (n, n, n[, C]) at x (..., 3), clamped to the box.
+
+    With a trailing channel axis the result is (..., C): one index computation and one gather of C
+    contiguous floats per corner serve every channel."""
     # Explicit broadcasting: this runs on a single point (3,) under vmap and on batches (..., 3).
-    n = jnp.broadcast_to(jnp.array(values.shape, dtype=jnp.float32), x.shape)
+    n = jnp.broadcast_to(jnp.array(values.shape[:3], dtype=jnp.float32), x.shape)
     lo, hi = jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape)
     u = (x - lo) / (hi - lo) * (n - 1.0)
     u = jnp.clip(u, 0.0, n - 1.0)
@@ -57,6 +60,8 @@ def trilinear(values: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> 
     i = i0.astype(jnp.int32)
     ix, iy, iz = i[..., 0], i[..., 1], i[..., 2]
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    if values.ndim == 4:
+        fx, fy, fz = fx[..., None], fy[..., None], fz[..., None]
 
     def corner(dx, dy, dz):
         return values[ix + dx, iy + dy, iz + dz]
@@ -87,12 +92,27 @@ def grid_sdf(params: GridParams, x: jax.Array) -> jax.Array:
     return _outside_box_bound(params["sdf"], params["lo"], params["hi"], x)
 
 
+def stacked_bdf_sdf(grid: GridParams) -> jax.Array:
+    """The (n, n, n, 2) array [b, Φ] that `grid_bdf` reads (stored by `with_stacked_bdf`)."""
+    return grid["bdf_sdf"] if "bdf_sdf" in grid else jnp.stack([grid["bdf"], grid["sdf"]], axis=-1)
+
+
+def with_stacked_bdf(grid: GridParams) -> GridParams:
+    """The grid plus its stacked [b, Φ] corners, so that the BDF lookup is one gather per corner."""
+    return {**grid, "bdf_sdf": jnp.stack([grid["bdf"], grid["sdf"]], axis=-1)}
+
+
 def grid_bdf(params: GridParams, x: jax.Array) -> jax.Array:
-    # Outside the box b ≥ Φ, so the SDF bound is safe there and the BDF grid is only read inside.
+    # Outside the box b ≥ Φ, so the SDF bound is safe there and the BDF grid is only read inside. Both
+    # are needed at the same clamped point c, so one trilinear lookup of the stacked [b, Φ] serves both
+    # (two separate lookups made every BDF step cost about two SDF steps).
     lo, hi = jnp.broadcast_to(params["lo"], x.shape), jnp.broadcast_to(params["hi"], x.shape)
-    inside = jnp.all((x >= lo) & (x <= hi), axis=-1)
-    b = trilinear(params["bdf"], params["lo"], params["hi"], jnp.clip(x, lo, hi))
-    return jnp.where(inside, b, grid_sdf(params, x))
+    c = jnp.clip(x, lo, hi)
+    both = trilinear(stacked_bdf_sdf(params), params["lo"], params["hi"], c)
+    b, v = both[..., 0], both[..., 1]
+    d2 = jnp.sum((x - c) ** 2, axis=-1)
+    outside = d2 > 0
+    return jnp.where(outside, jnp.sqrt(jnp.where(outside, d2 + v * v, 1.0)), b)
 
 
 _GRID_FIELDS: dict = {}
@@ -330,10 +350,12 @@ def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: b
     if correct:
         grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress)
         info.update(cinfo)
+    if "bdf" in grid:
+        grid = with_stacked_bdf(grid)
     info["total_s"] = time.perf_counter() - t0
     return grid, info
 
 
 def with_bdf(grid: GridParams, key: str) -> GridParams:
     """The grid with grid[key] (e.g. 'bdf_raw') as its 'bdf' (only the arrays the field reads)."""
-    return {"sdf": grid["sdf"], "bdf": grid[key], "lo": grid["lo"], "hi": grid["hi"]}
+    return with_stacked_bdf({"sdf": grid["sdf"], "bdf": grid[key], "lo": grid["lo"], "hi": grid["hi"]})

@@ -94,12 +94,16 @@ def orthogonality(grad_m: jax.Array, grad_sdf: jax.Array, normalised: bool = Tru
 def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, relative_scale: float | None) -> jax.Array:
     """Masked squared error against the exact medial field.
 
-    With ``relative_scale`` s the error is divided by (target + s): exterior targets span [0, cap] (the
-    unbounded spokes sit at the cap), and an absolute error would let the few huge targets dominate —
-    FINDINGS measured a 0.23 exterior median that way."""
-    err = m_pred - m_target
+    With ``relative_scale`` s the error is taken in log space, log(pred + s) − log(target + s): exterior
+    targets span [0, cap] (the unbounded spokes sit at the cap), and an absolute error lets the few huge
+    targets dominate (FINDINGS measured a 0.23 exterior median that way). The error must be symmetric in
+    the ratio: dividing the error by (target + s) instead is minimised by shrinking every prediction
+    (overshooting a small target costs (pred/s)², undershooting a large one at most 1), which is what
+    kept M⁺ ≈ 0.1 everywhere on bunny_20k."""
     if relative_scale is not None:
-        err = err / (m_target + relative_scale)
+        err = jnp.log(m_pred + relative_scale) - jnp.log(m_target + relative_scale)
+    else:
+        err = m_pred - m_target
     w = mask.astype(err.dtype)
     return jnp.sum(w * err**2) / jnp.maximum(jnp.sum(w), 1.0)
 
@@ -121,7 +125,7 @@ class LossWeights:
     medial_inner: float = 0.0  # direct supervision of M⁻ by the exact field
     medial_outer: float = 0.0  # direct supervision of M⁺ (relative error, capped target)
     orthogonality_normalised: bool = True
-    outer_relative_scale: float = 0.05
+    outer_relative_scale: float = 0.3  # s of the log-space exterior error log((M + s)/(M* + s))
 
     def as_dict(self):
         return dataclasses.asdict(self)
@@ -195,10 +199,12 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
     need_medial = w.maximality or w.inscription or w.orthogonality or w.medial_inner or w.medial_outer
     if need_medial:
         xm = batch["medial"]
+        # The supervised terms read the raw head radii (see network.apply_with_radii: no dead zone below |Φ|).
         if w.inscription or w.orthogonality:
             out_m, grad_m_sdf = _value_and_input_grad(params, xm)
+            _, radius_inner, radius_outer = network.apply_with_radii(params, xm)
         else:  # supervision and maximality need values only: skip the input gradient's double backprop
-            out_m, grad_m_sdf = network.apply(params, xm), None
+            (out_m, radius_inner, radius_outer), grad_m_sdf = network.apply_with_radii(params, xm), None
         m = jnp.where(out_m.sdf < 0, out_m.medial_inner, out_m.medial_outer)
         if w.maximality:
             terms["maximality"] = maximality(m, out_m.sdf)
@@ -211,12 +217,12 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
             terms["orthogonality"] = orthogonality(grad_m, grad_m_sdf, normalised=w.orthogonality_normalised)
         if w.medial_inner:
             mask = batch["medial_inside"] & batch["medial_valid"]
-            terms["medial_inner"] = medial_supervision(out_m.medial_inner, batch["medial_target"], mask, None)
+            terms["medial_inner"] = medial_supervision(radius_inner, batch["medial_target"], mask, None)
         if w.medial_outer:
             # Unbounded spokes carry the cap as target; the relative error keeps them from dominating.
             mask = jnp.logical_not(batch["medial_inside"])
             terms["medial_outer"] = medial_supervision(
-                out_m.medial_outer, batch["medial_target"], mask, w.outer_relative_scale
+                radius_outer, batch["medial_target"], mask, w.outer_relative_scale
             )
     return terms
 

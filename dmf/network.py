@@ -23,6 +23,7 @@ trained model is usable from its params alone.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -62,6 +63,9 @@ class NetworkOutput(NamedTuple):
 
 
 HEADS = ("sdf", "grad", "medial_inner", "medial_outer")
+INITIAL_INNER_RADIUS = 0.1
+INITIAL_INNER_LOGIT = math.log(math.expm1(INITIAL_INNER_RADIUS))  # softplus⁻¹
+INITIAL_OUTER_RADIUS = 0.3
 
 
 def _dense_init(key, fan_in: int, fan_out: int, std: float) -> dict[str, jax.Array]:
@@ -103,6 +107,12 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
         last = f"layer_{len(sizes) - 2}"
         head[last]["w"] = head[last]["w"] * 0.1
         heads[name] = head
+    # Start the medial radii at typical values of a shape of size 1 (a thickness of 0.1 inside, 0.3
+    # outside) rather than softplus(0) ≈ 0.69 and cap/2: short runs (the quick preset's 100 steps) never
+    # recovered from the larger start.
+    heads["medial_inner"][f"layer_{config.head_depth}"]["b"] = jnp.full((1,), INITIAL_INNER_LOGIT, jnp.float32)
+    outer_logit = math.log(INITIAL_OUTER_RADIUS / (config.exterior_cap - INITIAL_OUTER_RADIUS))  # sigmoid⁻¹
+    heads["medial_outer"][f"layer_{config.head_depth}"]["b"] = jnp.full((1,), outer_logit, jnp.float32)
     params["heads"] = heads
     params["constants"] = {
         "softplus_beta": jnp.asarray(config.softplus_beta, jnp.float32),
@@ -170,8 +180,11 @@ def encode(params: Params, x: jax.Array) -> jax.Array:
     return jnp.concatenate([x, jnp.sin(z) * scale, jnp.cos(z) * scale], axis=-1)
 
 
-def apply(params: Params, x: jax.Array) -> NetworkOutput:
-    """All four heads at points x of shape (..., d)."""
+def apply_with_radii(params: Params, x: jax.Array) -> tuple[NetworkOutput, jax.Array, jax.Array]:
+    """The four heads and the medial heads' raw radii (h⁻, h⁺), before the smooth max with |Φ|.
+
+    Training supervises the radii: ∂M/∂h = sigmoid(k (h − |Φ|)) vanishes wherever h < |Φ|, so a loss on M
+    alone cannot lift a head radius that has fallen below |Φ| (the trap that kept M⁺ ≈ |Φ| far out)."""
     consts = jax.lax.stop_gradient(params["constants"])
     beta = consts["softplus_beta"]
     h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
@@ -188,7 +201,13 @@ def apply(params: Params, x: jax.Array) -> NetworkOutput:
     def at_least_abs_sdf(radius):
         return abs_sdf + jax.nn.softplus(k * (radius - abs_sdf)) / k
 
-    return NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer))
+    out = NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer))
+    return out, radius_inner, radius_outer
+
+
+def apply(params: Params, x: jax.Array) -> NetworkOutput:
+    """All four heads at points x of shape (..., d)."""
+    return apply_with_radii(params, x)[0]
 
 
 def make_network(config: NetworkConfig) -> tuple[Callable, Callable]:

@@ -97,6 +97,10 @@ class TrainConfig:
     medial_sigmas: tuple[float, ...] = (0.02, 0.1)
     medial_uniform_fraction: float = 0.2
     box_pad: float = 0.1
+    # Exterior M targets above this are trained as this value (None: the network's exterior cap). The
+    # unbounded spokes sit at the cap, and a smaller jump between finite and capped targets costs the
+    # network less smoothing error on the finite side (bunny_20k measurements in BUILD_NOTES).
+    outer_target_clip: float | None = None
     checkpoint_every: int = 200
     log_every: int = 10
     time_budget_s: float | None = None  # wall seconds for the loop (pools and compile included); None: no limit
@@ -137,25 +141,28 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
             solver="armijo", learning_rate=1e-2,
             steps=100, surface_batch=256, volume_batch=256, medial_batch=128,
             pool_surface=4096, pool_volume=4096, pool_medial=1024,
-            noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, checkpoint_every=25,
+            noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=25,
         )
     if name == "default":
         # Exact-geometry supervision (volume SDF from the exact SDF, M from the exact medial field), pools
         # precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50 iterations: per
         # iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k (BUILD_NOTES).
-        # The wall-time budget keeps the command under 10 minutes on a loaded machine.
+        # M⁺ is supervised in log space with its targets clipped at 1, and the SDF batches are half the
+        # medial one: of the variants measured on bunny_20k in 240 s (BUILD_NOTES), this gave the lowest
+        # SDF and exterior errors. The wall-time budget keeps the command under 10 minutes; lbfgs_steps
+        # is only a ceiling.
         return TrainConfig(
             network=NetworkConfig(dim=dim, fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0,
                                   width=128, depth=4, head_width=64, head_depth=1),
             weights=LossWeights(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0,
                                 eikonal=1.0, gradient_head=1.0, surface_regulariser=0.0, curvature=0.0,
                                 maximality=100.0, inscription=0.0, orthogonality=0.0,
-                                medial_inner=1000.0, medial_outer=10.0),
-            steps=0, lbfgs_steps=3000, lbfgs_batch_scale=2, lbfgs_rotate=50,
-            surface_batch=2048, volume_batch=2048, medial_batch=2048,
+                                medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+            steps=0, lbfgs_steps=8000, lbfgs_batch_scale=2, lbfgs_rotate=50,
+            surface_batch=1024, volume_batch=1024, medial_batch=2048,
             pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
-            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, checkpoint_every=100,
-            time_budget_s=560.0,
+            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
+            checkpoint_every=100, time_budget_s=560.0,
         )
     if name == "paper":
         return TrainConfig(
@@ -217,7 +224,10 @@ def build_pools(geometry, config: TrainConfig, seed: int, progress: Callable[[st
         say("exact medial field of the medial pool")
         m, inside = geometry.medial_field(medial_pts, cap=np.inf)
         valid = np.isfinite(m) & (m < cap)
-        pools["medial_target"] = np.where(valid, m, cap)
+        target = np.where(valid, m, cap)
+        if config.outer_target_clip is not None:
+            target = np.where(inside, target, np.minimum(target, config.outer_target_clip))
+        pools["medial_target"] = target
         pools["medial_inside"] = np.asarray(inside, bool)
         pools["medial_valid"] = valid
     else:

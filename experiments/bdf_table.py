@@ -83,7 +83,7 @@ def mesh_source(spec, cfg, args):
         g = {k: np.asarray(grid[k]) for k in ("sdf", "bdf", "lo", "hi")}
         atomic.save_npz(cache, g)
         info = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
-    params = {k: jnp.asarray(g[k], jnp.float32) for k in ("sdf", "bdf", "lo", "hi")}
+    params = grids.with_stacked_bdf({k: jnp.asarray(g[k], jnp.float32) for k in ("sdf", "bdf", "lo", "hi")})
     lo, hi = mesh.bounds
     return field_from_grid("bdf"), params, (lo, hi), info
 

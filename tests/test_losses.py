@@ -125,8 +125,28 @@ def test_medial_supervision_masks_and_relative_error():
     target = jnp.array([1.0, 1.0, 1.0])
     mask = jnp.array([True, True, False])
     np.testing.assert_allclose(float(losses.medial_supervision(pred, target, mask, None)), 0.5)
-    np.testing.assert_allclose(float(losses.medial_supervision(pred, target, mask, 1.0)), 0.125)
+    # log-space error: log((2 + 1) / (1 + 1))² / 2 over the two unmasked points
+    np.testing.assert_allclose(float(losses.medial_supervision(pred, target, mask, 1.0)), 0.5 * np.log(1.5) ** 2,
+                               rtol=1e-6)
     np.testing.assert_allclose(float(losses.medial_supervision(pred, target, jnp.zeros(3, bool), None)), 0.0)
+
+
+def test_relative_medial_supervision_does_not_reward_shrinking():
+    """The relative error must be symmetric in the ratio: over- and under-shooting by the same factor cost
+    the same, and the best constant for targets spanning two decades lies between them (an error divided
+    by the target is minimised near the smallest target — the collapse of M⁺ it replaced)."""
+    s = 0.3
+    mask = jnp.ones(1, bool)
+    t = jnp.array([1.0])
+    over = losses.medial_supervision(jnp.array([2.0 * (1.0 + s) - s]), t, mask, s)
+    under = losses.medial_supervision(jnp.array([0.5 * (1.0 + s) - s]), t, mask, s)
+    np.testing.assert_allclose(float(over), float(under), rtol=1e-5)
+    targets = jnp.array([0.05, 0.2, 1.0, 3.0])
+    consts = jnp.linspace(0.0, 3.0, 3001)
+    costs = jax.vmap(lambda c: losses.medial_supervision(jnp.full(4, c), targets, jnp.ones(4, bool), s))(consts)
+    best = float(consts[int(jnp.argmin(costs))])
+    geometric = float(np.exp(np.mean(np.log(np.asarray(targets) + s))) - s)
+    assert abs(best - geometric) < 2e-3 and best > 0.4
 
 
 def test_total_loss_is_the_weighted_sum_of_its_terms(key):

@@ -78,6 +78,28 @@ def test_medial_bounds_by_construction(key):
         np.asarray(m), np.where(np.asarray(out.sdf) < 0, np.asarray(out.medial_inner), np.asarray(out.medial_outer)))
 
 
+def test_radii_are_the_medial_heads_before_the_smooth_max(key):
+    """M = |Φ| + softplus(k(h − |Φ|))/k with the radii apply_with_radii returns, and ∂loss/∂h stays
+    non-zero where h < |Φ| (supervising M itself there has a vanishing gradient)."""
+    params = network.init(key, SMALL)
+    x = jax.random.uniform(jax.random.PRNGKey(5), (256, 3), minval=-1.0, maxval=1.0)
+    out, r_in, r_out = jax.jit(network.apply_with_radii)(params, x)
+    k = float(params["constants"]["medial_sharpness"])
+    a = np.abs(np.asarray(out.sdf, np.float64))
+    # initial radii start near the typical thickness of a size-1 shape (last layers are scaled by 0.1)
+    assert abs(float(jnp.median(r_in)) - network.INITIAL_INNER_RADIUS) < 0.05
+    assert abs(float(jnp.median(r_out)) - network.INITIAL_OUTER_RADIUS) < 0.15
+    for radius, m in ((r_in, out.medial_inner), (r_out, out.medial_outer)):
+        expected = a + np.logaddexp(0.0, k * (np.asarray(radius, np.float64) - a)) / k
+        np.testing.assert_allclose(np.asarray(m), expected, rtol=1e-5, atol=1e-6)
+    far = jnp.array([[0.0, 0.0, 0.0]])
+    big = jax.tree_util.tree_map(lambda v: v, params)  # a fresh nested dict to edit
+    big["heads"]["sdf"]["layer_1"]["b"] = jnp.array([5.0])  # |Φ| ≈ 5 ≫ h ≤ cap
+    g_m = jax.grad(lambda p: network.apply(p, far).medial_outer[0])(big)["heads"]["medial_outer"]["layer_1"]["b"]
+    g_r = jax.grad(lambda p: network.apply_with_radii(p, far)[2][0])(big)["heads"]["medial_outer"]["layer_1"]["b"]
+    assert abs(float(g_m[0])) < 1e-12 < abs(float(g_r[0]))
+
+
 def test_medial_center_lies_on_the_spoke(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(4), (64, 3), minval=-1.0, maxval=1.0)

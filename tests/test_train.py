@@ -42,8 +42,8 @@ def test_pools_match_the_sphere_closed_form(sphere_path):
     # M⁻ = R; a few points near the centre, where spokes of a faceted sphere are ill-conditioned, are off
     err = np.abs(pools["medial_target"][inside] - RADIUS)
     assert np.median(err) < 5e-3 and np.quantile(err, 0.8) < 2e-2
-    assert not pools["medial_valid"][~inside].any()  # M⁺ = ∞ outside a sphere: stored at the cap
-    np.testing.assert_allclose(pools["medial_target"][~inside], config.network.exterior_cap)
+    assert not pools["medial_valid"][~inside].any()  # M⁺ = ∞ outside a sphere: stored at the cap, then clipped
+    np.testing.assert_allclose(pools["medial_target"][~inside], min(config.network.exterior_cap, config.outer_target_clip))
     jp = {k: jnp.asarray(v) for k, v in pools.items()}
     b1 = train.sample_batch(jp, jax.random.PRNGKey(3), config)
     b2 = train.sample_batch(jp, jax.random.PRNGKey(3), config)

@@ -99,7 +99,7 @@ def load_source(args, need_bdf: bool) -> Source:
             "generation": {k: v for k, v in info.items()}}
     params = {k: grid[k] for k in ("sdf", "lo", "hi")}
     if need_bdf:
-        params["bdf"] = grid["bdf"]
+        params = grids.with_stacked_bdf({**params, "bdf": grid["bdf"]})
     return Source(field_from_grid("bdf" if need_bdf else "sdf"), params, normalization,
                   (tuple(lo.tolist()), tuple(hi.tolist())), desc)
 
