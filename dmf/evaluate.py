@@ -87,11 +87,9 @@ def reconstruction_chamfer(params, geometry, resolution: int, n: int, seed: int)
     return _chamfer(np.asarray(pts), np.asarray(target))
 
 
-def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution: int | None = None) -> dict:
-    """Every metric of the module docstring, with timings."""
-    t0 = time.perf_counter()
+def ground_truth(geometry, n_points: int = 20000, seed: int = 1) -> dict:
+    """The evaluation points (near-surface, then uniform in the box padded by 0.1) and their exact Φ and M."""
     rng = np.random.default_rng(seed)
-    cap = float(params["constants"]["exterior_cap"])
     dim = geometry.dim
     surface, _ = geometry.sample_surface(n_points, seed)
     near = surface + rng.uniform(-1.0, 1.0, (n_points, 1)) * NEAR_BAND * rng.standard_normal((n_points, dim)) / np.sqrt(dim)
@@ -102,15 +100,20 @@ def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution:
     uniform = rng.uniform(lo, hi, (n_points, dim))
     uniform_sdf = geometry.signed_distance(uniform)
     points = np.concatenate([near, uniform])
-    sdf_true = np.concatenate([near_sdf, uniform_sdf])
     t_gt = time.perf_counter()
     m_true, _ = geometry.medial_field(points, cap=np.inf)
-    t_gt_medial = time.perf_counter() - t_gt
+    return {"points": points, "sdf": np.concatenate([near_sdf, uniform_sdf]), "medial": m_true,
+            "n_near": np.asarray(near.shape[0]), "medial_s": np.asarray(time.perf_counter() - t_gt)}
 
+
+def field_metrics(params, truth: dict) -> dict:
+    """The metrics of the module docstring but the chamfer, against `ground_truth`'s arrays."""
+    cap = float(params["constants"]["exterior_cap"])
+    points, sdf_true, m_true = truth["points"], truth["sdf"], truth["medial"]
+    n_near = int(truth["n_near"])
     t_net = time.perf_counter()
     f = field_values(params, points)
     t_net = time.perf_counter() - t_net
-    n_near = near.shape[0]
     err_sdf = np.abs(f["sdf"] - sdf_true)
     inside = sdf_true < 0
     finite = np.isfinite(m_true) & (m_true < cap)
@@ -120,7 +123,7 @@ def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution:
     cos = np.sum(f["grad_medial"] * f["grad_sdf"], axis=-1) / np.maximum(
         np.linalg.norm(f["grad_medial"], axis=-1) * np.linalg.norm(f["grad_sdf"], axis=-1), 1e-12)
     off_surface = np.abs(sdf_true) > 1e-3
-    metrics = {
+    return {
         "sdf_mae_near": float(err_sdf[:n_near].mean()),
         "sdf_mae_uniform": float(err_sdf[n_near:].mean()),
         "medial_mae_inner": float(err_m[inner].mean()) if inner.any() else float("nan"),
@@ -128,18 +131,29 @@ def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution:
         "maximality_violation": float(np.mean(f["medial"] < np.abs(f["sdf"]) - VIOLATION_TOLERANCE)),
         "orthogonality_rms": float(np.sqrt(np.mean(cos[off_surface] ** 2))),
         "eikonal_mae": float(np.mean(np.abs(np.linalg.norm(f["grad_sdf"], axis=-1) - 1.0))),
-        "counts": {"near": int(n_near), "uniform": int(uniform.shape[0]), "inner": int(inner.sum()),
+        "counts": {"near": n_near, "uniform": int(points.shape[0] - n_near), "inner": int(inner.sum()),
                    "outer_finite": int(outer.sum()), "outer_unbounded": int((~inside & ~finite).sum())},
         "exterior_cap": cap,
+        "network_eval_s": t_net,
+        "network_points_per_s": points.shape[0] / max(t_net, 1e-9),
     }
+
+
+def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution: int | None = None) -> dict:
+    """Every metric of the module docstring, with timings."""
+    t0 = time.perf_counter()
+    truth = ground_truth(geometry, n_points, seed)
+    metrics = field_metrics(params, truth)
+    t_net = metrics.pop("network_eval_s")
+    rate = metrics.pop("network_points_per_s")
     t_ch = time.perf_counter()
     metrics["chamfer"] = reconstruction_chamfer(
-        params, geometry, resolution or (128 if dim == 3 else 512), n=min(n_points, 50000), seed=seed)
+        params, geometry, resolution or (128 if geometry.dim == 3 else 512), n=min(n_points, 50000), seed=seed)
     t_ch = time.perf_counter() - t_ch
     metrics["timings"] = {
-        "ground_truth_medial_s": round(t_gt_medial, 3),
+        "ground_truth_medial_s": round(float(truth["medial_s"]), 3),
         "network_eval_s": round(t_net, 3),
-        "network_points_per_s": round(points.shape[0] / max(t_net, 1e-9), 1),
+        "network_points_per_s": round(rate, 1),
         "chamfer_s": round(t_ch, 3),
         "total_s": round(time.perf_counter() - t0, 3),
     }
