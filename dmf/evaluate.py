@@ -25,7 +25,8 @@ NEAR_BAND = 0.05
 VIOLATION_TOLERANCE = 1e-3
 
 
-def _chunked(fn, x: np.ndarray, chunk: int = 16384):
+def chunked(fn, x: np.ndarray, chunk: int = 16384):
+    """fn over x in fixed-shape chunks (the last one padded), so a jitted fn compiles once; numpy out."""
     outs = []
     for i in range(0, x.shape[0], chunk):
         part = x[i:i + chunk]
@@ -46,7 +47,7 @@ def field_values(params, x: np.ndarray) -> dict[str, np.ndarray]:
         out = network.apply(params, p)
         return {"sdf": phi, "grad_sdf": grad, "medial": m, "grad_medial": grad_m,
                 "medial_inner": out.medial_inner, "medial_outer": out.medial_outer, "grad_head": out.grad}
-    return _chunked(fn, x)
+    return chunked(fn, x)
 
 
 def _sdf_grid(params, lo, hi, resolution: int):
@@ -54,7 +55,7 @@ def _sdf_grid(params, lo, hi, resolution: int):
     axes = [np.linspace(lo[k], hi[k], resolution) for k in range(dim)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
     fn = jax.jit(lambda p: network.apply(params, p).sdf)
-    values = _chunked(fn, grid, chunk=65536).reshape((resolution,) * dim)
+    values = chunked(fn, grid, chunk=65536).reshape((resolution,) * dim)
     spacing = (hi - lo) / (resolution - 1)
     return values, spacing
 

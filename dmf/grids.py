@@ -82,10 +82,15 @@ def _outside_box_bound(values, lo, hi, x):
     ‖x − q‖² ≥ d² + ‖c − q‖² and the bound never oversteps (given a conservative v(c) ≥ 0)."""
     c = jnp.clip(x, jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape))
     v = trilinear(values, lo, hi, c)
+    return _lift_outside(x, c, v, v)
+
+
+def _lift_outside(x, c, v, inside_value):
+    """inside_value where x is in the box (x = c), else the bound sqrt(‖x − c‖² + v²) of `_outside_box_bound`."""
     d2 = jnp.sum((x - c) ** 2, axis=-1)
     outside = d2 > 0
     r = jnp.sqrt(jnp.where(outside, d2 + v * v, 1.0))
-    return jnp.where(outside, r, v)
+    return jnp.where(outside, r, inside_value)
 
 
 def grid_sdf(params: GridParams, x: jax.Array) -> jax.Array:
@@ -99,7 +104,7 @@ def stacked_bdf_sdf(grid: GridParams) -> jax.Array:
 
 def with_stacked_bdf(grid: GridParams) -> GridParams:
     """The grid plus its stacked [b, Φ] corners, so that the BDF lookup is one gather per corner."""
-    return {**grid, "bdf_sdf": jnp.stack([grid["bdf"], grid["sdf"]], axis=-1)}
+    return {**grid, "bdf_sdf": stacked_bdf_sdf(grid)}
 
 
 def grid_bdf(params: GridParams, x: jax.Array) -> jax.Array:
@@ -109,10 +114,7 @@ def grid_bdf(params: GridParams, x: jax.Array) -> jax.Array:
     lo, hi = jnp.broadcast_to(params["lo"], x.shape), jnp.broadcast_to(params["hi"], x.shape)
     c = jnp.clip(x, lo, hi)
     both = trilinear(stacked_bdf_sdf(params), params["lo"], params["hi"], c)
-    b, v = both[..., 0], both[..., 1]
-    d2 = jnp.sum((x - c) ** 2, axis=-1)
-    outside = d2 > 0
-    return jnp.where(outside, jnp.sqrt(jnp.where(outside, d2 + v * v, 1.0)), b)
+    return _lift_outside(x, c, both[..., 1], both[..., 0])
 
 
 _GRID_FIELDS: dict = {}

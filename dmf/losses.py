@@ -144,9 +144,18 @@ TERMS = (
 
 def _value_and_input_grad(params, x):
     """Network output and ∇Φ at each point."""
+    out, _, _, grad = _value_radii_and_input_grad(params, x)
+    return out, grad
+
+
+def _value_radii_and_input_grad(params, x):
+    """Network output, the medial radii and ∇Φ at each point, from one forward pass."""
     def single(p):
-        (value, out), g = jax.value_and_grad(lambda q: (lambda o: (o.sdf, o))(network.apply(params, q)), has_aux=True)(p)
-        return out, g
+        def sdf_with_aux(q):
+            out, r_in, r_out = network.apply_with_radii(params, q)
+            return out.sdf, (out, r_in, r_out)
+        (_, (out, r_in, r_out)), g = jax.value_and_grad(sdf_with_aux, has_aux=True)(p)
+        return out, r_in, r_out, g
     return jax.vmap(single)(x)
 
 
@@ -201,8 +210,7 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
         xm = batch["medial"]
         # The supervised terms read the raw head radii (see network.apply_with_radii: no dead zone below |Φ|).
         if w.inscription or w.orthogonality:
-            out_m, grad_m_sdf = _value_and_input_grad(params, xm)
-            _, radius_inner, radius_outer = network.apply_with_radii(params, xm)
+            out_m, radius_inner, radius_outer, grad_m_sdf = _value_radii_and_input_grad(params, xm)
         else:  # supervision and maximality need values only: skip the input gradient's double backprop
             (out_m, radius_inner, radius_outer), grad_m_sdf = network.apply_with_radii(params, xm), None
         m = jnp.where(out_m.sdf < 0, out_m.medial_inner, out_m.medial_outer)

@@ -90,13 +90,9 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
         return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
                 "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
 
-    parts = []
-    for i in range(0, x.shape[0], chunk):
-        part = x[i:i + chunk]
-        pad = chunk - part.shape[0] if x.shape[0] > chunk else 0
-        padded = np.concatenate([part, np.repeat(part[-1:], pad, axis=0)]) if pad else part
-        parts.append({k: np.asarray(v)[: part.shape[0]] for k, v in fn(jnp.asarray(padded)).items()})
-    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    from dmf.evaluate import chunked
+
+    out = chunked(fn, x, chunk) if x.shape[0] else {}
     for k in ("sdf", "medial", "medial_inner", "medial_outer"):
         out[k] = norm.length_to_mesh(out[k].astype(np.float64))
     out["medial_center"] = norm.to_mesh(out["medial_center"].astype(np.float64))
