@@ -20,6 +20,14 @@ Tracers (ALGORITHMS.md §2–3):
                ω = 0.88, with the same reject rule.
 - ``medial``   DMF algorithm 2: step to the exit of the medial sphere (centre x + (M − |Φ|)·sign(Φ)·ĝ,
                radius M), at least |Φ|, times ``understep`` (0.95, as the release); back by Φ once across.
+               ``medial_check`` > 0 (ours, off by default): a step is kept only if the landing point's own
+               medial sphere looking back along −d, scaled by medial_check, plus the start's |Φ| covers it;
+               otherwise the ray goes back and takes the plain step |Φ|. A learned M that overshoots
+               (contains a thin part) is then caught by a second, independent sphere, at the cost of the
+               rejected evaluation. A step that leaves t_max ends the ray before any check can run.
+
+``cone`` > 0 makes every hit test |f| < ε + cone·t (a pixel footprint that grows along the ray, as in
+Keinert et al. 2014's screen-space termination); 0 keeps the fixed ε of the papers' tables.
 - ``backface`` t ← t + b; inside b = Φ, so an overshoot steps back to the entry point.
 
 The loop's result is not differentiable (``while_loop`` has no reverse mode), so `trace` ends with one
@@ -53,6 +61,9 @@ class Tracer:
     omega: float | None = None  # relaxed/enhanced over-relaxation; None: the kind's default
     understep: float = 0.95  # medial: every step is multiplied by this (the release's 0.95)
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
+    medial_scale: float = 1.0  # medial: the sphere's excess M − |Φ| is multiplied by this
+    medial_check: float = 0.0  # medial: > 0 rejects a step whose landing Φ is below this × the ball's bound
+    cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
     lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
 
@@ -61,6 +72,8 @@ class Tracer:
             raise DmfInputError(f"unknown tracer {self.kind!r}; choose one of {', '.join(TRACERS)}")
         if not (self.epsilon > 0 and self.t_max > 0 and self.max_iterations >= 1 and self.lanes >= 0):
             raise DmfInputError("tracer needs epsilon > 0, t_max > 0, max_iterations >= 1 and lanes >= 0")
+        if not (self.cone >= 0 and self.medial_check >= 0 and 0 < self.medial_scale <= 1 and 0 < self.understep <= 1):
+            raise DmfInputError("tracer needs cone >= 0, medial_check >= 0, medial_scale and understep in (0, 1]")
 
     @property
     def relaxation(self) -> float:
@@ -115,7 +128,7 @@ def _signed_body(step_fn, tr: Tracer):
         t, i, hit, s = state
         f = _finite(step_fn(params, o + t * d), big)
         s = _side(i, f, s)
-        hit = jnp.abs(f) < tr.epsilon
+        hit = jnp.abs(f) < tr.epsilon + tr.cone * t
         return jnp.where(hit, t, t + s * f), i + 1, hit, s
 
     return _zeros(0), body
@@ -142,7 +155,7 @@ def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
             has_history = True
         next_step = jnp.where((r_new > 0) & has_history, jnp.minimum(relaxed, big), r_new)
         accept = ~reject
-        hit = accept & (jnp.abs(f) < tr.epsilon)
+        hit = accept & (jnp.abs(f) < tr.epsilon + tr.cone * (t + step))
         t_new = jnp.where(accept, t + step, t)
         step_new = jnp.where(reject, r, jnp.where(hit, 0.0, next_step))
         r_out = jnp.where(accept, r_new, r)
@@ -151,18 +164,13 @@ def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
     return _zeros(2), body
 
 
-def medial_step(phi, g, m, d, cap):
-    """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
-    (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
-
-    With k = M − |Φ| ≥ 0, σ = sign(Φ) and ĝ unit, a = x − c = −kσĝ, so β = −a·d = kσ(ĝ·d) and the
-    discriminant β² − ‖a‖² + M² = β² + |Φ|(2k + |Φ|) ≥ 0; for β < 0 the exit β + δ is evaluated as
-    q/(δ − β) to avoid cancellation when the sphere is huge."""
+def _medial_sphere(phi, g, m, d, cap, scale):
+    """(exit distance along unit d, k = M − |Φ|, β) of the medial sphere; the exit is at least |Φ|."""
     abs_phi = jnp.abs(phi)
     g_unit = unit(g)
     has_dir = jnp.sum(g_unit * g_unit, axis=-1) > 0.5
     m = jnp.nan_to_num(m, nan=0.0, posinf=cap + abs_phi, neginf=0.0)
-    k = jnp.where(has_dir, jnp.clip(m - abs_phi, 0.0, cap), 0.0)
+    k = jnp.where(has_dir, scale * jnp.clip(m - abs_phi, 0.0, cap), 0.0)
     sigma = jnp.where(phi < 0, -1.0, 1.0)
     beta = k * sigma * jnp.sum(g_unit * d, axis=-1)
     q = abs_phi * (2.0 * k + abs_phi)
@@ -170,8 +178,22 @@ def medial_step(phi, g, m, d, cap):
     ok = disc >= 0  # a NaN or negative discriminant falls back to |Φ| (the plain sphere step)
     delta = jnp.sqrt(jnp.where(ok, disc, 0.0))
     exit_far = jnp.where(beta >= 0, beta + delta, q / jnp.maximum(delta - beta, 1e-30))
-    exit_far = jnp.where(ok & jnp.isfinite(exit_far), exit_far, abs_phi)
-    return jnp.maximum(exit_far, abs_phi)
+    ok = ok & jnp.isfinite(exit_far)
+    exit_far = jnp.where(ok, exit_far, abs_phi)
+    k = jnp.where(ok, k, 0.0)
+    beta = jnp.where(ok, beta, 0.0)
+    return jnp.maximum(exit_far, abs_phi), k, beta
+
+
+def medial_step(phi, g, m, d, cap, scale=1.0):
+    """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
+    (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
+
+    With k = M − |Φ| ≥ 0, σ = sign(Φ) and ĝ unit, a = x − c = −kσĝ, so β = −a·d = kσ(ĝ·d) and the
+    discriminant β² − ‖a‖² + M² = β² + |Φ|(2k + |Φ|) ≥ 0; for β < 0 the exit β + δ is evaluated as
+    q/(δ − β) to avoid cancellation when the sphere is huge. `scale` < 1 shrinks the excess k (a more
+    cautious sphere that still contains the distance ball)."""
+    return _medial_sphere(phi, g, m, d, cap, scale)[0]
 
 
 def _medial_body(field: Field, tr: Tracer):
@@ -179,16 +201,28 @@ def _medial_body(field: Field, tr: Tracer):
     big = 4.0 * tr.t_max
 
     def body(params, o, d, state):
-        t, i, hit, s = state
+        # t_prev, r_prev: where the last step started and its |Φ| there.
+        t, i, hit, s, t_prev, r_prev = state
         phi, g, m = field.medial(params, o + t * d)
         phi = _finite(phi, big)
         s = _side(i, phi, s)
-        hit = jnp.abs(phi) < tr.epsilon
-        forward = medial_step(phi, g, m, d, cap)
+        hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
+        forward, _, _ = _medial_sphere(phi, g, m, d, cap, tr.medial_scale)
         step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
-        return jnp.where(hit, t, t + step), i + 1, hit, s
+        # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
+        # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
+        # part the first sphere wrongly contained: then go back and take the plain step instead. Both
+        # spheres come from evaluations already made, so the check costs none unless it rejects.
+        if tr.medial_check > 0:
+            backward, _, _ = _medial_sphere(phi, g, m, -d, cap, tr.medial_scale)
+            taken = t - t_prev
+            reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
+        else:
+            reject = jnp.bool_(False)
+        t_new = jnp.where(hit, t, jnp.where(reject, t_prev + r_prev * tr.understep, t + step))
+        return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)))
 
-    return _zeros(0), body
+    return _zeros(2), body
 
 
 def tracer_parts(field: Field, tracer: Tracer):

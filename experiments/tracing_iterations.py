@@ -17,6 +17,8 @@ camera distance). Per-pixel means are over every pixel of the image.
 - tunnelling: the fraction of pixels where exact ray casting against the mesh (libigl) hits but the medial
   tracer misses. `sphere_tunnelling` is the same for sphere tracing: the part that is the network's own
   surface error rather than the medial step's.
+- medial_checked: the same medial tracer with our back-check (`dmf.tracers.Tracer.medial_check`, --medial-check,
+  default 1.0): each step must also be covered by the landing point's medial sphere looking back.
 Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling ≤ 0.1% (paper: about 0.64).
 """
 from __future__ import annotations
@@ -45,11 +47,13 @@ def settings(args) -> dict:
     cfg = {"preset": "quick", "views": 8, "resolution": 24} if args.quick else \
         {"preset": "default", "views": 8, "resolution": 160}
     cfg["understep"] = 0.95
-    for key, value in (("views", args.views), ("resolution", args.res), ("understep", args.understep)):
+    cfg["medial_check"] = 1.0
+    for key, value in (("views", args.views), ("resolution", args.res), ("understep", args.understep),
+                       ("medial_check", args.medial_check)):
         if value is not None:
             cfg[key] = value
-    if cfg["views"] < 8 or cfg["resolution"] < 8 or not 0 < cfg["understep"] <= 1:
-        raise common.DmfInputError("--views must be >= 8, --res >= 8 and --understep in (0, 1]")
+    if cfg["views"] < 8 or cfg["resolution"] < 8 or not 0 < cfg["understep"] <= 1 or cfg["medial_check"] < 0:
+        raise common.DmfInputError("--views must be >= 8, --res >= 8, --understep in (0, 1] and --medial-check >= 0")
     return cfg
 
 
@@ -74,6 +78,19 @@ def view_metrics(sphere: dict, medial: dict, exact_hit: np.ndarray, entered: np.
             "pixels": int(entered.size)}
 
 
+def checked_summary(views: list) -> dict | None:
+    """medial tracing with the back-check (`Tracer.medial_check`): its iterations over views and its ratio,
+    depth agreement and tunnelling, as for the release's medial tracer."""
+    if not views or "checked" not in views[0]:
+        return None
+    v = np.asarray([w["checked"]["medial_mean"] for w in views])
+    sphere = float(np.mean([w["sphere_mean"] for w in views]))
+    return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max()),
+            "ratio": float(v.mean()) / sphere if sphere > 0 else None,
+            "depth_agreement": float(np.mean([w["checked"]["depth_agreement"] for w in views])),
+            "tunnelling": float(np.mean([w["checked"]["tunnelling"] for w in views]))}
+
+
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     from dmf import train
     from dmf.camera import camera_rays
@@ -91,6 +108,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     cameras, _, _ = common.framed_views((lo, hi), cfg["views"], cfg["resolution"])
     tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=cfg["understep"])
                for k in ("sphere", "medial")}
+    if cfg["medial_check"] > 0:
+        tracers["medial_checked"] = tracers["medial"].replace(medial_check=cfg["medial_check"])
     views, first_images = [], {}
     t_render = 0.0
     for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
@@ -101,6 +120,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
             t0 = time.perf_counter()
             outs[kind] = common.render_rays_np(field, model.params, start, d, tr)
             t_render += time.perf_counter() - t0
+            if kind == "medial_checked":
+                continue  # measured, not written: its images differ from medial's only where it tunnels less
             images = common.images_of(outs[kind], cam)
             images["hit"] = images["hit"] & entered.reshape(cam.shape)
             images["iterations"] = np.where(entered.reshape(cam.shape), images["iterations"], 0)
@@ -113,7 +134,10 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                 write_preview_png(args.out / "renders" / f"{spec.name}_view0_{kind}.png", images["rgb"],
                                   images["alpha"])
         t_exact, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
-        views.append(view_metrics(outs["sphere"], outs["medial"], np.asarray(exact_hit, bool) & entered, entered))
+        exact_hit = np.asarray(exact_hit, bool) & entered
+        views.append(view_metrics(outs["sphere"], outs["medial"], exact_hit, entered))
+        if "medial_checked" in outs:
+            views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered)
 
     def summary(key):
         v = np.asarray([w[key] for w in views])
@@ -129,6 +153,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
            "sphere_capped": float(np.mean([w["sphere_capped"] for w in views])),
            "sphere_hit": summary("sphere_mean_hit") if all(w["sphere_mean_hit"] is not None for w in views) else None,
            "medial_hit": summary("medial_mean_hit") if all(w["medial_mean_hit"] is not None for w in views) else None,
+           "medial_checked": checked_summary(views),
            "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
     return row, first_images
@@ -154,6 +179,13 @@ def markdown(results: dict, cfg: dict) -> str:
                      "yes" if targets_met(r) else "no"])
     text = common.md_table(["scene", "ours ST", "ours medial", "ratio", "paper ST", "paper medial", "paper ratio",
                             "depth agreement", "tunnelling", "ST tunnelling", "target met"], rows)
+    checked = [(n, r["medial_checked"]) for n, r in results["scenes"].items() if r.get("medial_checked")]
+    if checked:
+        text += (f"\nWith the back-check (`Tracer(medial_check={cfg['medial_check']})`, ours; not in the paper):\n\n"
+                 + common.md_table(["scene", "medial + check", "ratio", "depth agreement", "tunnelling", "target met"],
+                                   [[n, f"{c['mean']:.2f} ({c['min']:.2f}–{c['max']:.2f})", common.fmt(c["ratio"]),
+                                     f"{c['depth_agreement']:.4f}", f"{100 * c['tunnelling']:.3f}%",
+                                     "yes" if targets_met(c) else "no"] for n, c in checked]))
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
             f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "
@@ -224,6 +256,8 @@ def parser():
     p.add_argument("--quiet", action="store_true", help="no training progress bar")
     p.add_argument("--views", type=int, default=None, help="orbit views K (default 8, at least 8)")
     p.add_argument("--res", type=int, default=None, help="image width and height (default 160; quick 24)")
+    p.add_argument("--medial-check", type=float, default=None,
+                   help="also trace medial with this back-check factor (default 1.0; 0: off), reported beside it")
     p.add_argument("--understep", type=float, default=None,
                    help="medial step factor (default 0.95, the release's; sphere tracing takes full steps)")
     return p

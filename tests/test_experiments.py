@@ -97,7 +97,9 @@ def test_tracing_iterations_quick(tmp_path, models):
         assert s["min"] <= s["mean"] <= s["max"]
     assert 0.0 <= row["depth_agreement"] <= 1.0 and 0.0 <= row["tunnelling"] <= 1.0
     assert len(row["views"]) >= 8
-    assert (out / "results.md").read_text().count("| bunny") == 1
+    checked = row["medial_checked"]
+    assert checked["min"] <= checked["mean"] <= checked["max"] and 0.0 <= checked["tunnelling"] <= 1.0
+    assert (out / "results.md").read_text().count("| bunny") == 2  # the release's table and the back-check's
     assert (out / "tracing_iterations.png").is_file()
     # The EXR's iteration channel is the image the table was computed from.
     for kind in ("sphere", "medial"):

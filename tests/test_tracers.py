@@ -194,6 +194,67 @@ def test_iteration_counts_on_a_plane():
     assert int(capped.iterations[0]) == 7
 
 
+def _overclaiming_field():
+    """A sphere (r = 0.5) and, behind it along +x, a wall x ∈ [0.99, 1.01]; the medial function claims every
+    sphere is 1 larger than |Φ| (an overshooting learned M). A ray skimming the top of the sphere towards
+    the wall then takes a medial step straight through the wall."""
+    def sdf(params, x):
+        ball = jnp.linalg.norm(x, axis=-1) - 0.5
+        shape = (1,) * (x.ndim - 1) + (3,)
+        q = jnp.abs(x - jnp.array([1.0, 0.0, 0.0]).reshape(shape)) - jnp.array([0.01, 1.0, 1.0]).reshape(shape)
+        wall = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+        return jnp.minimum(ball, wall)
+
+    def medial(params, x):
+        phi, vjp = jax.vjp(lambda p: sdf(params, p), x)
+        (g,) = vjp(jnp.ones_like(phi))
+        return phi, g, jnp.abs(phi) + 1.0
+
+    return Field(name="overclaiming", sdf=sdf, medial=medial)
+
+
+def test_medial_check_stops_an_overshooting_sphere_from_tunnelling():
+    field = _overclaiming_field()
+    o = jnp.array([[-2.0, 0.51, 0.0]])
+    d = jnp.array([[1.0, 0.0, 0.0]])
+    kw = dict(epsilon=1e-4, t_max=12.0, max_iterations=400)
+    sphere = trace(field, None, o, d, Tracer("sphere", **kw))
+    assert bool(sphere.hit[0]) and abs(float(sphere.t[0]) - 2.99) < 1e-3  # the wall's front face
+    trusting = trace(field, None, o, d, Tracer("medial", **kw))
+    assert not bool(trusting.hit[0])  # tunnelled through the wall
+    checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, **kw))
+    assert bool(checked.hit[0]) and abs(float(checked.t[0]) - 2.99) < 1e-3
+
+
+def test_medial_check_changes_nothing_where_the_medial_field_is_exact(key):
+    """On the torus with its exact M, the back-check keeps the hits and depths of plain medial tracing."""
+    scene = scenes.get_scene("torus")
+    field = field_from_scene(scene)
+    o, d = random_rays(key, 256, scene.bounds)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    kw = dict(epsilon=1e-5, t_max=10.0, max_iterations=3000)
+    plain = trace(field, None, o, d, Tracer("medial", **kw))
+    checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, **kw))
+    np.testing.assert_array_equal(np.asarray(checked.hit), np.asarray(plain.hit))
+    h = np.asarray(plain.hit)
+    assert h.mean() > 0.2
+    np.testing.assert_allclose(np.asarray(checked.t)[h], np.asarray(plain.t)[h], atol=1e-3)
+
+
+def test_cone_hits_a_ray_that_passes_within_its_footprint():
+    """A ray passing 0.01 above the unit sphere misses with a fixed ε and hits once ε + cone·t exceeds 0.01 at
+    the closest approach (t = 2). Not the backface tracer: outside, b is the tangent length (0.14 there), not
+    a distance, so a footprint test on b does not apply."""
+    field = field_from_scene(scenes.sphere(1.0))
+    o = jnp.array([[-2.0, 1.01, 0.0]])
+    d = jnp.array([[1.0, 0.0, 0.0]])
+    for kind in ("sphere", "relaxed", "enhanced", "medial"):
+        kw = dict(epsilon=1e-4, t_max=6.0, max_iterations=500)
+        assert not bool(trace(field, None, o, d, Tracer(kind, **kw)).hit[0]), kind
+        wide = trace(field, None, o, d, Tracer(kind, cone=0.01, **kw))
+        assert bool(wide.hit[0]) and 1.5 < float(wide.t[0]) < 2.5, kind
+
+
 # ---- NaN safety --------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
