@@ -63,6 +63,7 @@ class Tracer:
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
     medial_scale: float = 1.0  # medial: the sphere's excess M − |Φ| is multiplied by this
     medial_check: float = 0.0  # medial: > 0 rejects a step whose landing Φ is below this × the ball's bound
+    medial_retry: float = 0.0  # medial: a rejected step is retried at this fraction of its length (at least |Φ|)
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
     lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
@@ -72,8 +73,10 @@ class Tracer:
             raise DmfInputError(f"unknown tracer {self.kind!r}; choose one of {', '.join(TRACERS)}")
         if not (self.epsilon > 0 and self.t_max > 0 and self.max_iterations >= 1 and self.lanes >= 0):
             raise DmfInputError("tracer needs epsilon > 0, t_max > 0, max_iterations >= 1 and lanes >= 0")
-        if not (self.cone >= 0 and self.medial_check >= 0 and 0 < self.medial_scale <= 1 and 0 < self.understep <= 1):
-            raise DmfInputError("tracer needs cone >= 0, medial_check >= 0, medial_scale and understep in (0, 1]")
+        if not (self.cone >= 0 and self.medial_check >= 0 and 0 <= self.medial_retry < 1
+                and 0 < self.medial_scale <= 1 and 0 < self.understep <= 1):
+            raise DmfInputError("tracer needs cone >= 0, medial_check >= 0, medial_retry in [0, 1), "
+                                "medial_scale and understep in (0, 1]")
 
     @property
     def relaxation(self) -> float:
@@ -120,18 +123,25 @@ def _zeros(n_extra: int):
     return (z, jnp.int32(0), jnp.bool_(False), jnp.float32(1)) + (z,) * n_extra
 
 
-def _signed_body(step_fn, tr: Tracer):
-    """Sphere-type march t ← t + s·f for f = sphere: Φ, backface: b."""
+def _signed_body(step_fn, tr: Tracer, bracket: bool = False):
+    """Sphere-type march t ← t + s·f for f = sphere: Φ, backface: b.
+
+    bracket (the backface tracer): a step back from inside that lands outside ends as a hit when it was
+    shorter than 16ε. In exact arithmetic a step back by |Φ| never leaves the solid; in float32 it can, by a
+    rounding error, and there b is the tangent length, ≈ sqrt(2Rδ) ≫ ε a distance δ outside, so the ray
+    would step in and back out again until its iteration cap (6 rays of 65536 on the Spheres scene)."""
     big = 4.0 * tr.t_max
 
     def body(params, o, d, state):
-        t, i, hit, s = state
+        t, i, hit, s, last = state
         f = _finite(step_fn(params, o + t * d), big)
         s = _side(i, f, s)
         hit = jnp.abs(f) < tr.epsilon + tr.cone * t
-        return jnp.where(hit, t, t + s * f), i + 1, hit, s
+        if bracket:
+            hit = hit | ((last < 0) & (last > -16.0 * tr.epsilon) & (s * f > 0))
+        return jnp.where(hit, t, t + s * f), i + 1, hit, s, s * f
 
-    return _zeros(0), body
+    return _zeros(1), body
 
 
 def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
@@ -217,9 +227,10 @@ def _medial_body(field: Field, tr: Tracer):
             backward, _, _ = _medial_sphere(phi, g, m, -d, cap, tr.medial_scale)
             taken = t - t_prev
             reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
+            retry = t_prev + jnp.maximum(r_prev * tr.understep, tr.medial_retry * taken)
         else:
-            reject = jnp.bool_(False)
-        t_new = jnp.where(hit, t, jnp.where(reject, t_prev + r_prev * tr.understep, t + step))
+            reject, retry = jnp.bool_(False), t
+        t_new = jnp.where(hit, t, jnp.where(reject, retry, t + step))
         return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)))
 
     return _zeros(2), body
@@ -232,7 +243,7 @@ def tracer_parts(field: Field, tracer: Tracer):
         return _signed_body(field.sdf, tr)
     if tr.kind == "backface":
         field.require("bdf")
-        return _signed_body(field.bdf, tr)
+        return _signed_body(field.bdf, tr, bracket=True)
     if tr.kind == "medial":
         field.require("medial")
         return _medial_body(field, tr)

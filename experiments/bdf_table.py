@@ -10,7 +10,8 @@ bunny_20k and skull_20k; grids are cached under --models/grids). Any mesh path a
 Tracers: ST (sphere), RT (relaxed, ω = 1.6), ET (enhanced, ω = 0.88), BDF (backface), ε = 1e-4. Each
 (scene, tracer, cap, shadows) is compiled once (`jax.jit` of `dmf.render.render_rays`, the full per-pixel
 render: marching, Newton refinement, normal, shading, and with shadows a second trace towards the light),
-then timed over --repeats frames at a fixed resolution; we quote the median time per frame (seconds) and the
+then timed over --repeats frames at a fixed resolution, the four tracers of a (cap, shadows) group in
+interleaved rounds so that a changing load hits them alike; we quote the median time per frame (seconds) and the
 mean iterations per pixel (primary + shadow rays). RT/ET/BDF are given as % of ST's time and iterations.
 `agreement` is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
 Target: BDF ≤ 80% of ST's time and ≤ 70% of its iterations on every scene (paper: 71–91% in time).
@@ -98,8 +99,10 @@ def scene_source(spec, cfg, args):
     return mesh_source(spec, cfg, args)
 
 
-def time_config(field, params, origins, directions, tracer, light, shadows: bool, repeats: int):
-    """(median seconds per frame, compile seconds, outputs) of the jitted full render of these rays."""
+def time_configs(field, params, origins, directions, tracers: dict, light, shadows: bool, repeats: int) -> dict:
+    """{label: (median seconds per frame, compile seconds, outputs)} of the jitted full render of these rays
+    for each tracer. The frames are timed in interleaved rounds (one frame of each tracer per round), so a
+    load that changes during the run shifts every tracer alike instead of whichever ran at that moment."""
     import jax
     import jax.numpy as jnp
 
@@ -107,16 +110,20 @@ def time_config(field, params, origins, directions, tracer, light, shadows: bool
 
     o, d = jnp.asarray(origins, jnp.float32), jnp.asarray(directions, jnp.float32)
     fn = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
-    t0 = time.perf_counter()
-    compiled = fn.lower(field, params, o, d, tracer, light, shadows=shadows, chunk_size=len(o)).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(field, params, o, d, tracer, light))  # warm
-    times = []
-    for _ in range(repeats):
+    compiled, compile_s, outs = {}, {}, {}
+    for label, tracer in tracers.items():
         t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(field, params, o, d, tracer, light))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), compile_s, {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+        compiled[label] = fn.lower(field, params, o, d, tracer, light, shadows=shadows, chunk_size=len(o)).compile()
+        compile_s[label] = time.perf_counter() - t0
+        outs[label] = jax.block_until_ready(compiled[label](field, params, o, d, tracer, light))  # warm
+    times = {label: [] for label in tracers}
+    for _ in range(repeats):
+        for label, tracer in tracers.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled[label](field, params, o, d, tracer, light))
+            times[label].append(time.perf_counter() - t0)
+    return {label: (float(np.median(times[label])), compile_s[label],
+                    {k: np.asarray(v) for k, v in jax.device_get(outs[label]).items()}) for label in tracers}
 
 
 def agreement(ref: dict, out: dict) -> float:
@@ -141,11 +148,15 @@ def run_scene(spec, cfg, args) -> dict:
     radius = float(np.linalg.norm(np.subtract(bounds[1], bounds[0]))) / 2
     light = default_light(cam)
     rows = {}
-    configs = [(cap, shadows, label) for cap in cfg["caps"] for shadows in cfg["shadows"] for label in TRACERS]
-    for cap, shadows, label in common.progress(configs, f"{spec.name} configs"):
-        tracer = Tracer(TRACERS[label], epsilon=EPSILON, t_max=distance + 2 * radius, max_iterations=cap)
-        seconds, compile_s, out = time_config(field, params, origins, directions, tracer, light, shadows,
-                                              cfg["repeats"])
+    groups = [(cap, shadows) for cap in cfg["caps"] for shadows in cfg["shadows"]]
+    timed = {}
+    for cap, shadows in common.progress(groups, f"{spec.name} (cap, shadows) groups"):
+        tracers = {label: Tracer(kind, epsilon=EPSILON, t_max=distance + 2 * radius, max_iterations=cap)
+                   for label, kind in TRACERS.items()}
+        for label, value in time_configs(field, params, origins, directions, tracers, light, shadows,
+                                         cfg["repeats"]).items():
+            timed[(cap, shadows, label)] = value
+    for (cap, shadows, label), (seconds, compile_s, out) in timed.items():
         iters = out["iterations"].astype(np.float64)
         if shadows:
             iters = iters + out["shadow_iterations"]

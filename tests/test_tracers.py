@@ -222,8 +222,9 @@ def test_medial_check_stops_an_overshooting_sphere_from_tunnelling():
     assert bool(sphere.hit[0]) and abs(float(sphere.t[0]) - 2.99) < 1e-3  # the wall's front face
     trusting = trace(field, None, o, d, Tracer("medial", **kw))
     assert not bool(trusting.hit[0])  # tunnelled through the wall
-    checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, **kw))
-    assert bool(checked.hit[0]) and abs(float(checked.t[0]) - 2.99) < 1e-3
+    for retry in (0.0, 0.5):  # a rejected step falls back to the plain step, or is retried at half its length
+        checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, medial_retry=retry, **kw))
+        assert bool(checked.hit[0]) and abs(float(checked.t[0]) - 2.99) < 1e-3, retry
 
 
 def test_medial_check_changes_nothing_where_the_medial_field_is_exact(key):
@@ -234,7 +235,7 @@ def test_medial_check_changes_nothing_where_the_medial_field_is_exact(key):
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
     kw = dict(epsilon=1e-5, t_max=10.0, max_iterations=3000)
     plain = trace(field, None, o, d, Tracer("medial", **kw))
-    checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, **kw))
+    checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, medial_retry=0.5, **kw))
     np.testing.assert_array_equal(np.asarray(checked.hit), np.asarray(plain.hit))
     h = np.asarray(plain.hit)
     assert h.mean() > 0.2
@@ -253,6 +254,21 @@ def test_cone_hits_a_ray_that_passes_within_its_footprint():
         assert not bool(trace(field, None, o, d, Tracer(kind, **kw)).hit[0]), kind
         wide = trace(field, None, o, d, Tracer(kind, cone=0.01, **kw))
         assert bool(wide.hit[0]) and 1.5 < float(wide.t[0]) < 2.5, kind
+
+
+def test_backface_step_back_that_leaves_by_rounding_is_a_hit():
+    """Three camera rays of bdf_table's Spheres view (256², float32) whose step back from inside landed a
+    rounding error outside, where b (the tangent length) is ≫ ε: they stepped in and out until the cap of
+    1000. Now they hit at the exact intersection within a few iterations."""
+    field = field_from_scene(scenes.get_scene("spheres"))
+    o = jnp.asarray([[4.8420491218566895, 3.5247232913970947, 8.386674880981445]] * 3, jnp.float32)
+    d = jnp.asarray([[-0.5974643230438232, -0.22750058770179749, -0.768947184085846],
+                     [-0.5180099606513977, -0.24028079211711884, -0.820932924747467],
+                     [-0.5591694712638855, -0.2665928900241852, -0.7850209474563599]], jnp.float32)
+    res = trace(field, None, o, d, Tracer("backface", epsilon=1e-4, t_max=20.0, max_iterations=1000))
+    assert bool(np.all(np.asarray(res.hit))) and int(np.max(np.asarray(res.iterations))) < 50
+    t_exact = exact_spheres(np.asarray(o, np.float64), np.asarray(d, np.float64))
+    np.testing.assert_allclose(np.asarray(res.t, np.float64), t_exact, atol=1e-3)
 
 
 # ---- NaN safety --------------------------------------------------------------------------------------
