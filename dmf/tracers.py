@@ -22,7 +22,8 @@ Tracers (ALGORITHMS.md §2–3):
                radius M), at least |Φ|, times ``understep`` (0.95, as the release); back by Φ once across.
                ``medial_check`` > 0 (ours, off by default): a step is kept only if the landing point's own
                medial sphere looking back along −d, scaled by medial_check, plus the start's |Φ| covers it;
-               otherwise the ray goes back and takes the plain step |Φ|. A learned M that overshoots
+               otherwise the ray goes back and retries ``medial_retry`` (0.5) of the step, at least |Φ|
+               (0: the plain step), itself checked in turn. A learned M that overshoots
                (contains a thin part) is then caught by a second, independent sphere, at the cost of the
                rejected evaluation. A step that leaves t_max ends the ray before any check can run.
 
@@ -63,7 +64,7 @@ class Tracer:
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
     medial_scale: float = 1.0  # medial: the sphere's excess M − |Φ| is multiplied by this
     medial_check: float = 0.0  # medial: > 0 rejects a step whose landing Φ is below this × the ball's bound
-    medial_retry: float = 0.0  # medial: a rejected step is retried at this fraction of its length (at least |Φ|)
+    medial_retry: float = 0.5  # medial_check: a rejected step is retried at this fraction of its length (at least |Φ|)
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
     lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
@@ -221,7 +222,7 @@ def _medial_body(field: Field, tr: Tracer):
         step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
         # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
         # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
-        # part the first sphere wrongly contained: then go back and take the plain step instead. Both
+        # part the first sphere wrongly contained: then go back and retry a shorter step. Both
         # spheres come from evaluations already made, so the check costs none unless it rejects.
         if tr.medial_check > 0:
             backward, _, _ = _medial_sphere(phi, g, m, -d, cap, tr.medial_scale)
