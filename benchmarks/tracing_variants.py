@@ -20,8 +20,9 @@ import numpy as np
 
 from experiments import common
 
-DEFAULT_VARIANTS = ['{}', '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 2.0}',
-                    '{"medial_scale": 0.8}', '{"cone": 1.0}', '{"medial_check": 1.0, "cone": 1.0}']
+DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',
+                    '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 1.0, "understep": 1.0}',
+                    '{"cone": 1.0}', '{"medial_check": 1.0, "cone": 1.0}']
 
 
 def main(argv=None):

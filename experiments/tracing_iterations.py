@@ -181,7 +181,8 @@ def markdown(results: dict, cfg: dict) -> str:
                             "depth agreement", "tunnelling", "ST tunnelling", "target met"], rows)
     checked = [(n, r["medial_checked"]) for n, r in results["scenes"].items() if r.get("medial_checked")]
     if checked:
-        text += (f"\nWith the back-check (`Tracer(medial_check={cfg['medial_check']})`, ours; not in the paper):\n\n"
+        text += (f"\nWith the back-check (`Tracer(medial_check={cfg['medial_check']})`, rejected steps retried at half their "
+                 "length; ours, not in the paper):\n\n"
                  + common.md_table(["scene", "medial + check", "ratio", "depth agreement", "tunnelling", "target met"],
                                    [[n, f"{c['mean']:.2f} ({c['min']:.2f}–{c['max']:.2f})", common.fmt(c["ratio"]),
                                      f"{c['depth_agreement']:.4f}", f"{100 * c['tunnelling']:.3f}%",
