@@ -551,9 +551,9 @@ def _height_excess_bound(delta: jax.Array) -> jax.Array:
     return total
 
 
-# The bracket's lower end is kept, so any count is conservative. Six steps traced the bdf_table Mountain view
-# in 17.8 mean iterations against 18.3 with 24 (a shorter b overshoots less deep into the terrain, where the
-# step back is the Lipschitz-scaled Φ) at a quarter of the bisection's cost (BUILD_NOTES).
+# The bracket's lower end is kept, so any count is conservative. Six steps traced bdf_table's Mountain view in
+# fewer iterations than 24 (a shorter b overshoots less deep into the terrain, where the step back is the
+# Lipschitz-scaled Φ), at a quarter of the bisection's cost (BUILD_NOTES).
 _BISECTION_STEPS = 6
 
 

@@ -130,7 +130,7 @@ def _signed_body(step_fn, tr: Tracer, bracket: bool = False):
     bracket (the backface tracer): a step back from inside that lands outside ends as a hit when it was
     shorter than 16ε. In exact arithmetic a step back by |Φ| never leaves the solid; in float32 it can, by a
     rounding error, and there b is the tangent length, ≈ sqrt(2Rδ) ≫ ε a distance δ outside, so the ray
-    would step in and back out again until its iteration cap (6 rays of 65536 on the Spheres scene)."""
+    would step in and back out again until its iteration cap (a few rays of bdf_table's Spheres view)."""
     big = 4.0 * tr.t_max
 
     def body(params, o, d, state):
