@@ -271,6 +271,25 @@ def test_backface_step_back_that_leaves_by_rounding_is_a_hit():
     np.testing.assert_allclose(np.asarray(res.t, np.float64), t_exact, atol=1e-3)
 
 
+@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("backface"),
+                                    Tracer("medial"), Tracer("medial", medial_check=1.0)], ids=lambda t: t.kind)
+def test_lane_pool_matches_per_ray_loops(tracer, key):
+    """The lane pool (refills from the ray queue, then shrinks 600 → 75 lanes) against one vmapped while loop
+    per ray: the same per-ray state machine, so the same hits, depths and iteration counts."""
+    scene = scenes.get_scene("torus")
+    field = field_from_scene(scene)
+    o, d = random_rays(key, 1500, scene.bounds, inside_fraction=0.1)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    tr = tracer.replace(epsilon=1e-5, t_max=10.0, max_iterations=300)
+    pooled = trace(field, None, o, d, tr.replace(lanes=600))
+    looped = trace(field, None, o, d, tr.replace(lanes=0))
+    np.testing.assert_array_equal(np.asarray(pooled.hit), np.asarray(looped.hit))
+    np.testing.assert_array_equal(np.asarray(pooled.iterations), np.asarray(looped.iterations))
+    h = np.asarray(looped.hit)
+    assert 0.2 < h.mean() < 0.9
+    np.testing.assert_allclose(np.asarray(pooled.t)[h], np.asarray(looped.t)[h], atol=1e-5)
+
+
 # ---- NaN safety --------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
