@@ -26,10 +26,11 @@ Tracers (ALGORITHMS.md §2–3):
                (0: the plain step), itself checked in turn. A learned M that overshoots
                (contains a thin part) is then caught by a second, independent sphere, at the cost of the
                rejected evaluation. A step that leaves t_max ends the ray before any check can run.
-
-``cone`` > 0 makes every hit test |f| < ε + cone·t (a pixel footprint that grows along the ray, as in
-Keinert et al. 2014's screen-space termination); 0 keeps the fixed ε of the papers' tables.
 - ``backface`` t ← t + b; inside b = Φ, so an overshoot steps back to the entry point.
+
+``cone`` > 0 makes every hit test |f| < ε + cone·t on the traced value f (a pixel footprint that grows along
+the ray, as in Keinert et al. 2014's screen-space termination; for the backface tracer f = b is not a
+distance outside, so it only loosens the test); 0 keeps the fixed ε of the papers' tables.
 
 The loop's result is not differentiable (``while_loop`` has no reverse mode), so `trace` ends with one
 Newton step t ← t − Φ/(∇Φ·d) at the hit: its value removes the ε-dependence of the stopping point and its
@@ -63,7 +64,7 @@ class Tracer:
     understep: float = 0.95  # medial: every step is multiplied by this (the release's 0.95)
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
     medial_scale: float = 1.0  # medial: the sphere's excess M − |Φ| is multiplied by this
-    medial_check: float = 0.0  # medial: > 0 rejects a step whose landing Φ is below this × the ball's bound
+    medial_check: float = 0.0  # medial: > 0 keeps a step only if the landing's backward sphere × this + |Φ| covers it
     medial_retry: float = 0.5  # medial_check: a rejected step is retried at this fraction of its length (at least |Φ|)
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
@@ -175,8 +176,14 @@ def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
     return _zeros(2), body
 
 
-def _medial_sphere(phi, g, m, d, cap, scale):
-    """(exit distance along unit d, k = M − |Φ|, β) of the medial sphere; the exit is at least |Φ|."""
+def medial_step(phi, g, m, d, cap, scale=1.0):
+    """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
+    (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
+
+    With k = M − |Φ| ≥ 0, σ = sign(Φ) and ĝ unit, a = x − c = −kσĝ, so β = −a·d = kσ(ĝ·d) and the
+    discriminant β² − ‖a‖² + M² = β² + |Φ|(2k + |Φ|) ≥ 0; for β < 0 the exit β + δ is evaluated as
+    q/(δ − β) to avoid cancellation when the sphere is huge. `scale` < 1 shrinks the excess k (a more
+    cautious sphere that still contains the distance ball)."""
     abs_phi = jnp.abs(phi)
     g_unit = unit(g)
     has_dir = jnp.sum(g_unit * g_unit, axis=-1) > 0.5
@@ -189,22 +196,8 @@ def _medial_sphere(phi, g, m, d, cap, scale):
     ok = disc >= 0  # a NaN or negative discriminant falls back to |Φ| (the plain sphere step)
     delta = jnp.sqrt(jnp.where(ok, disc, 0.0))
     exit_far = jnp.where(beta >= 0, beta + delta, q / jnp.maximum(delta - beta, 1e-30))
-    ok = ok & jnp.isfinite(exit_far)
-    exit_far = jnp.where(ok, exit_far, abs_phi)
-    k = jnp.where(ok, k, 0.0)
-    beta = jnp.where(ok, beta, 0.0)
-    return jnp.maximum(exit_far, abs_phi), k, beta
-
-
-def medial_step(phi, g, m, d, cap, scale=1.0):
-    """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
-    (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
-
-    With k = M − |Φ| ≥ 0, σ = sign(Φ) and ĝ unit, a = x − c = −kσĝ, so β = −a·d = kσ(ĝ·d) and the
-    discriminant β² − ‖a‖² + M² = β² + |Φ|(2k + |Φ|) ≥ 0; for β < 0 the exit β + δ is evaluated as
-    q/(δ − β) to avoid cancellation when the sphere is huge. `scale` < 1 shrinks the excess k (a more
-    cautious sphere that still contains the distance ball)."""
-    return _medial_sphere(phi, g, m, d, cap, scale)[0]
+    exit_far = jnp.where(ok & jnp.isfinite(exit_far), exit_far, abs_phi)
+    return jnp.maximum(exit_far, abs_phi)
 
 
 def _medial_body(field: Field, tr: Tracer):
@@ -218,14 +211,14 @@ def _medial_body(field: Field, tr: Tracer):
         phi = _finite(phi, big)
         s = _side(i, phi, s)
         hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
-        forward, _, _ = _medial_sphere(phi, g, m, d, cap, tr.medial_scale)
+        forward = medial_step(phi, g, m, d, cap, tr.medial_scale)
         step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
         # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
         # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
         # part the first sphere wrongly contained: then go back and retry a shorter step. Both
         # spheres come from evaluations already made, so the check costs none unless it rejects.
         if tr.medial_check > 0:
-            backward, _, _ = _medial_sphere(phi, g, m, -d, cap, tr.medial_scale)
+            backward = medial_step(phi, g, m, -d, cap, tr.medial_scale)
             taken = t - t_prev
             reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
             retry = t_prev + jnp.maximum(r_prev * tr.understep, tr.medial_retry * taken)
