@@ -19,6 +19,7 @@ import pathlib
 import numpy as np
 
 from experiments import common
+from experiments.tracing_iterations import view_metrics
 
 DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',
                     '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 1.0, "understep": 1.0}',
@@ -69,16 +70,13 @@ def main(argv=None):
     print(f"{path.name}, {args.views} views at {args.res}², model {model.directory}")
     for text in args.variant:
         sphere_tr, medial_tr = tracers(json.loads(text))
-        sums = np.zeros(5)
+        keys = ("sphere_mean", "medial_mean", "depth_agreement", "tunnelling", "sphere_tunnelling")
+        sums = np.zeros(len(keys))
         for start, d, entered, exact_hit in rays:
             s = common.render_rays_np(field, model.params, start, d, sphere_tr)
             m = common.render_rays_np(field, model.params, start, d, medial_tr)
-            hs, hm = s["hit"] & entered, m["hit"] & entered
-            both = hs & hm
-            gap = np.where(both, np.where(both, s["depth"], 0.0) - np.where(both, m["depth"], 0.0), 0.0)
-            agree = (~hs & ~hm) | (both & (np.abs(gap) <= 1e-3))
-            sums += [np.where(entered, s["iterations"], 0).mean(), np.where(entered, m["iterations"], 0).mean(),
-                     agree.mean(), np.mean(exact_hit & ~hm), np.mean(exact_hit & ~hs)]
+            metrics = view_metrics(s, m, exact_hit, entered)
+            sums += [metrics[k] for k in keys]
         st, med, agree, tun, st_tun = sums / len(rays)
         print(f"{text}: ST {st:.3f}, medial {med:.3f}, ratio {med / st:.3f}, depth agreement {agree:.4f}, "
               f"tunnelling {100 * tun:.3f}%, ST tunnelling {100 * st_tun:.3f}%", flush=True)

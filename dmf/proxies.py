@@ -115,12 +115,9 @@ def shrink_inside(radii, sdf_at_centers) -> tuple[np.ndarray, np.ndarray]:
 
 def _chunked(fn, x: np.ndarray, chunk: int = QUERY_CHUNK) -> np.ndarray:
     """fn over fixed-size chunks of x (one compile), back to numpy float64."""
-    x = np.asarray(x, np.float32)
-    n = len(x)
-    pad = (-n) % chunk
-    xp = np.concatenate([x, np.zeros((pad,) + x.shape[1:], np.float32)]) if pad else x
-    out = [np.asarray(fn(jnp.asarray(xp[s:s + chunk]))) for s in range(0, len(xp), chunk)]
-    return np.concatenate(out)[:n].astype(np.float64)
+    from dmf.evaluate import chunked
+
+    return chunked(fn, np.asarray(x, np.float32), chunk).astype(np.float64)
 
 
 @jax.jit

@@ -351,6 +351,20 @@ def test_medial_step_finite_and_at_least_phi(phi, g, m, d):
     assert step >= abs(np.float32(phi)) * (1 - 1e-6)
 
 
+def test_medial_scale_is_the_step_of_a_sphere_with_a_scaled_excess(key):
+    """scale s on M − |Φ| is the same step as the medial radius |Φ| + s·(M − |Φ|)."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    phi = jax.random.uniform(k1, (256,), minval=-0.5, maxval=0.5)
+    g = jax.random.normal(k2, (256, 3))
+    m = jnp.abs(phi) + jax.random.uniform(k3, (256,), maxval=2.0)
+    d = jax.random.normal(k4, (256, 3))
+    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+    scaled = medial_step(phi, g, m, d, 40.0, 0.6)
+    shrunk = medial_step(phi, g, jnp.abs(phi) + 0.6 * (m - jnp.abs(phi)), d, 40.0)
+    np.testing.assert_allclose(np.asarray(scaled), np.asarray(shrunk), rtol=1e-5, atol=1e-6)
+    assert bool(jnp.all(scaled <= medial_step(phi, g, m, d, 40.0) + 1e-6))
+
+
 def test_medial_step_is_the_exit_of_the_medial_sphere(key):
     """Against the textbook β + sqrt(β² − ‖a‖² + M²) in float64 on random well-conditioned inputs."""
     k1, k2, k3, k4 = jax.random.split(key, 4)
