@@ -20,6 +20,7 @@ import numpy as np
 
 from experiments import common
 from experiments.tracing_iterations import view_metrics
+from dmf.geometry import MeshGeometry
 
 DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',
                     '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 1.0, "understep": 1.0}',
@@ -44,7 +45,7 @@ def main(argv=None):
         path = common.MESHES / f"{args.scene}.ply"
     if not path.is_file():
         raise SystemExit(f"no mesh {args.scene!r} (looked for {path})")
-    geometry = train.MeshGeometry(path)
+    geometry = MeshGeometry(path)
     model = common.trained_model(geometry, path, "default", args.models, 0, show_progress=True)
     field = field_from_network()
     lo, hi = geometry.lo, geometry.hi

@@ -50,7 +50,7 @@ def run_scene(scene: str, preset: str, out: pathlib.Path, steps: int | None, bud
 
 
 def run_cached_scene(scene: str, preset: str, models: pathlib.Path, seed: int) -> dict:
-    from dmf.train import load_geometry
+    from dmf.geometry import load_geometry
     from experiments import common
 
     mesh = MESHES / f"{scene}.ply"

@@ -22,6 +22,7 @@ import sys
 import time
 
 import numpy as np
+from dmf.geometry import load_geometry
 
 MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
         print(f"train_variants: {mesh} not found (../shared/meshes is needed)", file=sys.stderr)
         return 2
     out = pathlib.Path(args.out)
-    geometry = train.load_geometry(mesh)
+    geometry = load_geometry(mesh)
     truth = _cached(out / f"truth_{args.scene}.npz", lambda: evaluate.ground_truth(geometry))
     print(f"machine: {os.cpu_count()} CPUs; load before: {os.getloadavg()}", flush=True)
     for name in args.variants:

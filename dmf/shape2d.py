@@ -43,9 +43,10 @@ def load_mask(path) -> np.ndarray:
 
 
 class Silhouette:
-    """Exact-as-the-pixels geometry of a 2D silhouette, in normalised units."""
+    """Exact-as-the-pixels geometry of a 2D silhouette, in normalised units (a `dmf.geometry.Geometry`)."""
 
     dim = 2
+    has_backface = False
 
     def __init__(self, mask: np.ndarray, path: str | None = None):
         from skimage import measure
@@ -53,6 +54,7 @@ class Silhouette:
         from dmf.mesh import Normalization
 
         self.path = path
+        self.name = pathlib.Path(path).stem if path else "silhouette"
         self.mask = np.asarray(mask, bool)
         rows, cols = self.mask.shape
         inside = ndimage.distance_transform_edt(self.mask)
@@ -178,6 +180,9 @@ class Silhouette:
         rows, cols = np.nonzero(skel)
         q = self._to_frame(np.stack([rows, cols], axis=1).astype(np.float64))
         return self.normalization.to_normalized(q), dist[rows, cols] * self.pixel
+
+    def backface_distance(self, points) -> np.ndarray:
+        raise DmfInputError("a 2D silhouette has no backface distance")
 
     def surface_polylines(self) -> list[np.ndarray]:
         return list(self._segments)

@@ -29,49 +29,6 @@ from dmf.losses import LossWeights
 from dmf.network import NetworkConfig
 
 
-# ---- geometry adapter (numpy edge) ------------------------------------------------------------------
-
-class MeshGeometry:
-    """Exact mesh ground truth in normalised units (wraps dmf.exact.ExactMesh)."""
-
-    dim = 3
-
-    def __init__(self, path):
-        from dmf.exact import ExactMesh
-        from dmf.mesh import load_normalized_mesh
-
-        self.path = str(path)
-        self.mesh, self.normalization = load_normalized_mesh(path)
-        self.exact = ExactMesh(self.mesh)
-        self.lo = self.mesh.vertices.min(axis=0)
-        self.hi = self.mesh.vertices.max(axis=0)
-
-    def bounds(self, pad: float = 0.0):
-        return self.lo - pad, self.hi + pad
-
-    def sample_surface(self, n: int, seed: int):
-        return self.exact.sample_surface(n, seed)
-
-    def signed_distance(self, points):
-        return self.exact.signed_distance(np.ascontiguousarray(points, np.float64))[0]
-
-    def medial_field(self, points, cap: float = np.inf):
-        m, _, inside = self.exact.medial_field(np.ascontiguousarray(points, np.float64), cap=cap)
-        return m, inside
-
-
-def load_geometry(path):
-    """MeshGeometry for a mesh file, shape2d.Silhouette for a PNG."""
-    p = pathlib.Path(path)
-    if not p.is_file():
-        raise DmfInputError(f"{path}: no such file")
-    if p.suffix.lower() == ".png":
-        from dmf.shape2d import Silhouette
-
-        return Silhouette.from_png(p)
-    return MeshGeometry(p)
-
-
 # ---- configuration and presets -----------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True)

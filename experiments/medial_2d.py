@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from experiments import common
+from dmf.geometry import load_geometry
 
 NAME = "medial_2d"
 SHAPES = ("giraffe", "koch", "m", "maple", "octopus", "statue")
@@ -42,7 +43,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
 
     from dmf import evaluate, train
 
-    geometry = train.load_geometry(spec.path)
+    geometry = load_geometry(spec.path)
     if geometry.dim != 2:
         raise common.DmfInputError(f"{spec.path}: medial_2d needs a PNG silhouette")
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from experiments import common
+from dmf.geometry import MeshGeometry
 
 NAME = "mfao"
 MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
@@ -45,7 +46,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, list]:
     from dmf.exr import write_exr
     from dmf.fields import field_from_network
 
-    geometry = train.MeshGeometry(spec.path)
+    geometry = MeshGeometry(spec.path)
     exact = geometry.exact
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)

@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from experiments import common
+from dmf.geometry import load_geometry
 
 NAME = "physics_proxies"
 MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
@@ -100,7 +101,7 @@ def interior_points(exact_sdf, n: int, lo, hi, seed: int) -> np.ndarray:
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     from dmf import proxies, train
 
-    geometry = train.load_geometry(spec.path)
+    geometry = load_geometry(spec.path)
     dim = geometry.dim
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)

@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from experiments import common
+from dmf.geometry import MeshGeometry
 
 NAME = "tracing_iterations"
 SCENES = {"armadillo": "armadillo_20k.ply", "bunny": "bunny_20k.ply", "horse": "horse_20k.ply",
@@ -98,7 +99,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     from dmf.fields import field_from_network
     from dmf.tracers import Tracer
 
-    geometry = train.MeshGeometry(spec.path)
+    geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)
     field = field_from_network()

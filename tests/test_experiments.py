@@ -15,6 +15,7 @@ import pytest
 from conftest import shared_mesh  # noqa: F401  (skips with a reason when ../shared is absent)
 
 from experiments import common
+from dmf.geometry import MeshGeometry
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_tracing_iterations_quick(tmp_path, models):
     # A second call finds the model in the cache instead of training again.
     from dmf import train
 
-    again = common.trained_model(train.MeshGeometry(row["mesh"]), row["mesh"], "quick", models)
+    again = common.trained_model(MeshGeometry(row["mesh"]), row["mesh"], "quick", models)
     assert again.cached and str(again.directory) == row["model"]
 
 

@@ -14,6 +14,7 @@ import pytest
 
 from dmf import atomic, model_io, network, train
 from dmf.cli import main as cli_main
+from dmf.geometry import load_geometry
 
 RADIUS = 0.5  # a sphere normalised to extent 1
 
@@ -28,7 +29,7 @@ def sphere_path(tmp_path_factory):
 
 
 def test_pools_match_the_sphere_closed_form(sphere_path):
-    geometry = train.load_geometry(sphere_path)
+    geometry = load_geometry(sphere_path)
     config = train.preset("quick")
     pools = train.build_pools(geometry, config, seed=0)
     assert all(v.dtype in (np.float32, np.bool_) for v in pools.values())

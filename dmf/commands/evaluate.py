@@ -18,6 +18,7 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from dmf import atomic, evaluate, model_io, train
+    from dmf.geometry import load_geometry
     from dmf.errors import DmfInputError
 
     if args.points < 100:
@@ -26,7 +27,7 @@ def run(args) -> int:
     source = args.source or config.get("source")
     if not source:
         raise DmfInputError(f"{args.model_dir}: config.json records no source; pass --source")
-    geometry = train.load_geometry(source)
+    geometry = load_geometry(source)
     metrics = evaluate.evaluate(params, geometry, n_points=args.points, seed=args.seed, resolution=args.resolution)
     metrics["source"] = str(source)
     metrics["preset"] = config.get("preset")

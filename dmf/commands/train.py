@@ -33,12 +33,13 @@ def _remaining(budget, t0):
 
 def run(args) -> int:
     from dmf import atomic, model_io, network, train
+    from dmf.geometry import load_geometry
 
     if args.steps is not None and args.steps < 0:
         raise DmfInputError("--steps must be >= 0")
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise DmfInputError("--checkpoint-every must be >= 1")
-    geometry = train.load_geometry(args.source)
+    geometry = load_geometry(args.source)
     config = train.preset(args.preset, geometry.dim)
     changes = {}
     if args.steps is not None:
