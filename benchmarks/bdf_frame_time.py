@@ -39,7 +39,7 @@ def main(argv=None):
         iterations = {}
         for k, fn in fns.items():
             images = jax.block_until_ready(fn(camera))  # compile and warm
-            iterations[k] = float(np.asarray(images["iterations"]).mean())
+            iterations[k] = float(np.asarray(images.iterations).mean())
         times = {k: [] for k in fns}
         for _ in range(args.repeats):
             for k, fn in fns.items():

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from dmf.atomic import save_json, save_text
 from dmf.exact import ExactMesh
+from dmf.geometry import shared_mesh
 from dmf.mesh import Mesh, load_normalized_mesh
 
 
@@ -105,7 +106,7 @@ def bdf_grid_timing(mesh_path, res, repeats):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out/bench_exact")
-    ap.add_argument("--mesh", default=str(pathlib.Path(__file__).resolve().parents[2] / "shared/meshes/bunny_20k.ply"))
+    ap.add_argument("--mesh", default=str(shared_mesh("bunny_20k.ply")))
     ap.add_argument("--points", type=int, default=400)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)

@@ -21,7 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmf import ambient_occlusion as ao
+from dmf.ao_views import ao_images, field_medial_numpy, load_model_and_mesh
 from dmf.atomic import save_json
+from dmf.camera import framing_distance, orbit
 
 
 def main(argv=None):
@@ -38,11 +40,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
 
-    from dmf.camera import framing_distance, orbit
-    from dmf.commands.ao import _load
-
-    field, params, exact, _ = _load(args.model, args.mesh)
-    medial_at, normal_at = ao.field_medial_numpy(field, params)
+    field, params, exact, _ = load_model_and_mesh(args.model, args.mesh)
+    medial_at, normal_at = field_medial_numpy(field, params)
     exact_medial_at = lambda x: exact.medial_field(np.ascontiguousarray(x, np.float64))[0]  # noqa: E731
 
     print("calibration: reference AO at surface points", flush=True)
@@ -60,8 +59,8 @@ def main(argv=None):
     rows, views = [], []
     for i, az in enumerate(args.azimuths):
         cam = orbit(az, args.elevation, distance, target=tuple(centre.tolist()), width=args.res, height=args.res)
-        v = ao.ao_images(field, params, exact, cam, learned_c, jax.random.PRNGKey(args.seed + i),
-                         samples=args.samples, exact_mfao=False)
+        v = ao_images(field, params, exact, cam, learned_c, jax.random.PRNGKey(args.seed + i),
+                      samples=args.samples, exact_mfao=False)
         mask, hit, mesh_hit = v["mask"], v["hit"], v["mesh_hit"]
         pos, nrm = v["position"].reshape(-1, 3), v["normal"].reshape(-1, 3)
         images = {"ssao": v["ssao"], "mfao_learned_calibrated": v["mfao"]}

@@ -16,12 +16,16 @@ import pathlib
 import platform
 import time
 
+import matplotlib
 import numpy as np
+import trimesh
 
 from dmf import proxies
 from dmf.atomic import atomic_path, save_json
 from dmf.exact import ExactMesh
+from dmf.geometry import shared_mesh
 from dmf.mesh import load_mesh, mesh_from_trimesh, normalization_of, normalize_mesh
+from dmf.model_io import load_model, load_normalization
 
 DEFAULT_KS = (8, 16, 32, 64, 128, 256, 512)
 
@@ -45,10 +49,8 @@ def sphere_errors(points, centers, radii, ks, q, phi, diag, inside_sdf, seeds, e
 
 
 def plot(path, results):
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: the backend must be chosen before pyplot's first import
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for key, label, style in (("learned", "learned M, furthest", "o-"), ("ground_truth", "exact M, furthest", "s-")):
@@ -79,7 +81,7 @@ def plot(path, results):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mesh", default="../shared/meshes/spot.ply")
+    ap.add_argument("--mesh", default=str(shared_mesh("spot.ply")))
     ap.add_argument("--model", default=None, help="trained model directory (omit for the ground-truth rows only)")
     ap.add_argument("--ks", type=int, nargs="+", default=list(DEFAULT_KS))
     ap.add_argument("--points", type=int, default=8192, help="interior sample points N")
@@ -96,8 +98,6 @@ def main(argv=None):
     raw = load_mesh(args.mesh)
     params = None
     if args.model:
-        from dmf.model_io import load_model, load_normalization
-
         params, config = load_model(args.model)
         norm = load_normalization(config)
     else:
@@ -145,8 +145,6 @@ def main(argv=None):
         if grid.occupied.any():
             voxels.append({"cells": n, "floats": grid.floats, **proxies.proxy_error(proxies.voxel_sdf(grid, q), phi, diag)})
     results["voxels"] = voxels
-    import trimesh
-
     hull = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).convex_hull
     hull_exact = ExactMesh(mesh_from_trimesh(hull))
     results["convex_hull"] = {"floats": int(3 * len(hull.vertices)), "faces": int(len(hull.faces)),

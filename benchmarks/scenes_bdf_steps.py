@@ -1,4 +1,4 @@
-"""Iterations of BDF tracing against sphere tracing on the analytic scenes (ALGORITHMS.md §2, §3).
+"""Iterations of BDF tracing against sphere tracing on the analytic scenes (docs/algorithms.md §2, §3).
 
 Random rays from a sphere around each scene's bounds towards uniform points in the bounds; both tracers use the
 same ε, t_max and iteration cap. Only rays that both tracers report as hits are compared. Prints, per scene,

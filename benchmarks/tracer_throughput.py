@@ -3,8 +3,8 @@
     python -m benchmarks.tracer_throughput [--res 512] [--repeats 3] [--model DIR] [--skip-network]
                                            [--grids 64] [--grid-mesh bunny_20k.ply] [--out results.json]
 
-Network section (ALGORITHMS.md §2, issue 4 item 8):
-- the network has `dmf.train.preset("default")`'s architecture. Without --model its backbone is the random
+Network section (docs/algorithms.md §2, issue 4 item 8):
+- the network has `dmf.training.preset("default")`'s architecture. Without --model its backbone is the random
   initialisation and every head's output layer is fitted by ridge least squares to the exact fields of
   bunny_2k (Φ, ∇Φ direction, M⁻ and M⁺ from `dmf.exact`), so the field is bunny-shaped and the iteration
   counts are meaningful; with --model a trained model is used instead.
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pathlib
 import sys
 import time
 
@@ -32,7 +31,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-MESHES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"
+from dmf import grids, network, training
+from dmf.atomic import save_text
+from dmf.camera import camera_rays, orbit
+from dmf.exact import ExactMesh
+from dmf.fields import field_from_network
+from dmf.geometry import shared_mesh
+from dmf.grids import field_from_grid
+from dmf.mesh import load_normalized_mesh
+from dmf.model_io import load_model
+from dmf.render import render, render_rays
+from dmf.tracers import Tracer, march_queue
 
 
 def _compiled(fn, *args):
@@ -94,13 +103,9 @@ def _hidden(layers, h, beta, drop_last):
 
 def fitted_default_network(seed: int = 0, n_points: int = 12000):
     """The default preset's architecture, random backbone, output layers fitted to bunny_2k's exact fields."""
-    from dmf import network, train
-    from dmf.exact import ExactMesh
-    from dmf.mesh import load_normalized_mesh
-
-    config = train.preset("default").network
+    config = training.preset("default").network
     params = network.init(jax.random.PRNGKey(seed), config)
-    mesh, _ = load_normalized_mesh(MESHES / "bunny_2k.ply")
+    mesh, _ = load_normalized_mesh(shared_mesh("bunny_2k.ply"))
     exact = ExactMesh(mesh)
     rng = np.random.default_rng(seed)
     surf, _ = exact.sample_surface(n_points // 2, seed)
@@ -157,14 +162,8 @@ def interleaved_ratio(args, rounds: int):
     """Ours (sphere and medial marching through the lane pool) against the fixed 100-step baseline, timed
     alternately round after round on the same network and rays, so that a shared machine's changing load hits
     both alike; the median of the per-round ratios."""
-    from dmf.camera import camera_rays, orbit
-    from dmf.fields import field_from_network
-    from dmf.tracers import Tracer, march_queue
-
     params, info = fitted_default_network() if not args.model else (None, None)
     if args.model:
-        from dmf.model_io import load_model
-
         params, _ = load_model(args.model)
     field = field_from_network()
     origins, directions = camera_rays(orbit(30.0, 20.0, 1.6, fov_degrees=40.0, width=args.res))
@@ -187,14 +186,7 @@ def interleaved_ratio(args, rounds: int):
 
 
 def network_section(args, repeats):
-    from dmf.camera import camera_rays, orbit
-    from dmf.fields import field_from_network
-    from dmf.render import render_rays
-    from dmf.tracers import Tracer, march_queue
-
     if args.model:
-        from dmf.model_io import load_model
-
         params, cfg = load_model(args.model)
         info = {"source": f"trained model {args.model}", "config": cfg.get("network")}
     else:
@@ -264,23 +256,14 @@ def network_section(args, repeats):
 
 
 def grid_section(args, repeats):
-    from dmf import grids
-    from dmf.camera import orbit
-    from dmf.exact import ExactMesh
-    from dmf.fields import field_from_grid
-    from dmf.mesh import load_normalized_mesh
-    from dmf.render import render
-
-    mesh, _ = load_normalized_mesh(MESHES / args.grid_mesh)
+    mesh, _ = load_normalized_mesh(shared_mesh(args.grid_mesh))
     exact = ExactMesh(mesh)
     out = {"mesh": args.grid_mesh, "faces": int(len(mesh.faces)), "resolutions": {}}
     render_jit = jax.jit(render)
-    from dmf.tracers import Tracer
-
     for n in args.grids:
         t0 = time.perf_counter()
         grid, info = grids.sample_mesh_grids(exact, n, raw_bdf=True)
-        grid["bdf_raw"] = grid["bdf"]
+        grid = grid._replace(bdf_raw=grid.bdf)
         corrected, cinfo = grids.correct_bdf(exact, grid, subdivisions=args.subdivisions, progress=True)
         info.update(cinfo)
         info["total_s"] = time.perf_counter() - t0
@@ -292,18 +275,18 @@ def grid_section(args, repeats):
             for cam in views:
                 kw = dict(epsilon=1e-4, t_max=4.0, max_iterations=cap)
                 ims = render_jit(field_from_grid("sdf"), grid, cam, Tracer("sphere", **kw))
-                imr = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, "bdf_raw"), cam, Tracer("backface", **kw))
-                imc = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, "bdf"), cam, Tracer("backface", **kw))
-                imb = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, "bdf_raw_band"), cam, Tracer("backface", **kw))
+                imr = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, grid.bdf_raw), cam, Tracer("backface", **kw))
+                imc = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, corrected.bdf), cam, Tracer("backface", **kw))
+                imb = render_jit(field_from_grid("bdf"), grids.with_bdf(corrected, corrected.bdf_raw_band), cam, Tracer("backface", **kw))
                 for key, im in (("sdf", ims), ("raw", imr), ("raw_band", imb), ("corrected", imc)):
-                    it[key].append(float(np.asarray(im["iterations"]).mean()))
-                hs, hc = np.asarray(ims["hit"]), np.asarray(imc["hit"])
+                    it[key].append(float(np.asarray(im.iterations).mean()))
+                hs, hc = np.asarray(ims.hit), np.asarray(imc.hit)
                 both = hs & hc
-                cos = np.clip(np.sum(np.asarray(ims["normal"])[both] * np.asarray(imc["normal"])[both], -1), -1, 1)
+                cos = np.clip(np.sum(np.asarray(ims.normal)[both] * np.asarray(imc.normal)[both], -1), -1, 1)
                 quality.append({"iou": float((hs & hc).sum() / (hs | hc).sum()),
                                 "median_normal_deg": float(np.median(np.degrees(np.arccos(cos)))),
-                                "iou_raw": float((hs & np.asarray(imr["hit"])).sum() / (hs | np.asarray(imr["hit"])).sum()),
-                                "iou_raw_band": float((hs & np.asarray(imb["hit"])).sum() / (hs | np.asarray(imb["hit"])).sum())})
+                                "iou_raw": float((hs & np.asarray(imr.hit)).sum() / (hs | np.asarray(imr.hit)).sum()),
+                                "iou_raw_band": float((hs & np.asarray(imb.hit)).sum() / (hs | np.asarray(imb.hit)).sum())})
             means = {k: float(np.mean(v)) for k, v in it.items()}
             gain = means["sdf"] - means["raw_band"]
             lost = (means["corrected"] - means["raw_band"]) / gain if gain > 0 else None
@@ -346,8 +329,6 @@ def main(argv=None):
     results["load_average_end"] = os.getloadavg()
     text = json.dumps(results, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     if args.out:
-        from dmf.atomic import save_text
-
         save_text(args.out, text + "\n")
     print(text)
 

@@ -18,21 +18,23 @@ import pathlib
 
 import numpy as np
 
-from experiments import common
-from experiments.tracing_iterations import view_metrics
-from dmf.geometry import MeshGeometry
+from dmf.camera import camera_rays
+from dmf.fields import field_from_network
+from dmf.geometry import MeshGeometry, shared_mesh
+from dmf.tracers import Tracer
+from dmf.tracing_metrics import view_metrics
+from dmf.training import trained_model
+from dmf.view_tracing import bounding_sphere_start, framed_views, render_rays_np
 
 DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',
                     '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 1.0, "understep": 1.0}',
                     '{"cone": 1.0}', '{"medial_check": 1.0, "cone": 1.0}']
 
 
-def main(argv=None):
-    from dmf import train
-    from dmf.camera import camera_rays
-    from dmf.fields import field_from_network
-    from dmf.tracers import Tracer
+MAX_ITERATIONS = 100
 
+
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="bunny_20k", help="a mesh in ../shared/meshes (no suffix) or a mesh path")
     ap.add_argument("--res", type=int, default=160)
@@ -42,28 +44,28 @@ def main(argv=None):
     args = ap.parse_args(argv)
     path = pathlib.Path(args.scene)
     if not path.is_file():
-        path = common.MESHES / f"{args.scene}.ply"
+        path = shared_mesh(f"{args.scene}.ply")
     if not path.is_file():
         raise SystemExit(f"no mesh {args.scene!r} (looked for {path})")
     geometry = MeshGeometry(path)
-    model = common.trained_model(geometry, path, "default", args.models, 0, show_progress=True)
+    model = trained_model(geometry, path, "default", args.models, 0, show_progress=True)
     field = field_from_network()
     lo, hi = geometry.lo, geometry.hi
     centre = (lo + hi) / 2
     radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
-    cams, _, distance = common.framed_views((lo, hi), args.views, args.res)
+    cams, _, distance = framed_views((lo, hi), args.views, args.res)
     half_pixel = float(cams[0].tan_half_fov) / args.res  # half of one pixel's angle (2·tan(fov/2)/res)
     rays = []
     for cam in cams:
         o, d = (np.asarray(a, np.float64) for a in camera_rays(cam))
-        start, entered, _ = common.bounding_sphere_start(o, d, centre, radius)
+        start, entered, _ = bounding_sphere_start(o, d, centre, radius)
         _, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
         rays.append((start, d, entered, np.asarray(exact_hit, bool) & entered))
 
     def tracers(variant: dict):
         variant = dict(variant)
         cone = float(variant.pop("cone", 0.0))
-        base = {"epsilon": 1e-4, "t_max": 2 * radius, "max_iterations": 100}
+        base = {"epsilon": 1e-4, "t_max": 2 * radius, "max_iterations": MAX_ITERATIONS}
         if cone:
             base.update(cone=cone * half_pixel, epsilon=max(1e-4, cone * half_pixel * (distance - radius)))
         return Tracer("sphere", **base), Tracer("medial", **{**base, **variant})
@@ -74,9 +76,9 @@ def main(argv=None):
         keys = ("sphere_mean", "medial_mean", "depth_agreement", "tunnelling", "sphere_tunnelling")
         sums = np.zeros(len(keys))
         for start, d, entered, exact_hit in rays:
-            s = common.render_rays_np(field, model.params, start, d, sphere_tr)
-            m = common.render_rays_np(field, model.params, start, d, medial_tr)
-            metrics = view_metrics(s, m, exact_hit, entered)
+            s = render_rays_np(field, model.params, start, d, sphere_tr)
+            m = render_rays_np(field, model.params, start, d, medial_tr)
+            metrics = view_metrics(s, m, exact_hit, entered, max_iterations=MAX_ITERATIONS)
             sums += [metrics[k] for k in keys]
         st, med, agree, tun, st_tun = sums / len(rays)
         print(f"{text}: ST {st:.3f}, medial {med:.3f}, ratio {med / st:.3f}, depth agreement {agree:.4f}, "

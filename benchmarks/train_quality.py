@@ -7,7 +7,7 @@ For each scene it runs `dmf train` (as a subprocess, so each scene's wall time i
 runs) then `dmf eval`, and prints one table row per scene plus the median over scenes. `--budget-s` stops
 the main phase of a run after that many seconds of wall time (used for the fixed-budget `paper` row).
 With `--models DIR` the models come from (or go into) the experiments' model cache instead, trained in
-this process by `experiments.common.trained_model`, so `python -m experiments.tracing_iterations` run
+this process by `dmf.training.trained_model`, so `python -m experiments.tracing_iterations` run
 afterwards reuses them; the wall time is then the one recorded when the cached model was trained.
 Quote the machine and its load (printed) with the figures.
 """
@@ -23,7 +23,10 @@ import time
 
 import numpy as np
 
-MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+from dmf import atomic
+from dmf.geometry import load_geometry, shared_mesh
+from dmf.training import trained_model
+
 DMF_SCENES = ["armadillo_20k", "bunny_20k", "horse_20k", "lucy_20k", "mechanical1_20k", "rocker-arm"]
 TARGETS = {"sdf_mae_near": 2e-3, "medial_mae_inner": 2e-2, "medial_median_outer": 5e-2, "maximality_violation": 0.02}
 COLUMNS = ["sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner", "medial_median_outer", "maximality_violation",
@@ -31,7 +34,7 @@ COLUMNS = ["sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner", "medial_median
 
 
 def run_scene(scene: str, preset: str, out: pathlib.Path, steps: int | None, budget_s: float | None, seed: int) -> dict:
-    mesh = MESHES / f"{scene}.ply"
+    mesh = shared_mesh(f"{scene}.ply")
     model = out / f"{scene}_{preset}"
     cmd = [sys.executable, "-m", "dmf.cli", "train", str(mesh), "--preset", preset, "--out", str(model),
            "--seed", str(seed), "--no-resume", "--quiet"]
@@ -50,11 +53,8 @@ def run_scene(scene: str, preset: str, out: pathlib.Path, steps: int | None, bud
 
 
 def run_cached_scene(scene: str, preset: str, models: pathlib.Path, seed: int) -> dict:
-    from dmf.geometry import load_geometry
-    from experiments import common
-
-    mesh = MESHES / f"{scene}.ply"
-    model = common.trained_model(load_geometry(mesh), mesh, preset, models, seed, show_progress=False)
+    mesh = shared_mesh(f"{scene}.ply")
+    model = trained_model(load_geometry(mesh), mesh, preset, models, seed, show_progress=False)
     subprocess.run([sys.executable, "-m", "dmf.cli", "eval", str(model.directory)], check=True)
     metrics = json.loads((model.directory / "eval.json").read_text())
     trained = json.loads((model.directory / "metrics.json").read_text())
@@ -92,8 +92,6 @@ def main(argv=None) -> int:
     print("| median | " + f"{med['train_wall_s']:.4g} | | " + " | ".join(f"{med[k]:.4g}" for k in COLUMNS) + " |")
     for k, t in TARGETS.items():
         print(f"target {k} <= {t}: " + ", ".join(f"{r['scene']} {'ok' if r[k] <= t else 'MISS'}" for r in rows))
-    from dmf import atomic
-
     atomic.save_json(out / f"train_quality_{args.preset}.json", {"rows": rows, "median": med})
     return 0
 

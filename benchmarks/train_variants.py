@@ -8,7 +8,7 @@ by `dmf.evaluate.field_metrics` against one cached ground truth (the `dmf eval` 
 chamfer), so that rows differ only by the variant. One JSON row per variant is printed and appended to
 OUT/variants.jsonl. Run variants one after another on an otherwise idle machine: the budget is wall time.
 
-The variants are the ones BUILD_NOTES.md reports; `committed` is the preset as it is in dmf/train.py.
+The variants are the ones BUILD_NOTES.md reports; `committed` is the preset as it is in dmf/training/config.py.
 """
 from __future__ import annotations
 
@@ -21,10 +21,8 @@ import pathlib
 import sys
 import time
 
-import numpy as np
-from dmf.geometry import load_geometry
-
-MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+from dmf import atomic, evaluate, training
+from dmf.geometry import load_geometry, shared_mesh
 
 
 def _weights(**kw):
@@ -75,8 +73,6 @@ def _pool_key(config) -> str:
 
 
 def _cached(path: pathlib.Path, build):
-    from dmf import atomic
-
     if path.is_file():
         return dict(atomic.load_npz(path))
     arrays = build()
@@ -92,9 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/variants")
     args = ap.parse_args(argv)
-    from dmf import atomic, evaluate, train
-
-    mesh = MESHES / f"{args.scene}.ply"
+    mesh = shared_mesh(f"{args.scene}.ply")
     if not mesh.is_file():
         print(f"train_variants: {mesh} not found (../shared/meshes is needed)", file=sys.stderr)
         return 2
@@ -103,11 +97,11 @@ def main(argv=None) -> int:
     truth = _cached(out / f"truth_{args.scene}.npz", lambda: evaluate.ground_truth(geometry))
     print(f"machine: {os.cpu_count()} CPUs; load before: {os.getloadavg()}", flush=True)
     for name in args.variants:
-        config = VARIANTS[name](train.preset("default"))
-        pools = _cached(out / f"pools_{args.scene}_{_pool_key(config)}.npz",
-                        lambda: train.build_pools(geometry, config, args.seed))
+        config = VARIANTS[name](training.preset("default"))
+        pools = training.Pools(**_cached(out / f"pools_{args.scene}_{_pool_key(config)}.npz",
+                                         lambda: training.build_pools(geometry, config, args.seed)._asdict()))
         t0 = time.perf_counter()
-        result = train.train(geometry, config, seed=args.seed, pools=pools, show_progress=False,
+        result = training.train(geometry, config, seed=args.seed, pools=pools, show_progress=False,
                              time_budget_s=args.budget_s)
         wall = time.perf_counter() - t0
         m = evaluate.field_metrics(result.params, truth)

@@ -1,4 +1,4 @@
-"""Ambient occlusion from the medial field (MFAO), its baselines and its calibration (ALGORITHMS.md §5).
+"""Ambient occlusion from the medial field (MFAO), its baselines and its calibration (docs/algorithms.md §5).
 
 All AO values here are *visibility*: 1 is open, 0 fully occluded (MFAO's convention). libigl's embree
 ambient_occlusion returns the occluded fraction; `reference_ao` converts it.
@@ -10,6 +10,8 @@ ambient_occlusion returns the occluded fraction; `reference_ao` converts it.
 MFAO(x) = clip(a·(M(x + ε∇Φ) + bias)^p, floor, 1). The release's constants (a = 2.5, p = 0.3, ε = 0.01)
 saturate at our normalisation (largest extent 1); `calibrate` refits a, p, ε against the ray-traced
 reference on the training mesh, and the fit is stored beside the model (MODEL_DIR/ao.json).
+
+Whole views and models (tracing a view, loading a model with its mesh) are `dmf.ao_views`.
 """
 from __future__ import annotations
 
@@ -17,14 +19,18 @@ import functools
 import json
 import pathlib
 import warnings
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import igl.embree
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.signal import convolve2d
+from skimage.metrics import structural_similarity
 
+from dmf.atomic import save_json
 from dmf.errors import DmfInputError
-from dmf.fields import unit
+from dmf.fields import Field, unit
 
 AO_FILE = "ao.json"
 
@@ -70,8 +76,6 @@ def reference_ao(exact, points, faces, samples: int = 256, offset: float = 1e-4)
     ``exact`` is a `dmf.exact.ExactMesh`; ``faces`` the mesh face of each point (e.g. from `ray_first_hit`
     or the closest-point query). Rays leave along the *face* normal, nudged off the face by ``offset`` (of
     the mesh size): a smooth normal tilted from its facet would send some rays into the solid."""
-    import igl.embree
-
     P = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
     f = np.asarray(faces, np.int64).reshape(-1)
     if len(P) == 0:
@@ -148,8 +152,6 @@ def ssao(positions, normals, hit, camera, key, samples: int = 32, radius: float 
     if blur > 0:
         m = hit.astype(jnp.float32)
         kernel = jnp.ones((2 * blur + 1, 2 * blur + 1), jnp.float32)
-        from jax.scipy.signal import convolve2d
-
         num = convolve2d(vis, kernel, mode="same")
         den = convolve2d(m, kernel, mode="same")
         vis = jnp.where(hit, num / jnp.maximum(den, 1e-6), 0.0)
@@ -167,8 +169,6 @@ def pearson(a, b) -> float:
 
 def image_metrics(ao, reference, mask) -> dict[str, float]:
     """MAE and Pearson over the masked pixels, and SSIM (scikit-image) of the images with both set to 1 off the mask."""
-    from skimage.metrics import structural_similarity
-
     ao, reference, mask = (np.asarray(v) for v in (ao, reference, mask))
     mask = mask.astype(bool)
     a = np.where(mask, ao, 1.0).astype(np.float64)
@@ -218,7 +218,7 @@ def fit_constants(m_by_epsilon: dict[float, np.ndarray], reference: np.ndarray,
     """Least-squares a, p of MFAO against the reference, per ε: a grid search over (log a, p), refined by
     jaxopt's Nelder–Mead (the clip makes the loss flat where MFAO saturates, so gradient steps stall
     there). The ε with the lowest error wins. Returns the constants and the per-ε table."""
-    import jaxopt
+    import jaxopt  # deferred: ~1 s to import, and only calibration needs it (not `dmf render --ao mfao`)
 
     ref = jnp.asarray(reference, jnp.float32)
     log_a = jnp.linspace(np.log(0.2), np.log(8.0), 48, dtype=jnp.float32)
@@ -254,8 +254,6 @@ def calibration_points(exact, n: int, seed: int) -> tuple[np.ndarray, np.ndarray
 
 
 def save_constants(model_dir, constants: AOConstants, report: dict) -> pathlib.Path:
-    from dmf.atomic import save_json
-
     path = pathlib.Path(model_dir) / AO_FILE
     save_json(path, {"constants": constants.as_dict(), **report})
     return path
@@ -271,59 +269,6 @@ def load_constants(model_dir) -> tuple[AOConstants, str]:
         return AOConstants(float(c["a"]), float(c["p"]), float(c["epsilon"]), float(c["bias"]), float(c["floor"])), "calibrated"
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise DmfInputError(f"{path}: cannot read the AO constants ({e})") from None
-
-
-# ---- side-by-side images of one view (the `dmf ao` command) ---------------------------------------------
-
-def _trace_impl(field, params, origins, directions, tracer, chunk_size):
-    from dmf.tracers import trace_chunked
-
-    return trace_chunked(field, params, origins, directions, tracer, chunk_size=chunk_size)
-
-
-# Module-level jits (field and tracer are static pytrees): repeated views and calls share one compile.
-_traced = jax.jit(_trace_impl, static_argnames=("chunk_size",))
-_mfao_jit = jax.jit(mfao_at)
-
-
-def ao_images(field, params, exact, camera, constants: AOConstants, key, samples: int = 256,
-              ssao_radius: float = 0.1, exact_mfao: bool = False, chunk: int = 16384) -> dict[str, np.ndarray]:
-    """One view, in the field's (normalised) frame: the field traced by sphere tracing gives the MFAO and
-    SSAO images; the exact mesh (the same frame) traced by libigl gives the embree reference. With
-    `exact_mfao`, also MFAO with the mesh's ground-truth medial field at the reference hits.
-    `mask` is where both surfaces were hit."""
-    from dmf.camera import camera_rays
-    from dmf.tracers import Tracer
-
-    h, w = camera.height, camera.width
-    origins, directions = camera_rays(camera)
-    dist = float(np.linalg.norm(np.asarray(camera.eye)))
-    tracer = Tracer("sphere", epsilon=1e-4, t_max=dist + 2.0, max_iterations=128)
-    res = _traced(field, params, origins, directions, tracer, chunk_size=min(chunk, h * w))
-    hit = np.asarray(res.hit).reshape(h, w)
-    pos = np.asarray(res.position).reshape(h, w, 3)
-    nrm = np.asarray(res.normal).reshape(h, w, 3)
-    mf = np.asarray(_mfao_jit(field, params, jnp.asarray(pos.reshape(-1, 3)), jnp.asarray(nrm.reshape(-1, 3)),
-                              constants=constants)).reshape(h, w)
-    mf = np.where(hit, mf, 0.0)
-    ss = np.asarray(ssao(jnp.asarray(pos, jnp.float32), jnp.asarray(nrm, jnp.float32), jnp.asarray(hit), camera, key,
-                         radius=ssao_radius))
-    o, d = np.asarray(origins, np.float64), np.asarray(directions, np.float64)
-    t, mesh_hit, face = exact.ray_first_hit(o, d)
-    ref_pos = o + np.where(mesh_hit, t, 0.0)[:, None] * d
-    ref = np.zeros(h * w)
-    ref[mesh_hit] = reference_ao(exact, ref_pos[mesh_hit], face[mesh_hit], samples)
-    out = {"hit": hit, "position": pos, "normal": nrm, "mfao": mf, "ssao": np.where(hit, ss, 0.0),
-           "reference": ref.reshape(h, w), "mesh_hit": mesh_hit.reshape(h, w),
-           "reference_position": ref_pos.reshape(h, w, 3), "mask": hit & mesh_hit.reshape(h, w)}
-    if exact_mfao:
-        n_face = exact.face_normals[face[mesh_hit]]
-        m, _, _ = exact.medial_field(ref_pos[mesh_hit] + constants.epsilon * n_face)
-        ex = np.zeros(h * w)
-        ex[mesh_hit] = np.asarray(mfao(jnp.asarray(np.minimum(m, 1e6), jnp.float32), constants.a, constants.p,
-                                       constants.bias, constants.floor))
-        out["mfao_exact"] = ex.reshape(h, w)
-    return out
 
 
 CALIBRATION_EPSILONS = (0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.12)
@@ -352,22 +297,15 @@ def calibrate(medial_at: "callable", points: np.ndarray, normals: np.ndarray, re
 
 
 def _spearman(a, b) -> float:
-    from scipy.stats import spearmanr
+    from scipy.stats import spearmanr  # deferred: scipy.stats takes ~1.5 s to import, for this one statistic
 
     return float(spearmanr(np.minimum(a, 1e6), b).statistic)
 
 
-def field_medial_numpy(field, params, chunk: int = 16384):
-    """(M at points, unit normals at points) of a `dmf.fields.Field`, as batched numpy functions."""
-    med = jax.jit(lambda x: field.medial(params, x)[2])
-    nrm = jax.jit(lambda x: field.normal(params, x))
-
-    def run(fn, x):
-        x = np.asarray(x, np.float32)
-        n = len(x)
-        size = min(chunk, max(n, 1))
-        pad = (-n) % size
-        xp = np.concatenate([x, np.zeros((pad, 3), np.float32)]) if pad else x
-        return np.concatenate([np.asarray(fn(jnp.asarray(xp[s:s + size]))) for s in range(0, len(xp), size)])[:n]
-
-    return (lambda x: run(med, x).astype(np.float64)), (lambda x: run(nrm, x).astype(np.float64))
+def medial_field_ao(field: Field, params: Any, positions: np.ndarray, normals: np.ndarray, hit: np.ndarray,
+                    constants: AOConstants = RELEASE_CONSTANTS) -> np.ndarray:
+    """MFAO at hit points (field units) as float32, 0 on misses; `hit` gives the output's shape."""
+    field.require("medial")
+    ao = jax.jit(mfao_at)(field, params, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32),
+                          constants=constants)
+    return np.where(hit, np.asarray(ao).reshape(hit.shape), 0.0).astype(np.float32)

@@ -65,9 +65,9 @@ def orbit(azimuth_degrees: float = 30.0, elevation_degrees: float = 20.0, distan
     return look_at(eye, target, (0.0, 1.0, 0.0), fov_degrees, width, height)
 
 
-def orbit_views(n: int, elevation_degrees: float = 20.0, **kw) -> list[Camera]:
-    """n cameras evenly spaced in azimuth."""
-    return [orbit(360.0 * i / n, elevation_degrees, **kw) for i in range(n)]
+def orbit_views(n: int, elevation_degrees: float = 20.0, first_azimuth_degrees: float = 0.0, **kw) -> list[Camera]:
+    """n orbit cameras evenly spaced in azimuth, the first at `first_azimuth_degrees`; `kw` as for `orbit`."""
+    return [orbit(360.0 * i / n + first_azimuth_degrees, elevation_degrees, **kw) for i in range(n)]
 
 
 def framing_distance(bounds, fov_degrees: float, margin: float = 1.1) -> tuple[np.ndarray, float]:

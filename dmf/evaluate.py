@@ -15,27 +15,16 @@ from __future__ import annotations
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
+from skimage import measure
 
 from dmf import network
+from dmf.chunking import map_chunked
 
 NEAR_BAND = 0.05
 VIOLATION_TOLERANCE = 1e-3
-
-
-def chunked(fn, x: np.ndarray, chunk: int = 16384):
-    """fn over x in fixed-shape chunks (the last one padded), so a jitted fn compiles once; numpy out."""
-    outs = []
-    for i in range(0, x.shape[0], chunk):
-        part = x[i:i + chunk]
-        pad = chunk - part.shape[0]
-        # Pad to one shape so the jitted function compiles once.
-        padded = np.concatenate([part, np.repeat(part[-1:], pad, axis=0)]) if pad else part
-        out = jax.device_get(fn(jnp.asarray(padded, jnp.float32)))
-        outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: part.shape[0]], out))
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *outs)
 
 
 def field_values(params, x: np.ndarray) -> dict[str, np.ndarray]:
@@ -47,7 +36,7 @@ def field_values(params, x: np.ndarray) -> dict[str, np.ndarray]:
         out = network.apply(params, p)
         return {"sdf": phi, "grad_sdf": grad, "medial": m, "grad_medial": grad_m,
                 "medial_inner": out.medial_inner, "medial_outer": out.medial_outer, "grad_head": out.grad}
-    return chunked(fn, x)
+    return map_chunked(fn, x, 16384)
 
 
 def _sdf_grid(params, lo, hi, resolution: int):
@@ -55,7 +44,7 @@ def _sdf_grid(params, lo, hi, resolution: int):
     axes = [np.linspace(lo[k], hi[k], resolution) for k in range(dim)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
     fn = jax.jit(lambda p: network.apply(params, p).sdf)
-    values = chunked(fn, grid, chunk=65536).reshape((resolution,) * dim)
+    values = map_chunked(fn, grid, 65536).reshape((resolution,) * dim)
     spacing = (hi - lo) / (resolution - 1)
     return values, spacing
 
@@ -68,16 +57,12 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 def reconstruction_chamfer(params, geometry, resolution: int, n: int, seed: int) -> float:
     """Chamfer distance between the zero set of Φ (marching cubes / contours) and the input surface."""
-    from skimage import measure
-
     lo, hi = geometry.bounds(0.05)
     values, spacing = _sdf_grid(params, np.asarray(lo), np.asarray(hi), resolution)
     if not (values.min() < 0 < values.max()):
         return float("inf")
     target, _ = geometry.sample_surface(n, seed)
     if geometry.dim == 3:
-        import trimesh
-
         verts, faces, _, _ = measure.marching_cubes(values, 0.0, spacing=tuple(spacing))
         verts = verts + np.asarray(lo)
         recon = trimesh.Trimesh(verts, faces, process=False)

@@ -6,20 +6,19 @@ Every query is chunked, so 1e7 points run in bounded memory.
 """
 from __future__ import annotations
 
-import functools
-
 import igl
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from dmf.chunking import map_chunked, power_of_two_chunk
 from dmf.mesh import Mesh
 
 POINT_CHUNK = 1 << 17
 BACKFACE_CHUNK = 1 << 15
 # Bisection tolerance of the medial field, as a fraction of the mesh size. On a faceted surface
-# dist(p + r u) - r dips a little below 0 before the true radius (FINDINGS.md: ~1e-4 at r*/2 on a
+# dist(p + r u) - r dips a little below 0 before the true radius (docs/findings.md F1: ~1e-4 at r*/2 on a
 # 160-facet tube), so a tolerance far below the facet error stops the bisection early.
 MEDIAL_TOLERANCE = 1e-3
 # Exterior spokes whose maximal ball is larger than this many mesh sizes count as unbounded.
@@ -59,8 +58,8 @@ class ExactMesh:
         lo, hi = mesh.bounds
         self.size = float(np.max(hi - lo))
         # The float32 backface kernel runs in a unit frame so that its rounding is relative to the size.
-        self._frame_center = 0.5 * (lo + hi)
-        self._frame_scale = 1.0 / self.size
+        self.frame_center = 0.5 * (lo + hi)
+        self.frame_scale = 1.0 / self.size
         self._face_table = None
 
     # ------------------------------------------------------------------ distances
@@ -140,7 +139,7 @@ class ExactMesh:
         bisections: int = MEDIAL_BISECTIONS,
         progress=None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ground-truth medial field M(x) with its medial centre, inside and outside (ALGORITHMS.md §1).
+        """Ground-truth medial field M(x) with its medial centre, inside and outside (docs/algorithms.md §1).
 
         With p the closest point and u the spoke, M(x) = sup{r >= |Φ(x)| : dist(p + r u) >= r - τ}.
         The balls tangent at p are nested along the spoke, so emptiness is monotone in r: a doubling
@@ -234,7 +233,7 @@ class ExactMesh:
 
     # ------------------------------------------------------------------ backface distance
     def backface_distance(self, points, sdf=None) -> np.ndarray:
-        """Exact backface distance b (ALGORITHMS.md §3): sign(Φ)·min over faces whose plane has p on its
+        """Exact backface distance b (docs/algorithms.md §3): sign(Φ)·min over faces whose plane has p on its
         inner side (or on it) of dist(p, T). Inside, b = Φ. Brute force over all faces in a fused JAX loop
         (about 1e9 point-face pairs per second on 2 cores), then the winning face is re-measured in float64."""
         P = _as_points(points)
@@ -244,17 +243,11 @@ class ExactMesh:
         outside = np.nonzero(sdf > 0)[0]
         if len(outside) == 0:
             return b
-        table = self._backface_table()
-        Q = ((P[outside] - self._frame_center) * self._frame_scale).astype(np.float32)
-        best_face = np.empty(len(outside), dtype=np.int64)
-        chunk = BACKFACE_CHUNK if len(Q) >= BACKFACE_CHUNK else max(256, 1 << int(np.ceil(np.log2(len(Q)))))
-        for s in _chunks(len(Q), chunk):
-            q = Q[s]
-            pad = chunk - len(q)
-            if pad:
-                q = np.concatenate([q, np.zeros((pad, 3), np.float32)])
-            _, idx = _backface_min(jnp.asarray(q), table)
-            best_face[s] = np.asarray(idx)[: s.stop - s.start]
+        table = self.backface_table()
+        no_slack = jnp.zeros(table.shape[0], jnp.float32)
+        Q = ((P[outside] - self.frame_center) * self.frame_scale).astype(np.float32)
+        best_face = map_chunked(lambda q: backface_min(q, table, no_slack)[1], Q,
+                                power_of_two_chunk(len(Q), BACKFACE_CHUNK), pad="zero").astype(np.int64)
         found = best_face >= 0
         d = np.full(len(outside), np.inf)
         if np.any(found):
@@ -262,9 +255,11 @@ class ExactMesh:
         b[outside] = d
         return b
 
-    def _backface_table(self):
+    def backface_table(self) -> jax.Array:
+        """The faces for `backface_min`, in the unit frame (x − frame_center)·frame_scale: (F, 12) float32
+        rows (a, b − a, c − a, n) with n = (b − a) × (c − a) unnormalised. Built once."""
         if self._face_table is None:
-            V = (self.V - self._frame_center) * self._frame_scale
+            V = (self.V - self.frame_center) * self.frame_scale
             tri = V[self.F]
             a, ab, ac = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
             n = np.cross(ab, ac)
@@ -272,7 +267,7 @@ class ExactMesh:
         return self._face_table
 
 
-def _point_triangle_sqdist_soa(px, py, pz, face):
+def point_triangle_sqdist_soa(px, py, pz, face):
     """Squared distance from points (px, py, pz) to one triangle given as (a, ab, ac, n), plus the plane side."""
     ax, ay, az, abx, aby, abz, acx, acy, acz, nx, ny, nz = (face[i] for i in range(12))
     apx, apy, apz = px - ax, py - ay, pz - az
@@ -300,9 +295,13 @@ def _point_triangle_sqdist_soa(px, py, pz, face):
     return jnp.where(inside, plane, jnp.minimum(jnp.minimum(e1, e2), e3)), side
 
 
-@functools.partial(jax.jit)
-def _backface_min(points, faces):
-    """Over all faces with the point on their inner side: min squared distance and its face (-1 if none).
+@jax.jit
+def backface_min(points, faces, slack):
+    """Over the faces that count for each point, the min squared distance and its face (-1 if none).
+
+    points (P, 3) and faces (F, 12) (`ExactMesh.backface_table`) in the unit frame, float32. Face i counts when
+    n_i·(p − a_i) ≤ slack[i]: slack = 0 is the backface test of a point (the exact BDF), a positive slack
+    the relaxed test for a whole cell around p (`dmf.grids.relaxed_cell_bdf`).
 
     A fori_loop over faces with the points as vector lanes keeps everything in registers/L2; the
     broadcast (points x faces) form materialises temporaries and runs ~200x slower on a CPU."""
@@ -310,8 +309,8 @@ def _backface_min(points, faces):
 
     def body(i, carry):
         best, arg = carry
-        d, side = _point_triangle_sqdist_soa(px, py, pz, faces[i])
-        d = jnp.where(side <= 0, d, jnp.inf)
+        d, side = point_triangle_sqdist_soa(px, py, pz, faces[i])
+        d = jnp.where(side <= slack[i], d, jnp.inf)
         better = d < best
         return jnp.where(better, d, best), jnp.where(better, i, arg)
 

@@ -96,8 +96,11 @@ def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, 
     return channels, metadata
 
 
-def render_channels(images: Mapping[str, Any], ao: Any | None = None) -> dict[str, np.ndarray]:
-    """The standard channels from `dmf.render.render` images (depth inf on the background)."""
+def render_channels(images, ao: Any | None = None) -> dict[str, np.ndarray]:
+    """The standard channels from `dmf.render.Images` (or a mapping with its field names; depth inf on the
+    background)."""
+    if hasattr(images, "_asdict"):
+        images = images._asdict()
     rgb = np.asarray(images["rgb"], np.float32)
     pos = np.asarray(images["position"], np.float32)
     nrm = np.asarray(images["normal"], np.float32)
@@ -114,7 +117,7 @@ def render_channels(images: Mapping[str, Any], ao: Any | None = None) -> dict[st
     return {k: np.asarray(v, np.float32) for k, v in ch.items()}
 
 
-def write_render_exr(path, images: Mapping[str, Any], metadata: Mapping[str, Any] | None = None, ao=None) -> None:
+def write_render_exr(path, images, metadata: Mapping[str, Any] | None = None, ao=None) -> None:
     write_exr(path, render_channels(images, ao), metadata)
 
 

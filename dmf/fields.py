@@ -1,4 +1,5 @@
-"""One field interface for every tracer: analytic scenes, trained networks and discrete grids.
+"""One field interface for every tracer: analytic scenes, trained networks and discrete grids (whose adapter,
+`field_from_grid`, lives with the grids in `dmf.grids`).
 
 A `Field` is a frozen, hashable description made of pure functions of ``(params, x)`` with x of shape
 (..., 3). It is a pytree with no leaves, so it can be passed straight through ``jax.jit`` (it becomes
@@ -23,6 +24,7 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 
+from dmf import network
 from dmf.errors import DmfInputError
 
 Params = Any
@@ -35,8 +37,6 @@ class Field:
     sdf: Callable[[Params, jax.Array], jax.Array]
     medial: Optional[Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]] = None
     bdf: Optional[Callable[[Params, jax.Array], jax.Array]] = None
-    bounds: Optional[tuple[tuple[float, ...], tuple[float, ...]]] = None  # ((lo), (hi)) of the solid
-    bdf_exact: bool = False
 
     def sdf_and_grad(self, params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         value, vjp = jax.vjp(lambda p: self.sdf(params, p), x)
@@ -82,54 +82,34 @@ def field_from_scene(scene) -> Field:
     medial = None
     if getattr(scene, "medial", None) is not None:
         medial = _autodiff_medial(sdf, lambda params, x: scene.medial(x))
-    bounds = getattr(scene, "bounds", None)
-    if bounds is not None:
-        bounds = (tuple(float(v) for v in bounds[0]), tuple(float(v) for v in bounds[1]))
-    return Field(name=f"scene:{scene.name}", sdf=sdf, medial=medial, bdf=bdf, bounds=bounds,
-                 bdf_exact=bool(getattr(scene, "bdf_exact", False)))
+    return Field(name=f"scene:{scene.name}", sdf=sdf, medial=medial, bdf=bdf)
 
 
 def field_from_functions(name: str, sdf: Callable, bdf: Callable | None = None,
-                         medial: Callable | None = None, bounds=None) -> Field:
+                         medial: Callable | None = None) -> Field:
     """A field from plain functions of x (params unused). `medial(x)` returns M only; the centre
     direction comes from ∇Φ by autodiff."""
     sdf_p = lambda params, x: sdf(x)  # noqa: E731
     bdf_p = None if bdf is None else (lambda params, x: bdf(x))
     med_p = None if medial is None else _autodiff_medial(sdf_p, lambda params, x: medial(x))
-    return Field(name=name, sdf=sdf_p, medial=med_p, bdf=bdf_p, bounds=bounds)
+    return Field(name=name, sdf=sdf_p, medial=med_p, bdf=bdf_p)
 
 
 def _network_sdf(params, x):
-    from dmf import network
-
     return network.apply(params, x).sdf
 
 
 def _network_medial(params, x):
-    from dmf import network
-
     out = network.apply(params, x)
     # One network evaluation gives Φ, the gradient head and both medial heads: the medial step costs one
     # iteration, like a sphere-tracing step.
-    return out.sdf, out.grad, jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+    return out.sdf, out.grad, network.signed_medial(out)
 
 
-NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial,
-                      bounds=((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)))
+NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial)
 
 
 def field_from_network() -> Field:
     """A trained `dmf.network` model; params are the network params. Coordinates are normalised (the
     largest extent of the shape is 1, centred at the median vertex)."""
     return NETWORK_FIELD
-
-
-def field_from_grid(kind: str = "sdf", bounds=None) -> Field:
-    """A discrete field from `dmf.grids`; params are the grid arrays (see `dmf.grids.GridParams`), so a
-    grid is traced and jitted as data. kind='sdf' provides only Φ; kind='bdf' adds b from the (corrected
-    or raw) BDF grid stored in params."""
-    from dmf import grids
-
-    if kind not in ("sdf", "bdf"):
-        raise DmfInputError(f"grid kind must be 'sdf' or 'bdf', got {kind!r}")
-    return grids.grid_field(kind, bounds)

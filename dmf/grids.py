@@ -1,8 +1,8 @@
 """Discrete SDF and BDF grids: sampling from a mesh, trilinear lookup in JAX, and the BDF correction.
 
-A grid is a dict of arrays (``GridParams``), so it is traced and jitted as data:
+A grid is a `Grid` of arrays (a NamedTuple, hence a pytree), so it is traced and jitted as data:
 
-    {"sdf": (n, n, n) float32, "bdf": (n, n, n) float32 (optional), "lo": (3,), "hi": (3,)}
+    Grid(sdf=(n, n, n) float32, lo=(3,), hi=(3,), bdf=(n, n, n) float32 or None, bdf_sdf=(n, n, n, 2) or None)
 
 Values are samples at the n³ cell corners x_ijk = lo + (i, j, k)·h with h = (hi − lo)/(n − 1).
 
@@ -31,16 +31,37 @@ their sign. `tests/test_grids.py` checks both halves on a posed mesh against the
 """
 from __future__ import annotations
 
+import functools
 import time
-from typing import Any
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from dmf.chunking import map_chunked, power_of_two_chunk
 from dmf.errors import DmfInputError
+from dmf.exact import backface_min, point_triangle_sqdist
+from dmf.fields import Field
 
-GridParams = dict[str, Any]
+RELAXED_SEARCH_CHUNK = 1 << 14  # cell centres per call of `backface_min`
+
+
+class Grid(NamedTuple):
+    """Corner samples of one grid; the params of `field_from_grid`.
+
+    A field reads sdf, lo, hi and, for kind 'bdf', bdf_sdf (or bdf and sdf when not stacked). bdf_raw and
+    bdf_raw_band are read by no field: they are the uncorrected variants that measure what the correction
+    costs, and `with_bdf` makes a field's params of either."""
+
+    sdf: jax.Array  # (n, n, n) float32 Φ
+    lo: jax.Array  # (3,) float32, the corner x_000
+    hi: jax.Array  # (3,) float32, the corner x_(n-1)(n-1)(n-1)
+    bdf: Optional[jax.Array] = None  # (n, n, n) float32 b, corrected or raw
+    bdf_sdf: Optional[jax.Array] = None  # (n, n, n, 2) float32 [b, Φ], see `with_stacked_bdf`
+    bdf_raw: Optional[jax.Array] = None  # (n, n, n) float32 exact samples of b
+    bdf_raw_band: Optional[jax.Array] = None  # bdf_raw outside the correction's band, the SDF in it
 
 
 # ---- lookup -----------------------------------------------------------------------------------------
@@ -93,42 +114,43 @@ def _lift_outside(x, c, v, inside_value):
     return jnp.where(outside, r, inside_value)
 
 
-def grid_sdf(params: GridParams, x: jax.Array) -> jax.Array:
-    return _outside_box_bound(params["sdf"], params["lo"], params["hi"], x)
+def grid_sdf(params: Grid, x: jax.Array) -> jax.Array:
+    return _outside_box_bound(params.sdf, params.lo, params.hi, x)
 
 
-def stacked_bdf_sdf(grid: GridParams) -> jax.Array:
+def stacked_bdf_sdf(grid: Grid) -> jax.Array:
     """The (n, n, n, 2) array [b, Φ] that `grid_bdf` reads (stored by `with_stacked_bdf`)."""
-    return grid["bdf_sdf"] if "bdf_sdf" in grid else jnp.stack([grid["bdf"], grid["sdf"]], axis=-1)
+    return grid.bdf_sdf if grid.bdf_sdf is not None else jnp.stack([grid.bdf, grid.sdf], axis=-1)
 
 
-def with_stacked_bdf(grid: GridParams) -> GridParams:
+def with_stacked_bdf(grid: Grid) -> Grid:
     """The grid plus its stacked [b, Φ] corners, so that the BDF lookup is one gather per corner."""
-    return {**grid, "bdf_sdf": stacked_bdf_sdf(grid)}
+    return grid._replace(bdf_sdf=stacked_bdf_sdf(grid))
 
 
-def grid_bdf(params: GridParams, x: jax.Array) -> jax.Array:
+def with_bdf(grid: Grid, bdf: jax.Array) -> Grid:
+    """The params of a BDF field with `bdf` (e.g. grid.bdf_raw) as its b: only the arrays the field reads."""
+    return with_stacked_bdf(Grid(sdf=grid.sdf, lo=grid.lo, hi=grid.hi, bdf=bdf))
+
+
+def grid_bdf(params: Grid, x: jax.Array) -> jax.Array:
     # Outside the box b ≥ Φ, so the SDF bound is safe there and the BDF grid is only read inside. Both
     # are needed at the same clamped point c, so one trilinear lookup of the stacked [b, Φ] serves both
     # (two separate lookups made every BDF step cost about two SDF steps).
-    lo, hi = jnp.broadcast_to(params["lo"], x.shape), jnp.broadcast_to(params["hi"], x.shape)
+    lo, hi = jnp.broadcast_to(params.lo, x.shape), jnp.broadcast_to(params.hi, x.shape)
     c = jnp.clip(x, lo, hi)
-    both = trilinear(stacked_bdf_sdf(params), params["lo"], params["hi"], c)
+    both = trilinear(stacked_bdf_sdf(params), params.lo, params.hi, c)
     return _lift_outside(x, c, both[..., 1], both[..., 0])
 
 
-_GRID_FIELDS: dict = {}
-
-
-def grid_field(kind: str, bounds=None):
-    """The `Field` of a grid (cached, so equal calls give the same static field)."""
-    from dmf.fields import Field
-
-    key = (kind, bounds)
-    if key not in _GRID_FIELDS:
-        _GRID_FIELDS[key] = Field(name=f"grid:{kind}", sdf=grid_sdf, bdf=grid_bdf if kind == "bdf" else None,
-                                  bounds=bounds)
-    return _GRID_FIELDS[key]
+@functools.lru_cache(maxsize=None)
+def field_from_grid(kind: str = "sdf") -> Field:
+    """A discrete field; params are a `Grid`, so a grid is traced and jitted as data.
+    kind='sdf' provides only Φ; kind='bdf' adds b from the (corrected or raw) BDF grid stored in params.
+    Cached, so that equal calls give the same static field."""
+    if kind not in ("sdf", "bdf"):
+        raise DmfInputError(f"grid kind must be 'sdf' or 'bdf', got {kind!r}")
+    return Field(name=f"grid:{kind}", sdf=grid_sdf, bdf=grid_bdf if kind == "bdf" else None)
 
 
 # ---- sampling from a mesh ----------------------------------------------------------------------------
@@ -146,8 +168,9 @@ def grid_points(n: int, lo, hi) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
 
-def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: bool = True) -> tuple[GridParams, dict]:
-    """SDF (and raw BDF) samples at the n³ corners from a `dmf.exact.ExactMesh`; returns (grid, timings)."""
+def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: bool = True) -> tuple[Grid, dict]:
+    """SDF (and raw BDF, as grid.bdf) samples at the n³ corners from a `dmf.exact.ExactMesh`; returns
+    (grid, timings)."""
     if n < 4:
         raise DmfInputError(f"grid resolution must be at least 4, got {n}")
     lo, hi = cubic_bounds(exact.mesh, pad) if bounds is None else (np.asarray(bounds[0]), np.asarray(bounds[1]))
@@ -155,36 +178,17 @@ def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: boo
     t0 = time.perf_counter()
     sdf = exact.signed_distance(pts)[0]
     timings = {"sdf_s": time.perf_counter() - t0}
-    grid = {"sdf": jnp.asarray(sdf.reshape(n, n, n), jnp.float32),
-            "lo": jnp.asarray(lo, jnp.float32), "hi": jnp.asarray(hi, jnp.float32)}
+    grid = Grid(sdf=jnp.asarray(sdf.reshape(n, n, n), jnp.float32),
+                lo=jnp.asarray(lo, jnp.float32), hi=jnp.asarray(hi, jnp.float32))
     if raw_bdf:
         t0 = time.perf_counter()
         bdf = exact.backface_distance(pts)
         timings["raw_bdf_s"] = time.perf_counter() - t0
-        grid["bdf"] = jnp.asarray(bdf.reshape(n, n, n), jnp.float32)
+        grid = grid._replace(bdf=jnp.asarray(bdf.reshape(n, n, n), jnp.float32))
     return grid, timings
 
 
 # ---- the conservative correction ---------------------------------------------------------------------
-
-@jax.jit
-def _relaxed_backface_min(points, faces, slack):
-    """Like `dmf.exact._backface_min`, but a face counts when n·(p − a) ≤ slack_f: the relaxed test for a
-    whole cell around p. A fori_loop over faces with the points as vector lanes (the fast form on a CPU)."""
-    from dmf.exact import _point_triangle_sqdist_soa
-
-    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
-
-    def body(i, carry):
-        best, arg = carry
-        d, side = _point_triangle_sqdist_soa(px, py, pz, faces[i])
-        d = jnp.where(side <= slack[i], d, jnp.inf)
-        better = d < best
-        return jnp.where(better, d, best), jnp.where(better, i, arg)
-
-    init = (jnp.full(points.shape[0], jnp.inf, jnp.float32), jnp.full(points.shape[0], -1, jnp.int32))
-    return jax.lax.fori_loop(0, faces.shape[0], body, init)
-
 
 def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress: bool = False) -> np.ndarray:
     """min_{T ∈ S_C} dist(c, T) for axis-aligned cells with centres (P, 3) and half edge lengths (3,).
@@ -192,29 +196,16 @@ def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress
     S_C = faces with n̂·(c − a) ≤ (h/2)·‖n̂‖₁ (some point of the cell is on the inner side). The face search
     runs in float32 in the unit frame of `dmf.exact.ExactMesh`, with a slack margin of 1e-5 of the size so
     rounding can only add faces; the winning face is then re-measured in float64."""
-    from dmf.exact import point_triangle_sqdist
-
-    table = exact._backface_table()
+    table = exact.backface_table()
     n = np.asarray(table[:, 9:12], np.float64)  # unnormalised normals in the unit frame
-    hs = np.asarray(half_size, np.float64) * exact._frame_scale
+    hs = np.asarray(half_size, np.float64) * exact.frame_scale
     slack = np.abs(n) @ hs + 1e-5 * np.linalg.norm(n, axis=1)
     slack_j = jnp.asarray(slack, jnp.float32)
     P = np.asarray(centres, np.float64)
-    Q = ((P - exact._frame_center) * exact._frame_scale).astype(np.float32)
-    chunk = 1 << 14 if len(Q) >= 1 << 14 else max(256, 1 << int(np.ceil(np.log2(max(len(Q), 1)))))
-    best = np.empty(len(Q), np.int64)
-    starts = range(0, len(Q), chunk)
-    if progress:
-        from tqdm import tqdm
-
-        starts = tqdm(starts, desc="bdf correction", unit="chunk", leave=False)
-    for s in starts:
-        q = Q[s:s + chunk]
-        pad = chunk - len(q)
-        if pad:
-            q = np.concatenate([q, np.zeros((pad, 3), np.float32)])
-        _, idx = _relaxed_backface_min(jnp.asarray(q), table, slack_j)
-        best[s:s + chunk] = np.asarray(idx)[:chunk - pad]
+    Q = ((P - exact.frame_center) * exact.frame_scale).astype(np.float32)
+    bar = (lambda starts: tqdm(starts, desc="bdf correction", unit="chunk", leave=False)) if progress else None
+    chunk = power_of_two_chunk(len(Q), RELAXED_SEARCH_CHUNK)
+    best = map_chunked(lambda q: backface_min(q, table, slack_j)[1], Q, chunk, pad="zero", progress=bar).astype(np.int64)
     out = np.full(len(P), np.inf)
     found = best >= 0
     if found.any():
@@ -244,8 +235,9 @@ def _gather_corners(values):
 OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
 
 
-def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool = False) -> tuple[GridParams, dict]:
-    """Replace grid["bdf"] by the conservative corrected BDF; returns (grid, info).
+def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
+    """Replace grid.bdf by the conservative corrected BDF (and, given grid.bdf_raw, set grid.bdf_raw_band);
+    returns (grid, info). A stacked bdf_sdf of the input is dropped with the BDF it stacked.
 
     Each outside cell C is split into k³ sub-cells S (k = `subdivisions`), each with a proven lower bound
     m_S = min_{T ∈ S_S} dist(c_S, T) − r_S of b over S (module docstring). The trilinear interpolant is
@@ -260,10 +252,10 @@ def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool =
     k = int(subdivisions)
     if k < 1:
         raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
-    sdf = np.asarray(grid["sdf"], np.float64)
+    sdf = np.asarray(grid.sdf, np.float64)
     n = sdf.shape[0]
     m = n - 1
-    lo, hi = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64)
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
     h = (hi - lo) / (n - 1)
     r_cell = 0.5 * float(np.linalg.norm(h))
     centres = grid_points(m, lo + h / 2, hi - h / 2).reshape(-1, 3)
@@ -329,12 +321,12 @@ def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool =
         flag_cell &= np.isfinite(m_cell)
         cap = _scatter_to_corners({o: np.where(flag_cell, m_cell, np.inf) for o in OFFSETS}, np.minimum, np.inf)
         corrected = np.where(flagged, whole_cell, np.minimum(corrected, cap))
-    out = dict(grid)
-    out["bdf"] = jnp.asarray(corrected, jnp.float32)
-    if "bdf_raw" in grid:
+    out = grid._replace(bdf=jnp.asarray(corrected, jnp.float32), bdf_sdf=None)
+    if grid.bdf_raw is not None:
         # For measuring what the correction costs: exact samples outside the band, the SDF in it (same surface,
         # but not conservative).
-        out["bdf_raw_band"] = jnp.asarray(np.where(touches_band, sdf, np.asarray(grid["bdf_raw"], np.float64)), jnp.float32)
+        raw_band = np.where(touches_band, sdf, np.asarray(grid.bdf_raw, np.float64))
+        out = out._replace(bdf_raw_band=jnp.asarray(raw_band, jnp.float32))
     info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
             "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
             "cell_radius": r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),
@@ -343,21 +335,17 @@ def correct_bdf(exact, grid: GridParams, subdivisions: int = 2, progress: bool =
 
 
 def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
-               subdivisions: int = 2, progress: bool = False) -> tuple[GridParams, dict]:
-    """The SDF grid plus the corrected BDF grid (and optionally the raw one as 'bdf_raw')."""
+               subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
+    """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band)."""
     t0 = time.perf_counter()
     grid, info = sample_mesh_grids(exact, n, pad=pad, raw_bdf=raw_bdf)
     if raw_bdf:
-        grid["bdf_raw"] = grid["bdf"]
+        grid = grid._replace(bdf_raw=grid.bdf)
     if correct:
         grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress)
         info.update(cinfo)
-    if "bdf" in grid:
+    if grid.bdf is not None:
         grid = with_stacked_bdf(grid)
     info["total_s"] = time.perf_counter() - t0
     return grid, info
 
-
-def with_bdf(grid: GridParams, key: str) -> GridParams:
-    """The grid with grid[key] (e.g. 'bdf_raw') as its 'bdf' (only the arrays the field reads)."""
-    return with_stacked_bdf({"sdf": grid["sdf"], "bdf": grid[key], "lo": grid["lo"], "hi": grid["hi"]})

@@ -1,6 +1,6 @@
 """Loss terms of the deep medial field, each a pure function, and their weighted total.
 
-The terms and default weights are the official release's (ALGORITHMS.md §1 table). Two supervised terms
+The terms and default weights are the official release's (docs/algorithms.md §1, Losses table). Two supervised terms
 are added: volume SDF against the exact Φ (the release leaves it at 0) and direct supervision of M by the
 exact medial field (off in the release). Terms take arrays (and, where the term needs the field at new
 points, a batched field function), so they can be checked on analytic SDFs and medial fields.
@@ -8,12 +8,13 @@ points, a batched field function), so they can be checked on analytic SDFs and m
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Mapping
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from dmf import network
+from dmf.errors import reject_unknown_keys
 
 
 def _sq_norm(v: jax.Array) -> jax.Array:
@@ -84,7 +85,7 @@ def inscription(
 
 def orthogonality(grad_m: jax.Array, grad_sdf: jax.Array, normalised: bool = True, eps: float = 1e-6) -> jax.Array:
     """mean (∇M·∇Φ)²; the normalised form divides by ‖∇M‖²‖∇Φ‖² + ε, which avoids the reported collapse of
-    M when ∇M starts parallel to ∇Φ (ALGORITHMS.md, "a known failure")."""
+    M when ∇M starts parallel to ∇Φ (docs/algorithms.md §1, "A known failure")."""
     dot = jnp.sum(grad_m * grad_sdf, axis=-1)
     if normalised:
         return jnp.mean(dot**2 / (_sq_norm(grad_m) * _sq_norm(grad_sdf) + eps))
@@ -96,7 +97,7 @@ def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, 
 
     With ``relative_scale`` s the error is taken in log space, log(pred + s) − log(target + s): exterior
     targets span [0, cap] (the unbounded spokes sit at the cap), and an absolute error lets the few huge
-    targets dominate (FINDINGS measured a 0.23 exterior median that way). The error must be symmetric in
+    targets dominate (docs/findings.md F7 measured a 0.23 exterior median that way). The error must be symmetric in
     the ratio: dividing the error by (target + s) instead is minimised by shrinking every prediction
     (overshooting a small target costs (pred/s)², undershooting a large one at most 1), which is what
     kept M⁺ ≈ 0.1 everywhere on bunny_20k."""
@@ -131,9 +132,10 @@ class LossWeights:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d):
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+    def from_dict(cls, d) -> "LossWeights":
+        """The inverse of as_dict; missing keys take their defaults, unknown keys are a DmfInputError."""
+        reject_unknown_keys("loss weights", d, [f.name for f in dataclasses.fields(cls)])
+        return cls(**d)
 
 
 TERMS = (
@@ -160,10 +162,7 @@ def _value_radii_and_input_grad(params, x):
 
 
 def _medial_and_grad(params, x):
-    def single(p):
-        out = network.apply(params, p)
-        return jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
-    return jax.vmap(jax.value_and_grad(single))(x)
+    return jax.vmap(jax.value_and_grad(lambda p: network.medial(params, p)))(x)
 
 
 def hessian_times_gradient(sdf_single: Callable[[jax.Array], jax.Array], x: jax.Array) -> jax.Array:
@@ -175,24 +174,32 @@ def hessian_times_gradient(sdf_single: Callable[[jax.Array], jax.Array], x: jax.
     return jax.vmap(single)(x)
 
 
-def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, progress) -> dict[str, jax.Array]:
-    """Every term with a non-zero weight (unweighted). Batch keys:
+class Batch(NamedTuple):
+    """One training step's samples (a pytree of fixed-shape arrays; see training.sample_batch)."""
 
-    surface, normals: surface samples; volume, volume_sdf: volume samples and their exact Φ (the
-    target is only read when volume_sdf is weighted); medial, medial_target, medial_inside, medial_valid:
-    points for the medial terms with the exact M (capped), its side and whether it is finite; curvature:
-    points for the curvature term.
-    """
+    surface: jax.Array  # (n_s, d) surface points
+    normals: jax.Array  # (n_s, d) their unit normals
+    volume: jax.Array  # (n_v, d) volume points
+    volume_sdf: jax.Array  # (n_v,) their exact Φ (read only when volume_sdf is weighted)
+    medial: jax.Array  # (n_m, d) points for the medial terms
+    medial_target: jax.Array  # (n_m,) the exact M there, capped
+    medial_inside: jax.Array  # (n_m,) bool: Φ* < 0
+    medial_valid: jax.Array  # (n_m,) bool: the exact M is finite and below the cap
+    curvature: jax.Array | None = None  # (n_c, d) points for the curvature term; None when it is unweighted
+
+
+def loss_terms(params, batch: Batch, weights: LossWeights) -> dict[str, jax.Array]:
+    """Every term with a non-zero weight (unweighted)."""
     w = weights
     terms: dict[str, jax.Array] = {}
-    out_s, grad_s = _value_and_input_grad(params, batch["surface"])
-    out_v, grad_v = _value_and_input_grad(params, batch["volume"])
+    out_s, grad_s = _value_and_input_grad(params, batch.surface)
+    out_v, grad_v = _value_and_input_grad(params, batch.volume)
     if w.zero_set_sdf:
         terms["zero_set_sdf"] = zero_set_sdf(out_s.sdf)
     if w.zero_set_gradient:
-        terms["zero_set_gradient"] = zero_set_gradient(grad_s, batch["normals"])
+        terms["zero_set_gradient"] = zero_set_gradient(grad_s, batch.normals)
     if w.volume_sdf:
-        terms["volume_sdf"] = volume_sdf(out_v.sdf, batch["volume_sdf"])
+        terms["volume_sdf"] = volume_sdf(out_v.sdf, batch.volume_sdf)
     grad_all = jnp.concatenate([grad_s, grad_v], axis=0)
     head_all = jnp.concatenate([out_s.grad, out_v.grad], axis=0)
     if w.eikonal:
@@ -202,18 +209,20 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
     if w.surface_regulariser:
         terms["surface_regulariser"] = surface_regulariser(out_v.sdf)
     if w.curvature:
+        if batch.curvature is None:
+            raise ValueError("the curvature term is weighted but the batch has no curvature points")
         terms["curvature"] = curvature(
-            hessian_times_gradient(lambda q: network.apply(params, q).sdf, batch["curvature"]))
+            hessian_times_gradient(lambda q: network.apply(params, q).sdf, batch.curvature))
 
     need_medial = w.maximality or w.inscription or w.orthogonality or w.medial_inner or w.medial_outer
     if need_medial:
-        xm = batch["medial"]
+        xm = batch.medial
         # The supervised terms read the raw head radii (see network.apply_with_radii: no dead zone below |Φ|).
         if w.inscription or w.orthogonality:
             out_m, radius_inner, radius_outer, grad_m_sdf = _value_radii_and_input_grad(params, xm)
         else:  # supervision and maximality need values only: skip the input gradient's double backprop
             (out_m, radius_inner, radius_outer), grad_m_sdf = network.apply_with_radii(params, xm), None
-        m = jnp.where(out_m.sdf < 0, out_m.medial_inner, out_m.medial_outer)
+        m = network.signed_medial(out_m)
         if w.maximality:
             terms["maximality"] = maximality(m, out_m.sdf)
         if w.inscription:
@@ -224,20 +233,21 @@ def loss_terms(params, batch: Mapping[str, jax.Array], weights: LossWeights, pro
             _, grad_m = _medial_and_grad(params, xm)
             terms["orthogonality"] = orthogonality(grad_m, grad_m_sdf, normalised=w.orthogonality_normalised)
         if w.medial_inner:
-            mask = batch["medial_inside"] & batch["medial_valid"]
-            terms["medial_inner"] = medial_supervision(radius_inner, batch["medial_target"], mask, None)
+            mask = batch.medial_inside & batch.medial_valid
+            terms["medial_inner"] = medial_supervision(radius_inner, batch.medial_target, mask, None)
         if w.medial_outer:
             # Unbounded spokes carry the cap as target; the relative error keeps them from dominating.
-            mask = jnp.logical_not(batch["medial_inside"])
+            mask = jnp.logical_not(batch.medial_inside)
             terms["medial_outer"] = medial_supervision(
-                radius_outer, batch["medial_target"], mask, w.outer_relative_scale
+                radius_outer, batch.medial_target, mask, w.outer_relative_scale
             )
     return terms
 
 
-def total_loss(params, batch, weights: LossWeights, progress) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Weighted sum of the terms, and every term (unweighted)."""
-    terms = loss_terms(params, batch, weights, progress)
+def total_loss(params, batch: Batch, weights: LossWeights, progress) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Weighted sum of the terms, and every term (unweighted). ``progress`` (step/total, in [0, 1]) only
+    schedules the curvature weight."""
+    terms = loss_terms(params, batch, weights)
     total = jnp.float32(0.0)
     for name, value in terms.items():
         wt = curvature_weight(weights.curvature, progress) if name == "curvature" else getattr(weights, name)

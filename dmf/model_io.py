@@ -9,30 +9,34 @@ from __future__ import annotations
 import json
 import pathlib
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from dmf import atomic
+from dmf import atomic, network
+from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
+from dmf.mesh import Normalization
 
 PARAMS = "params.npz"
 CONFIG = "config.json"
 
 
-def _flatten(tree, prefix=""):
+def flatten_params(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """A nested dict of arrays as one flat dict with "a/b/c" keys (what an npz holds)."""
     out = {}
     for k, v in tree.items():
         if "/" in k:
             raise ValueError(f"parameter name {k!r} contains '/'")
         if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}/"))
+            out.update(flatten_params(v, f"{prefix}{k}/"))
         else:
             out[f"{prefix}{k}"] = np.asarray(v)
     return out
 
 
-def _unflatten(flat):
-    import jax.numpy as jnp
-
+def unflatten_params(flat) -> dict:
+    """The inverse of flatten_params, with jax arrays at the leaves."""
     root: dict = {}
     for name, value in flat.items():
         node = root
@@ -43,29 +47,41 @@ def _unflatten(flat):
     return root
 
 
+def is_model_directory(directory) -> bool:
+    """Whether DIR holds a complete model (its writers put params.npz and config.json last)."""
+    d = pathlib.Path(directory)
+    return (d / PARAMS).is_file() and (d / CONFIG).is_file()
+
+
 def save_model(directory, params, config_dict: dict) -> None:
     d = pathlib.Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    atomic.save_npz(d / PARAMS, _flatten(params))
+    atomic.save_npz(d / PARAMS, flatten_params(params))
     atomic.save_json(d / CONFIG, config_dict)
+
+
+def load_config(directory) -> dict:
+    """DIR/config.json; raises DmfInputError if DIR is not a model directory."""
+    d = pathlib.Path(directory)
+    if not is_model_directory(d):
+        raise DmfInputError(f"{directory}: not a model directory (needs {PARAMS} and {CONFIG})")
+    try:
+        return json.loads((d / CONFIG).read_text())
+    except (OSError, ValueError) as e:
+        raise DmfInputError(f"{directory}: cannot read the model ({e})") from None
 
 
 def load_model(directory):
     """(params, config_dict); raises DmfInputError if DIR is not a model directory."""
-    d = pathlib.Path(directory)
-    if not (d / PARAMS).is_file() or not (d / CONFIG).is_file():
-        raise DmfInputError(f"{directory}: not a model directory (needs {PARAMS} and {CONFIG})")
+    config = load_config(directory)
     try:
-        flat = atomic.load_npz(d / PARAMS)
-        config = json.loads((d / CONFIG).read_text())
+        flat = atomic.load_npz(pathlib.Path(directory) / PARAMS)
     except (OSError, ValueError) as e:
         raise DmfInputError(f"{directory}: cannot read the model ({e})") from None
-    return _unflatten(flat), config
+    return unflatten_params(flat), config
 
 
-def load_normalization(config_dict: dict):
-    from dmf.mesh import Normalization
-
+def load_normalization(config_dict: dict) -> Normalization:
     return Normalization.from_dict(config_dict["normalization"])
 
 
@@ -74,11 +90,6 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
 
     Keys: sdf, grad (autodiff ∇Φ, unit-free), grad_head (the g head), medial (M), medial_inner,
     medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates)."""
-    import jax
-    import jax.numpy as jnp
-
-    from dmf import network
-
     norm = load_normalization(config_dict)
     x = norm.to_normalized(np.asarray(points, np.float64)).astype(np.float32)
 
@@ -86,13 +97,11 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
     def fn(p):
         out = network.apply(params, p)
         phi, grad = network.sdf_and_gradient(params, p)
-        m = jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+        m = network.signed_medial(out)
         return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
                 "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
 
-    from dmf.evaluate import chunked
-
-    out = chunked(fn, x, chunk) if x.shape[0] else {}
+    out = map_chunked(fn, x, chunk) if x.shape[0] else {}
     for k in ("sdf", "medial", "medial_inner", "medial_outer"):
         out[k] = norm.length_to_mesh(out[k].astype(np.float64))
     out["medial_center"] = norm.to_mesh(out["medial_center"].astype(np.float64))

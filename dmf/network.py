@@ -1,6 +1,6 @@
 """The deep medial field network as pure functions over a pytree of arrays.
 
-Architecture (ALGORITHMS.md §1, after the official release): optional learnable Fourier features, an MLP
+Architecture (docs/algorithms.md §1, after the official release): optional learnable Fourier features, an MLP
 backbone with softplus(βz)/β, and four heads (Φ, predicted gradient g, M⁻, M⁺).
 
 Medial heads. The true M satisfies M ≥ |Φ| and is constant along each spoke, so each medial head predicts
@@ -29,6 +29,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dmf.errors import reject_unknown_keys
+
 Params = dict[str, Any]
 
 
@@ -51,8 +53,9 @@ class NetworkConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        """The inverse of as_dict; missing keys take their defaults, unknown keys are a DmfInputError."""
+        reject_unknown_keys("network config", d, [f.name for f in dataclasses.fields(cls)])
+        return cls(**d)
 
 
 class NetworkOutput(NamedTuple):
@@ -172,7 +175,7 @@ def encode(params: Params, x: jax.Array) -> jax.Array:
         return x
     B = fourier["B"]
     amplitude = jax.lax.stop_gradient(params["constants"]["fourier_amplitude"])
-    # The 1/‖B_j‖ scaling keeps the initial input gradient O(amplitude) whatever σ is (FINDINGS: without
+    # The 1/‖B_j‖ scaling keeps the initial input gradient O(amplitude) whatever σ is (docs/findings.md F4: without
     # it the initial ‖∇Φ‖ is ~46 and jaxopt's line-search solvers diverge).
     scale = amplitude / jnp.linalg.norm(B, axis=0)
     z = x @ B
@@ -235,20 +238,18 @@ def sdf_and_gradient(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array
     return _per_point(fn, x)
 
 
-def _medial_single(params: Params, p: jax.Array) -> jax.Array:
-    out = apply(params, p)
+def signed_medial(out: NetworkOutput) -> jax.Array:
+    """M = where(Φ < 0, M⁻, M⁺): the network's medial field, each head on its own side of the surface."""
     return jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
 
 
 def medial(params: Params, x: jax.Array) -> jax.Array:
-    """M = where(Φ < 0, M⁻, M⁺)."""
-    out = apply(params, x)
-    return jnp.where(out.sdf < 0, out.medial_inner, out.medial_outer)
+    return signed_medial(apply(params, x))
 
 
 def medial_gradient(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """M and ∇M (autodiff)."""
-    return _per_point(jax.value_and_grad(lambda p: _medial_single(params, p)), x)
+    return _per_point(jax.value_and_grad(lambda p: medial(params, p)), x)
 
 
 def medial_center_from(x, sdf_value, grad_sdf, m):

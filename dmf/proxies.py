@@ -1,4 +1,4 @@
-"""Physics proxies from a medial field: furthest sphere sampling (paper eq. 12, ALGORITHMS.md §4).
+"""Physics proxies from a medial field: furthest sphere sampling (paper eq. 12, docs/algorithms.md §4).
 
     centers, radii = medial_spheres(field, params, interior_points)             # one evaluation per point
     keep = furthest_sphere_sampling(interior_points, radii, k)                   # greedy, eq. 12
@@ -23,10 +23,14 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import trimesh
 from jax import lax
 
+from dmf import network
+from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
-from dmf.fields import unit
+from dmf.fields import field_from_network, unit
+from dmf.samplers import emcee_inside_uniform
 
 # ε of eq. 12, in normalised units (largest extent 1). A tiny ε only keeps the separation finite, and
 # then the many small spheres of thin parts win every pick; an ε comparable to the large radii turns the
@@ -115,9 +119,7 @@ def shrink_inside(radii, sdf_at_centers) -> tuple[np.ndarray, np.ndarray]:
 
 def _chunked(fn, x: np.ndarray, chunk: int = QUERY_CHUNK) -> np.ndarray:
     """fn over fixed-size chunks of x (one compile), back to numpy float64."""
-    from dmf.evaluate import chunked
-
-    return chunked(fn, np.asarray(x, np.float32), chunk).astype(np.float64)
+    return map_chunked(fn, x, chunk).astype(np.float64)
 
 
 @jax.jit
@@ -187,8 +189,6 @@ def voxel_sdf(grid: VoxelGrid, points) -> np.ndarray:
 def oriented_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Baseline (d): the minimum-volume oriented bounding box of 3D points (trimesh), as (centre, rotation
     rows = box axes, half extents). 10 floats with the rotation as a unit quaternion."""
-    import trimesh
-
     to_box, extents = trimesh.bounds.oriented_bounds(np.asarray(points, np.float64))
     rot = to_box[:3, :3]
     centre = -rot.T @ to_box[:3, 3]
@@ -228,8 +228,6 @@ def interior_points(sdf_fn: Callable[[np.ndarray], np.ndarray], n: int, lo, hi, 
                     walkers: int = 64, burn: int = 200, thin: int = 10) -> np.ndarray:
     """N points uniform inside {Φ < 0} by the emcee interior sampler (dmf.samplers), started from
     uniform box points that test inside."""
-    from dmf.samplers import emcee_inside_uniform
-
     sdf_fn = padded_to_power_of_two(sdf_fn)
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     rng = np.random.default_rng(seed)
@@ -258,9 +256,6 @@ def padded_to_power_of_two(fn: Callable[[np.ndarray], np.ndarray], minimum: int 
 
 def network_functions(params) -> tuple[Callable[[np.ndarray], np.ndarray], object]:
     """(Φ as a batched numpy function, the `dmf.fields.Field`) of a trained `dmf.network` model, in normalised units."""
-    from dmf import network
-    from dmf.fields import field_from_network
-
     sdf = jax.jit(network.sdf)
     return (lambda x: _chunked(lambda q: sdf(params, q), x)), field_from_network()
 

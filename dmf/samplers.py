@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import emcee
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,8 +76,6 @@ def rejection_inside(
 
 
 def _run_emcee(log_prob, p0: np.ndarray, n: int, seed: int, burn: int, thin: int, moves=None) -> SampleResult:
-    import emcee
-
     walkers, dim = p0.shape
     sampler = emcee.EnsembleSampler(walkers, dim, log_prob, vectorize=True, moves=moves)
     sampler.random_state = np.random.RandomState(seed).get_state()  # emcee draws all its moves from this state
@@ -91,8 +90,6 @@ def _run_emcee(log_prob, p0: np.ndarray, n: int, seed: int, burn: int, thin: int
 def _moves(lo, hi):
     """Differential-evolution moves mix along thin parts far better than the stretch move; a small
     Gaussian move keeps the ensemble full-dimensional even if every walker starts on one plane."""
-    import emcee
-
     step = 0.01 * float(np.max(hi - lo))
     return [
         (emcee.moves.DEMove(), 0.7),
@@ -130,8 +127,6 @@ def emcee_inside_uniform(
     ``start`` holds at least ``walkers`` points inside (e.g. surface points moved inwards along the normal);
     the walkers start at distinct ones. A mix of differential-evolution and stretch moves mixes along thin
     parts better than the stretch move alone (see _moves)."""
-    import emcee
-
     start = np.asarray(start, np.float64)
     if start.shape[0] < walkers:
         raise DmfInputError(f"emcee needs {walkers} starting points inside, got {start.shape[0]}")
@@ -161,8 +156,6 @@ def emcee_near_medial(
 
     ``field_fn`` maps points to (Φ, M); M − |Φ| is the distance along the spoke to the medial axis, 0 on it.
     Unbounded M (exterior spokes that never meet the axis) has probability 0."""
-    import emcee
-
     start = np.asarray(start, np.float64)
     lo = np.asarray(lo, np.float64)
     hi = np.asarray(hi, np.float64)

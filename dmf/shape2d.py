@@ -7,7 +7,7 @@
   shifted by half a pixel so the zero level lies between inside and outside pixels, and bilinearly
   interpolated.
 - Boundary: skimage.measure.find_contours at level 0.5, resampled by arc length; normals point outwards.
-- Medial field: the same shrinking-ball bisection along the spoke as for meshes (ALGORITHMS.md §1), with the
+- Medial field: the same shrinking-ball bisection along the spoke as for meshes (docs/algorithms.md §1), with the
   distance to the boundary polyline (a KD-tree on the densely resampled contour) as the distance query.
   ``skeleton()`` gives skimage.morphology.medial_axis's pixel skeleton and radii; the tests check the
   bisection field against it.
@@ -156,7 +156,7 @@ class Silhouette:
         agree = np.sum(g * u, axis=1) > np.cos(np.radians(30.0))
         u = np.where(agree[:, None], g, u)
         p = np.where(agree[:, None], x - dist[:, None] * u, p)
-        # The tolerance follows the resolution (FINDINGS: ~1e-3 of the size), plus 1% of the radius: a spoke
+        # The tolerance follows the resolution (docs/findings.md F1: ~1e-3 of the size), plus 1% of the radius: a spoke
         # a few degrees off the true normal (pixel staircase) makes a large ball poke through by r(1 − cos θ).
         tol = 1.5 * self.pixel
         rel = 0.01

@@ -13,7 +13,7 @@ tracer then steps by s·f, so a ray that starts inside traces the complement and
 and a step that overshoots onto the other side is followed by a step back (stepping back by Φ once
 inside, as the BDF tracer does by design).
 
-Tracers (ALGORITHMS.md §2–3):
+Tracers (docs/algorithms.md §2–3):
 - ``sphere``   Hart: t ← t + Φ.
 - ``relaxed``  try ω·r (ω = 1.6); evaluate r′ there; reject if ω·r > r + |r′|, then take the plain step r.
 - ``enhanced`` Bálint & Valasek: d_i = r_i + ω r_i (d_{i−1} − r_{i−1} + r_i)/max(d_{i−1} + r_{i−1} − r_i, 1e-5),

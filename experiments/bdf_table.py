@@ -13,7 +13,7 @@ render: marching, Newton refinement, normal, shading, and with shadows a second 
 then timed over --repeats frames at a fixed resolution, the four tracers of a (cap, shadows) group in
 interleaved rounds so that a changing load hits them alike; we quote the median time per frame (seconds) and the
 mean iterations per pixel (primary + shadow rays). RT/ET/BDF are given as % of ST's time and iterations.
-`agreement` is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
+`agreement` (`dmf.tracing_metrics.depth_agreement`) is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
 Target: BDF ≤ 80% of ST's time and ≤ 70% of its iterations on every scene (paper: 71–91% in time).
 """
 from __future__ import annotations
@@ -21,8 +21,21 @@ from __future__ import annotations
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from dmf import atomic, grids, scenes
+from dmf.camera import camera_rays
+from dmf.exact import ExactMesh
+from dmf.exr import write_preview_png, write_render_exr
+from dmf.fields import field_from_scene
+from dmf.grids import field_from_grid
+from dmf.mesh import load_normalized_mesh
+from dmf.render import default_light, render_rays
+from dmf.tracers import Tracer
+from dmf.tracing_metrics import depth_agreement
+from dmf.view_tracing import framed_views, images_of, numpy_outputs
 from experiments import common
 
 NAME = "bdf_table"
@@ -33,8 +46,7 @@ LABELS = {"spheres": "Spheres", "gears": "Gears", "mountain": "Mountain", "bunny
 TRACERS = {"ST": "sphere", "RT": "relaxed", "ET": "enhanced", "BDF": "backface"}
 CAPS = (32, 1000)
 EPSILON = 1e-4
-DEPTH_TOLERANCE = 1e-3
-# ALGORITHMS.md §6: (ST s, RT %, ET %, BDF %) without and with shadows.
+# docs/algorithms.md §6: (ST s, RT %, ET %, BDF %) without and with shadows.
 PAPER = {
     ("spheres", 32): ((0.43, 105, 109, 86), (0.66, 105, 114, 85)),
     ("spheres", 1000): ((0.77, 92, 93, 77), (1.14, 87, 89, 75)),
@@ -63,12 +75,6 @@ def settings(args) -> dict:
 
 def mesh_source(spec, cfg, args):
     """(field, params, bounds) of a mesh scene: SDF + corrected BDF grids, cached by mesh hash and N."""
-    from dmf import atomic, grids
-    from dmf.exact import ExactMesh
-    from dmf.fields import field_from_grid
-    from dmf.mesh import load_normalized_mesh
-    import jax.numpy as jnp
-
     n = cfg["grid"]
     mesh, _ = load_normalized_mesh(spec.path)
     # The key holds dmf/grids.py's own hash: a changed correction algorithm must not reuse old grids.
@@ -81,19 +87,17 @@ def mesh_source(spec, cfg, args):
     else:
         common.say(f"building {n}³ SDF and corrected BDF grids of {spec.path} ({len(mesh.faces)} faces)")
         grid, info = grids.mesh_grids(ExactMesh(mesh), n, correct=True, progress=True)
-        g = {k: np.asarray(grid[k]) for k in ("sdf", "bdf", "lo", "hi")}
+        g = {k: np.asarray(getattr(grid, k)) for k in ("sdf", "bdf", "lo", "hi")}
         atomic.save_npz(cache, g)
         info = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
-    params = grids.with_stacked_bdf({k: jnp.asarray(g[k], jnp.float32) for k in ("sdf", "bdf", "lo", "hi")})
+    arrays = {k: jnp.asarray(g[k], jnp.float32) for k in ("sdf", "bdf", "lo", "hi")}
+    params = grids.with_stacked_bdf(grids.Grid(**arrays))
     lo, hi = mesh.bounds
     return field_from_grid("bdf"), params, (lo, hi), info
 
 
 def scene_source(spec, cfg, args):
     if spec.path is None:
-        from dmf import scenes
-        from dmf.fields import field_from_scene
-
         scene = scenes.get_scene(spec.name)
         return field_from_scene(scene), None, scene.bounds, {}
     return mesh_source(spec, cfg, args)
@@ -103,11 +107,6 @@ def time_configs(field, params, origins, directions, tracers: dict, light, shado
     """{label: (median seconds per frame, compile seconds, outputs)} of the jitted full render of these rays
     for each tracer. The frames are timed in interleaved rounds (one frame of each tracer per round), so a
     load that changes during the run shifts every tracer alike instead of whichever ran at that moment."""
-    import jax
-    import jax.numpy as jnp
-
-    from dmf.render import render_rays
-
     o, d = jnp.asarray(origins, jnp.float32), jnp.asarray(directions, jnp.float32)
     fn = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
     compiled, compile_s, outs = {}, {}, {}
@@ -123,26 +122,12 @@ def time_configs(field, params, origins, directions, tracers: dict, light, shado
             jax.block_until_ready(compiled[label](field, params, o, d, tracer, light))
             times[label].append(time.perf_counter() - t0)
     return {label: (float(np.median(times[label])), compile_s[label],
-                    {k: np.asarray(v) for k, v in jax.device_get(outs[label]).items()}) for label in tracers}
-
-
-def agreement(ref: dict, out: dict) -> float:
-    a, b = ref["hit"], out["hit"]
-    both = a & b
-    gap = np.where(both, np.where(both, ref["depth"], 0.0) - np.where(both, out["depth"], 0.0), 0.0)
-    return float(np.mean((~a & ~b) | (both & (np.abs(gap) <= DEPTH_TOLERANCE))))
+                    numpy_outputs(outs[label])) for label in tracers}
 
 
 def run_scene(spec, cfg, args) -> dict:
-    import jax.numpy as jnp
-
-    from dmf.camera import camera_rays
-    from dmf.exr import write_preview_png, write_render_exr
-    from dmf.render import default_light
-    from dmf.tracers import Tracer
-
     field, params, bounds, info = scene_source(spec, cfg, args)
-    cams, centre, distance = common.framed_views(bounds, 1, cfg["resolution"])
+    cams, centre, distance = framed_views(bounds, 1, cfg["resolution"])
     cam = cams[0]
     origins, directions = (np.asarray(a) for a in camera_rays(cam))
     radius = float(np.linalg.norm(np.subtract(bounds[1], bounds[0]))) / 2
@@ -165,7 +150,7 @@ def run_scene(spec, cfg, args) -> dict:
                                        "primary_iterations": float(out["iterations"].mean()),
                                        "hit_fraction": float(out["hit"].mean()), "out": out}
         if cap == max(cfg["caps"]):
-            images = common.images_of({k: v for k, v in out.items()}, cam)
+            images = images_of(out, cam)
             meta = {"camera": cam.as_dict(), "tracer": TRACERS[label], "cap": cap, "shadows": shadows,
                     "scene": spec.name, "units": "field units (normalised for meshes)"}
             stem = f"{spec.name}_{label}_cap{cap}{'_shadows' if shadows else ''}"
@@ -184,7 +169,8 @@ def run_scene(spec, cfg, args) -> dict:
                                 "time_percent": 100 * r["seconds"] / st["seconds"],
                                 "iterations_percent": 100 * r["iterations"] / st["iterations"],
                                 "hit_fraction": r["hit_fraction"],
-                                "agreement": agreement(st["out"], r["out"])}
+                                "agreement": depth_agreement(st["out"]["hit"], st["out"]["depth"],
+                                                             r["out"]["hit"], r["out"]["depth"])}
             table[f"cap{cap}_{'shadows' if shadows else 'noshadows'}"] = entry
     return {"label": LABELS.get(spec.name, spec.name), "table": table, "source": str(spec.path or "analytic"),
             "grid": cfg["grid"] if spec.path is not None else None, "grid_info": info}

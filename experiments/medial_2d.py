@@ -21,9 +21,11 @@ import sys
 import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from experiments import common
+from dmf import evaluate, exr
 from dmf.geometry import load_geometry
+from experiments import common
 
 NAME = "medial_2d"
 SHAPES = ("giraffe", "koch", "m", "maple", "octopus", "statue")
@@ -39,10 +41,6 @@ def settings(args) -> dict:
 
 
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
-    from scipy.spatial import cKDTree
-
-    from dmf import evaluate, train
-
     geometry = load_geometry(spec.path)
     if geometry.dim != 2:
         raise common.DmfInputError(f"{spec.path}: medial_2d needs a PNG silhouette")
@@ -101,12 +99,10 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
 
 
 def write_exr(name, images, out) -> None:
-    from dmf.exr import write_exr as write
-
     ch = {k: np.nan_to_num(np.asarray(images[k], np.float32), nan=-1.0) for k in ("sdf", "medial", "medial_exact", "error")}
     ch["inside"] = images["inside"].astype(np.float32)
-    write(out / "renders" / f"{name}.exr", ch, {"extent": [float(v) for v in images["extent"]],
-                                               "note": "medial_exact and error are -1 where M* is unbounded"})
+    exr.write_exr(out / "renders" / f"{name}.exr", ch, {"extent": [float(v) for v in images["extent"]],
+                                                       "note": "medial_exact and error are -1 where M* is unbounded"})
 
 
 def figure(all_images: dict, out) -> None:
@@ -153,23 +149,23 @@ def markdown(results, cfg) -> str:
               "units (largest extent 1). The paper shows the 2D fields as figures and prints no error to compare.\n")
 
 
+def builtin_scenes(args):
+    """Quick mode's stand-in when ../shared is absent: a disk silhouette."""
+
+    def scenes():
+        common.say("no shared silhouette available; using a built-in disk")
+        return [common.SceneSpec("disk", common.builtin_disk(args.models / "builtin"))]
+
+    return scenes
+
+
 def run(args) -> int:
     t0 = time.perf_counter()
     cfg = settings(args)
     known = {s: f"{s}.png" for s in SHAPES}
     default = ["m"] if args.quick else list(SHAPES)
-    try:
-        specs = common.resolve_scenes(args.scenes, known, default, base=common.SHAPES2D, suffixes=(".png",))
-    except common.DmfInputError:
-        if not args.quick or args.scenes is not None:
-            raise
-        from dmf.shape2d import write_disk_png
-
-        disk = args.models / "builtin" / "builtin_disk.png"
-        if not disk.is_file():
-            write_disk_png(disk, size=96)
-        common.say("no shared silhouette available; using a built-in disk")
-        specs = [common.SceneSpec("disk", disk)]
+    specs = common.resolve_scenes(args.scenes, known, default, base=common.SHAPES2D, suffixes=(".png",),
+                                  fallback=builtin_scenes(args) if args.quick and args.scenes is None else None)
     results, images = {"scenes": {}, "settings": cfg}, {}
     for spec in specs:
         common.say(f"{NAME}: {spec.name} ({spec.path})")

@@ -4,7 +4,7 @@
 
 For each mesh (default bunny, armadillo, horse at 20k faces): train the preset (cached), fit MFAO's a, p, ε
 against embree AO at surface points of the mesh (`dmf.ambient_occlusion.calibrate`), then render two orbit
-views 40° apart (`dmf.ambient_occlusion.ao_images`): MFAO with the calibrated and with the release's constants
+views 40° apart (`dmf.ao_views.ao_images`): MFAO with the calibrated and with the release's constants
 (a = 2.5, p = 0.3, ε = 0.01), SSAO from the depth buffer, and the ray-traced reference (libigl embree on the
 exact mesh). Metrics against the reference over pixels where both surfaces are hit: MAE, SSIM, Pearson.
 View consistency: |ΔAO| at the same surface points seen from both views (MFAO is view-independent by
@@ -15,10 +15,16 @@ from __future__ import annotations
 import sys
 import time
 
+import jax
 import numpy as np
 
-from experiments import common
+from dmf import ambient_occlusion as ao
+from dmf.ao_views import ao_images, field_medial_numpy
+from dmf.exr import write_exr
+from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
+from dmf.view_tracing import framed_views
+from experiments import common
 
 NAME = "mfao"
 MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
@@ -39,29 +45,22 @@ def _nanmean(values) -> float:
 
 
 def run_scene(spec, args, cfg) -> tuple[dict, list]:
-    import jax
-
-    from dmf import ambient_occlusion as ao
-    from dmf import train
-    from dmf.exr import write_exr
-    from dmf.fields import field_from_network
-
     geometry = MeshGeometry(spec.path)
     exact = geometry.exact
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)
     field, params = field_from_network(), model.params
-    medial_at, normal_at = ao.field_medial_numpy(field, params)
+    medial_at, normal_at = field_medial_numpy(field, params)
     common.say(f"{NAME}: {spec.name}: calibrating on {cfg['calibration_points']} surface points")
     points, faces = ao.calibration_points(exact, cfg["calibration_points"], args.seed)
     reference = ao.reference_ao(exact, points, faces, cfg["samples"])
     constants, report = ao.calibrate(medial_at, points, normal_at(points), reference)
-    cams, _, distance = common.framed_views((geometry.lo, geometry.hi), 9, cfg["resolution"])
+    cams, _, distance = framed_views((geometry.lo, geometry.hi), 9, cfg["resolution"])
     cameras = [cams[0], cams[1]]  # 40° apart in azimuth
     views = []
     for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
-        v = ao.ao_images(field, params, exact, cam, constants, jax.random.PRNGKey(args.seed + i),
-                         samples=cfg["samples"])
+        v = ao_images(field, params, exact, cam, constants, jax.random.PRNGKey(args.seed + i),
+                      samples=cfg["samples"])
         v["mfao_release"] = np.where(v["hit"], np.asarray(jax.jit(
             lambda p, n: ao.mfao_at(field, params, p, n, constants=ao.RELEASE_CONSTANTS))(
                 v["position"].reshape(-1, 3).astype(np.float32),

@@ -20,17 +20,26 @@ import pathlib
 import sys
 import time
 
+import jax.numpy as jnp
 import numpy as np
+from matplotlib.patches import Circle
 
-from experiments import common
+from dmf import proxies
+from dmf.camera import camera_rays
+from dmf.exr import write_preview_png, write_render_exr
+from dmf.fields import field_from_functions
 from dmf.geometry import load_geometry
+from dmf.render import default_light
+from dmf.tracers import Tracer
+from dmf.view_tracing import framed_views, images_of, render_rays_np
+from experiments import common
 
 NAME = "physics_proxies"
 MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
           "spot": "spot.ply"}
 QUICK_MESHES = {"bunny": "bunny_2k.ply", "armadillo": "armadillo_2k.ply", "spot": "spot_2k.ply"}
 SHAPES = ("giraffe", "koch", "m", "maple", "octopus", "statue")
-# FINDINGS.md (not the paper, which shows a figure only): furthest sphere sampling on the *exact* medial
+# docs/findings.md F9 (not the paper, which shows a figure only): furthest sphere sampling on the *exact* medial
 # field of a held-out organic shape, % MAE by sphere count (random selection in brackets).
 REFERENCE_EXACT = {16: (2.87, 3.84), 64: (0.97, 1.19), 256: (0.23, 0.21)}
 
@@ -46,38 +55,19 @@ def settings(quick: bool) -> dict:
 def resolve(args) -> list:
     """Mesh names, silhouette names (../shared/shapes2d) or paths; missing shared files are skipped, and
     quick mode falls back to a built-in capsule and disk when nothing is left."""
-    known = {**MESHES, **(QUICK_MESHES if args.quick else {})}
+    meshes = {**MESHES, **(QUICK_MESHES if args.quick else {})}
+    known = {**{k: f"meshes/{v}" for k, v in meshes.items()}, **{s: f"shapes2d/{s}.png" for s in SHAPES}}
     default = ["bunny", "maple"] if args.quick else ["bunny", "armadillo", "maple", "octopus"]
-    specs, skipped = [], []
-    for e in (default if args.scenes is None else args.scenes):
-        key = e.lower()
-        if key in SHAPES:
-            path = common.SHAPES2D / f"{key}.png"
-            (specs.append(common.SceneSpec(key, path)) if path.is_file() else skipped.append(f"{key} ({path} not found)"))
-        elif key in known:
-            path = common.MESHES / known[key]
-            (specs.append(common.SceneSpec(key, path)) if path.is_file() else skipped.append(f"{key} ({path} not found)"))
-        else:
-            p = pathlib.Path(e)
-            if not p.is_file():
-                raise common.DmfInputError(f"--scenes: {e!r} is neither a known scene "
-                                           f"({', '.join(list(MESHES) + list(SHAPES))}) nor an existing file")
-            if p.suffix.lower() not in (".png", ".ply", ".obj", ".off", ".stl"):
-                raise common.DmfInputError(f"--scenes: {e} must be a .png silhouette or a .ply/.obj/.off/.stl mesh")
-            specs.append(common.SceneSpec(p.stem, p))
-    for s in skipped:
-        common.say(f"skipping scene {s}")
-    if not specs and args.quick:
-        from dmf.shape2d import write_disk_png
+    return common.resolve_scenes(args.scenes, known, default, base=common.SHARED,
+                                 suffixes=(".png", ".ply", ".obj", ".off", ".stl"),
+                                 fallback=(lambda: builtin_scenes(args.models / "builtin")) if args.quick else None)
 
-        disk = args.models / "builtin" / "builtin_disk.png"
-        if not disk.is_file():
-            write_disk_png(disk, size=96)
-        specs = [common.SceneSpec("capsule", common.builtin_mesh("capsule", args.models / "builtin")),
-                 common.SceneSpec("disk", disk)]
-        common.say("no shared scene available; using a built-in capsule and disk")
-    if not specs:
-        raise common.DmfInputError(f"no scene to run (skipped: {'; '.join(skipped) or 'none'})")
+
+def builtin_scenes(directory: pathlib.Path) -> list:
+    """Quick mode's stand-ins when ../shared is absent: a capsule mesh and a disk silhouette."""
+    specs = [common.SceneSpec("capsule", common.builtin_mesh("capsule", directory)),
+             common.SceneSpec("disk", common.builtin_disk(directory))]
+    common.say("no shared scene available; using a built-in capsule and disk")
     return specs
 
 
@@ -99,8 +89,6 @@ def interior_points(exact_sdf, n: int, lo, hi, seed: int) -> np.ndarray:
 
 
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
-    from dmf import proxies, train
-
     geometry = load_geometry(spec.path)
     dim = geometry.dim
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
@@ -156,8 +144,6 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
 
 def draw_proxies(spec, row, extra, cfg, out) -> None:
     plt = common.pyplot()
-    from matplotlib.patches import Circle
-
     geometry, sets = extra["geometry"], extra["sets"]
     ks = [k for k in cfg["spheres"] if ("furthest (learned M)", k) in sets]
     if not ks:
@@ -195,14 +181,6 @@ def draw_proxies(spec, row, extra, cfg, out) -> None:
 
 def render_proxies(spec, extra, cfg, out) -> None:
     """The largest furthest-sphere set, sphere traced as a union of spheres, to EXR and PNG."""
-    import jax.numpy as jnp
-
-    from dmf.camera import camera_rays
-    from dmf.exr import write_preview_png, write_render_exr
-    from dmf.fields import field_from_functions
-    from dmf.render import default_light
-    from dmf.tracers import Tracer
-
     ks = [k for k in cfg["spheres"] if ("furthest (learned M)", k) in extra["sets"]]
     if not ks:
         return
@@ -217,13 +195,13 @@ def render_proxies(spec, extra, cfg, out) -> None:
 
     g = extra["geometry"]
     bounds = (g.lo, g.hi)
-    cams, _, distance = common.framed_views(bounds, 1, cfg["render"])
+    cams, _, distance = framed_views(bounds, 1, cfg["render"])
     o, d = (np.asarray(a) for a in camera_rays(cams[0]))
     radius = float(np.linalg.norm(g.hi - g.lo)) / 2
     field = field_from_functions(f"proxies:{spec.name}", union_sdf)
-    outs = common.render_rays_np(field, None, o, d, Tracer("sphere", t_max=distance + 2 * radius),
-                                 light=default_light(cams[0]))
-    images = common.images_of(outs, cams[0])
+    outs = render_rays_np(field, None, o, d, Tracer("sphere", t_max=distance + 2 * radius),
+                          light=default_light(cams[0]))
+    images = images_of(outs, cams[0])
     meta = {"camera": cams[0].as_dict(), "scene": spec.name, "spheres": ks[-1], "units": "normalised"}
     write_render_exr(out / "renders" / f"{spec.name}_proxies_{ks[-1]}.exr", images, meta)
     write_preview_png(out / "renders" / f"{spec.name}_proxies_{ks[-1]}.png", images["rgb"], images["alpha"])
@@ -242,7 +220,7 @@ def plot_mae(results, out) -> None:
             ax.plot(f, e, "o-" if len(rows) > 1 else "s", label=label, ms=4)
         if results["scenes"][name]["dim"] == 3:
             ax.plot([4 * k for k in REFERENCE_EXACT], [v[0] for v in REFERENCE_EXACT.values()], "k:", lw=1,
-                    label="FINDINGS exact-M reference")
+                    label="exact-M reference (docs/findings.md F9)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("# floats")
@@ -266,7 +244,7 @@ def markdown(results, cfg) -> str:
     return (common.md_table(["scene", "proxy", "size", "# floats", "% MAE", "IoU", "exact-M reference % MAE"], rows)
             + f"\n{cfg['preset']} preset, {cfg['points']} interior candidates, {cfg['eval_points']} uniform evaluation "
               "points in the 10%-padded box; % MAE in % of its diagonal. The paper shows this as a plot only "
-              "(DMF Fig. 7), so there is no printed value to put beside ours; the reference column is FINDINGS.md's "
+              "(DMF Fig. 7), so there is no printed value to put beside ours; the reference column is docs/findings.md F9, a "
               "measurement with the exact medial field on a held-out organic shape (not the paper).\n")
 
 

@@ -12,7 +12,7 @@ diagonal) and end at t_max = its diameter; pixels whose ray misses the bounding 
 for both tracers (the paper does not say how it bounds rays; this keeps counts about the shape, not the
 camera distance). Per-pixel means are over every pixel of the image.
 
-- depth_agreement: the fraction of pixels where both tracers miss, or both hit within 1e-3 in depth
+- depth_agreement (`dmf.tracing_metrics`): the fraction of pixels where both tracers miss, or both hit within 1e-3 in depth
   (normalised units, largest extent 1).
 - tunnelling: the fraction of pixels where exact ray casting against the mesh (libigl) hits but the medial
   tracer misses. `sphere_tunnelling` is the same for sphere tracing: the part that is the network's own
@@ -28,18 +28,23 @@ import time
 
 import numpy as np
 
-from experiments import common
+from dmf.camera import camera_rays
+from dmf.exr import write_preview_png, write_render_exr
+from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
+from dmf.tracers import Tracer
+from dmf.tracing_metrics import view_metrics
+from dmf.view_tracing import bounding_sphere_start, framed_views, images_of, render_rays_np
+from experiments import common
 
 NAME = "tracing_iterations"
 SCENES = {"armadillo": "armadillo_20k.ply", "bunny": "bunny_20k.ply", "horse": "horse_20k.ply",
           "lucy": "lucy_20k.ply", "mecha": "mechanical1_20k.ply", "rocker-arm": "rocker-arm.ply"}
 QUICK_SCENES = {"bunny": "bunny_2k.ply", "armadillo": "armadillo_2k.ply", "spot": "spot_2k.ply"}
-# ALGORITHMS.md §6: mean (min, max) over views of the mean iterations per pixel.
+# docs/algorithms.md §6: mean (min, max) over views of the mean iterations per pixel.
 PAPER = {"armadillo": ((7.1, 6.5, 8.2), (4.7, 4.3, 5.1)), "bunny": ((7.4, 6.7, 8.3), (4.5, 4.2, 4.8)),
          "horse": ((6.5, 6.0, 7.3), (4.1, 3.8, 4.5)), "lucy": ((6.1, 5.6, 6.9), (4.1, 3.8, 4.5)),
          "mecha": ((6.9, 6.3, 7.8), (4.8, 4.4, 5.2)), "rocker-arm": ((6.0, 5.6, 6.5), (3.7, 3.5, 4.0))}
-DEPTH_TOLERANCE = 1e-3
 EPSILON = 1e-4
 MAX_ITERATIONS = 100
 
@@ -58,27 +63,6 @@ def settings(args) -> dict:
     return cfg
 
 
-def view_metrics(sphere: dict, medial: dict, exact_hit: np.ndarray, entered: np.ndarray) -> dict:
-    """Per-view numbers from per-ray outputs (pixels whose ray misses the bounding sphere: 0 iterations)."""
-    it_s = np.where(entered, sphere["iterations"], 0)
-    it_m = np.where(entered, medial["iterations"], 0)
-    hs, hm = sphere["hit"] & entered, medial["hit"] & entered
-    both = hs & hm
-    gap = np.where(both, np.where(both, sphere["depth"], 0.0) - np.where(both, medial["depth"], 0.0), 0.0)
-    close = np.abs(gap) <= DEPTH_TOLERANCE
-    agree = (~hs & ~hm) | (hs & hm & close)
-    return {"sphere_mean": float(it_s.mean()), "medial_mean": float(it_m.mean()),
-            "sphere_mean_hit": float(it_s[hs].mean()) if hs.any() else None,
-            "medial_mean_hit": float(it_m[hm].mean()) if hm.any() else None,
-            "depth_agreement": float(agree.mean()),
-            "tunnelling": float(np.mean(exact_hit & ~hm)),
-            "sphere_tunnelling": float(np.mean(exact_hit & ~hs)),
-            "medial_capped": float(np.mean(entered & ~hm & (medial["iterations"] >= MAX_ITERATIONS))),
-            "sphere_capped": float(np.mean(entered & ~hs & (sphere["iterations"] >= MAX_ITERATIONS))),
-            "hit_fraction": float(hs.mean()), "exact_hit_fraction": float(exact_hit.mean()),
-            "pixels": int(entered.size)}
-
-
 def checked_summary(views: list) -> dict | None:
     """medial tracing with the back-check (`Tracer.medial_check`): its iterations over views and its ratio,
     depth agreement and tunnelling, as for the release's medial tracer."""
@@ -93,12 +77,6 @@ def checked_summary(views: list) -> dict | None:
 
 
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
-    from dmf import train
-    from dmf.camera import camera_rays
-    from dmf.exr import write_preview_png, write_render_exr
-    from dmf.fields import field_from_network
-    from dmf.tracers import Tracer
-
     geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  show_progress=not args.quiet)
@@ -106,7 +84,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     lo, hi = geometry.lo, geometry.hi
     centre = (lo + hi) / 2
     radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
-    cameras, _, _ = common.framed_views((lo, hi), cfg["views"], cfg["resolution"])
+    cameras, _, _ = framed_views((lo, hi), cfg["views"], cfg["resolution"])
     tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=cfg["understep"])
                for k in ("sphere", "medial")}
     if cfg["medial_check"] > 0:
@@ -115,15 +93,15 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     t_render = 0.0
     for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
         o, d = (np.asarray(a, np.float64) for a in camera_rays(cam))
-        start, entered, _ = common.bounding_sphere_start(o, d, centre, radius)
+        start, entered, _ = bounding_sphere_start(o, d, centre, radius)
         outs = {}
         for kind, tr in tracers.items():
             t0 = time.perf_counter()
-            outs[kind] = common.render_rays_np(field, model.params, start, d, tr)
+            outs[kind] = render_rays_np(field, model.params, start, d, tr)
             t_render += time.perf_counter() - t0
             if kind == "medial_checked":
                 continue  # measured, not written: its images differ from medial's only where it tunnels less
-            images = common.images_of(outs[kind], cam)
+            images = images_of(outs[kind], cam)
             images["hit"] = images["hit"] & entered.reshape(cam.shape)
             images["iterations"] = np.where(entered.reshape(cam.shape), images["iterations"], 0)
             images["depth"] = np.where(images["hit"], images["depth"], np.inf).astype(np.float32)
@@ -136,9 +114,10 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                                   images["alpha"])
         t_exact, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
         exact_hit = np.asarray(exact_hit, bool) & entered
-        views.append(view_metrics(outs["sphere"], outs["medial"], exact_hit, entered))
+        views.append(view_metrics(outs["sphere"], outs["medial"], exact_hit, entered, max_iterations=MAX_ITERATIONS))
         if "medial_checked" in outs:
-            views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered)
+            views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered,
+                                                max_iterations=MAX_ITERATIONS)
 
     def summary(key):
         v = np.asarray([w[key] for w in views])

@@ -1,7 +1,5 @@
 """MFAO closed forms, the embree reference against uniform-hemisphere visibility, SSAO on a corner, the
-calibration's fit, the metrics, and the `dmf ao` command (on an analytic field standing in for a model)."""
-import json
-
+calibration's fit and the metrics. The `dmf ao` pipeline (whole views) is tested in test_ao_views.py."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +8,7 @@ import trimesh
 
 from dmf import ambient_occlusion as ao
 from dmf import scenes
-from dmf.camera import look_at
+from dmf.camera import camera_rays, look_at
 from dmf.exact import ExactMesh
 from dmf.fields import field_from_scene
 from dmf.mesh import mesh_from_trimesh
@@ -71,8 +69,6 @@ def test_reference_ao_is_uniform_hemisphere_visibility():
 def _corner_gbuffer(cam, with_wall=True):
     """Closed-form G-buffer of the floor y = 0 (x > 0) meeting the wall x = 0 (y < 2): the first of the two
     planes each camera ray meets, with its normal."""
-    from dmf.camera import camera_rays
-
     o, d = (np.asarray(v, np.float64) for v in camera_rays(cam))
     with np.errstate(divide="ignore", invalid="ignore"):
         t_floor = np.where(d[:, 1] < 0, -o[:, 1] / d[:, 1], np.inf)
@@ -120,8 +116,6 @@ def test_metrics_and_view_consistency(key):
     # A view-independent AO (a function of position) is consistent between views; per-pixel noise is not.
     cams = [look_at((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), width=16),
             look_at((0.1, 1.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0), width=16)]
-    from dmf.camera import camera_rays
-
     pos, hits = [], []
     for cam in cams:
         o, d = (np.asarray(v, np.float64) for v in camera_rays(cam))
@@ -143,42 +137,3 @@ def test_fit_recovers_constants_and_reports_the_release(key):
     assert fitted.epsilon == 0.01
     assert fitted.a == pytest.approx(1.3, rel=0.02) and fitted.p == pytest.approx(0.4, abs=0.01)
     assert len(report["candidates"]) == 2
-
-
-def _stub_model(tmp_path):
-    from dmf import model_io, network, train
-
-    params = network.init(jax.random.PRNGKey(0), train.preset("quick").network)
-    model_io.save_model(tmp_path / "model", params, {"dim": 3, "normalization": {"center": [0.0, 0.0, 0.0], "scale": 1.0}})
-    return tmp_path / "model"
-
-
-def test_ao_command_writes_images_metrics_and_calibration(tmp_path, monkeypatch, capsys):
-    """The command's plumbing on a torus: the analytic field stands in for the trained network."""
-    from dmf.cli import main
-    from dmf.exr import read_exr
-    from dmf.fields import Field
-
-    torus = scenes.torus(0.35, 0.12)
-    analytic = field_from_scene(torus)
-    stub = Field(name="stub", sdf=analytic.sdf, medial=analytic.medial)
-    monkeypatch.setattr("dmf.fields.field_from_network", lambda: stub)
-    model = _stub_model(tmp_path)
-    mesh = tmp_path / "torus.ply"
-    trimesh.creation.torus(0.35, 0.12, major_sections=32, minor_sections=16).export(mesh)
-    out = tmp_path / "ao"
-    assert main(["ao", "calibrate", str(model), "--mesh", str(mesh), "--points", "256", "--samples", "32"]) == 0
-    stored = json.loads((model / "ao.json").read_text())
-    assert set(stored["constants"]) == {"a", "p", "epsilon", "bias", "floor"}
-    assert stored["calibrated"]["mse"] <= stored["release"]["mse"] + 1e-9
-    assert main(["ao", str(model), "--mesh", str(mesh), "--out", str(out), "--res", "16", "--samples", "16"]) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["constants"]["which"] == "calibrated"
-    assert {"mfao", "ssao"} <= set(metrics["mean"])
-    assert (out / "ao.png").is_file()
-    channels, _ = read_exr(out / "view0.exr")
-    assert {"mfao", "ssao", "reference", "mask"} <= set(channels)
-    assert main(["ao", str(model), "--mesh", str(mesh), "--out", str(out), "--res", "4"]) == 2
-    assert main(["ao", "calibrate", str(model), str(model), "--mesh", str(mesh)]) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and "--res must be" in err

@@ -7,6 +7,7 @@ the 2D exact medial field against the maximality property M* ≥ |Φ*|.
 """
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
@@ -14,8 +15,9 @@ import pytest
 
 from conftest import shared_mesh  # noqa: F401  (skips with a reason when ../shared is absent)
 
-from experiments import common
+from dmf.exr import read_exr
 from dmf.geometry import MeshGeometry
+from experiments import bdf_table, common, medial_2d, mfao, physics_proxies, tracing_iterations
 
 
 @pytest.fixture(scope="module")
@@ -33,36 +35,7 @@ def _results(out):
 
 # ---- pure pieces ----------------------------------------------------------------------------------------
 
-def test_view_metrics_closed_form():
-    from experiments.tracing_iterations import view_metrics
-
-    entered = np.array([True, True, True, True, False])
-    sphere = {"iterations": np.array([10, 10, 4, 6, 7]), "hit": np.array([True, True, False, True, False]),
-              "depth": np.array([1.0, 2.0, np.inf, 1.0, np.inf])}
-    medial = {"iterations": np.array([5, 5, 2, 100, 1]), "hit": np.array([True, True, False, False, False]),
-              "depth": np.array([1.0 + 5e-4, 2.01, np.inf, np.inf, np.inf])}
-    exact = np.array([True, True, False, True, False])
-    m = view_metrics(sphere, medial, exact, entered)
-    # Pixel 4 missed the bounding sphere: 0 iterations for both.
-    assert m["sphere_mean"] == pytest.approx(30 / 5) and m["medial_mean"] == pytest.approx(112 / 5)
-    # Agree: pixel 0 (within 1e-3), 2 (both miss), 4 (both miss); disagree: 1 (depth), 3 (medial missed).
-    assert m["depth_agreement"] == pytest.approx(3 / 5)
-    assert m["tunnelling"] == pytest.approx(1 / 5) and m["sphere_tunnelling"] == 0.0
-    assert m["medial_capped"] == pytest.approx(1 / 5)
-
-
-def test_bounding_sphere_start():
-    o = np.array([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0], [0.0, 0.0, 0.5]])
-    d = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
-    start, entered, t0 = common.bounding_sphere_start(o, d, np.zeros(3), 1.0)
-    assert entered.tolist() == [True, False, True]
-    np.testing.assert_allclose(start[0], [0, 0, -1.0])
-    assert t0[2] == 0.0  # already inside: start where it is
-
-
 def test_bad_scene_is_one_line_exit_2(tmp_path, capsys, models):
-    from experiments import tracing_iterations
-
     out = tmp_path / "out"
     rc = _run(tracing_iterations, ["--quick", "--scenes", "no_such_scene", "--out", str(out), "--models", str(models)])
     err = capsys.readouterr().err.strip().splitlines()
@@ -71,8 +44,6 @@ def test_bad_scene_is_one_line_exit_2(tmp_path, capsys, models):
 
 
 def test_missing_shared_scene_is_skipped(tmp_path, capsys, monkeypatch, models):
-    from experiments import bdf_table
-
     monkeypatch.setattr(common, "MESHES", tmp_path / "absent")
     specs = common.resolve_scenes(["spheres", "bunny"], bdf_table.MESH_SCENES, [], analytic=bdf_table.ANALYTIC)
     assert [s.name for s in specs] == ["spheres"]
@@ -82,12 +53,23 @@ def test_missing_shared_scene_is_skipped(tmp_path, capsys, monkeypatch, models):
     assert specs[0].name == "icosphere" and specs[0].path.is_file()
 
 
+def test_physics_proxies_scenes_fall_back_to_builtins(tmp_path, capsys, monkeypatch):
+    """Its mesh and silhouette names resolve under ../shared; without it, quick mode uses a capsule and a disk."""
+    monkeypatch.setattr(common, "SHARED", tmp_path / "absent")
+    args = argparse.Namespace(quick=True, scenes=None, models=tmp_path / "models")
+    specs = physics_proxies.resolve(args)
+    assert [s.name for s in specs] == ["capsule", "disk"] and all(s.path.is_file() for s in specs)
+    err = capsys.readouterr().err
+    assert "skipping scene bunny" in err and "skipping scene maple" in err and "built-in capsule and disk" in err
+    with pytest.raises(common.DmfInputError, match="no scene to run"):
+        physics_proxies.resolve(argparse.Namespace(quick=False, scenes=["bunny"], models=tmp_path / "models"))
+    with pytest.raises(common.DmfInputError, match="neither a known scene"):
+        physics_proxies.resolve(argparse.Namespace(quick=True, scenes=["capsule"], models=tmp_path / "models"))
+
+
 # ---- quick modes ----------------------------------------------------------------------------------------
 
 def test_tracing_iterations_quick(tmp_path, models):
-    from dmf.exr import read_exr
-    from experiments import tracing_iterations
-
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "ti"
     assert _run(tracing_iterations, ["--quick", "--quiet", "--out", str(out), "--models", str(models)]) == 0
@@ -107,15 +89,11 @@ def test_tracing_iterations_quick(tmp_path, models):
         ch, meta = read_exr(out / "renders" / f"bunny_view0_{kind}.exr")
         assert float(ch["trace.iterations"].mean()) == pytest.approx(row["views"][0][f"{kind}_mean"], rel=1e-5)
     # A second call finds the model in the cache instead of training again.
-    from dmf import train
-
     again = common.trained_model(MeshGeometry(row["mesh"]), row["mesh"], "quick", models)
     assert again.cached and str(again.directory) == row["model"]
 
 
 def test_bdf_table_quick_spheres(tmp_path, models):
-    from experiments import bdf_table
-
     out = tmp_path / "bdf"
     assert _run(bdf_table, ["--quick", "--scenes", "spheres", "--out", str(out), "--models", str(models)]) == 0
     res = _results(out)
@@ -130,8 +108,6 @@ def test_bdf_table_quick_spheres(tmp_path, models):
 
 
 def test_physics_proxies_quick(tmp_path, models):
-    from experiments import physics_proxies
-
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "pp"
     assert _run(physics_proxies, ["--quick", "--quiet", "--scenes", "bunny", "--out", str(out), "--models", str(models)]) == 0
@@ -147,9 +123,6 @@ def test_physics_proxies_quick(tmp_path, models):
 
 
 def test_mfao_quick(tmp_path, models):
-    from dmf.exr import read_exr
-    from experiments import mfao
-
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "ao"
     assert _run(mfao, ["--quick", "--quiet", "--out", str(out), "--models", str(models)]) == 0
@@ -162,9 +135,6 @@ def test_mfao_quick(tmp_path, models):
 
 
 def test_medial_2d_quick(tmp_path, models):
-    from dmf.exr import read_exr
-    from experiments import medial_2d
-
     out = tmp_path / "m2d"
     argv = ["--quick", "--quiet", "--out", str(out), "--models", str(models)]
     assert _run(medial_2d, argv) == 0

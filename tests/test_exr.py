@@ -39,10 +39,10 @@ def test_render_channels_from_images(tmp_path):
     write_render_exr(path, im, {"field": field.name})
     back, meta = read_exr(path)
     assert set(back) == set(RENDER_CHANNELS)
-    np.testing.assert_array_equal(back["trace.hit"], np.asarray(im["hit"], np.float32))
-    np.testing.assert_array_equal(back["Z"], np.asarray(im["depth"], np.float32))
-    np.testing.assert_array_equal(back["trace.iterations"], np.asarray(im["iterations"], np.float32))
-    np.testing.assert_array_equal(back["N.Z"], np.asarray(im["normal"])[..., 2])
+    np.testing.assert_array_equal(back["trace.hit"], np.asarray(im.hit, np.float32))
+    np.testing.assert_array_equal(back["Z"], np.asarray(im.depth, np.float32))
+    np.testing.assert_array_equal(back["trace.iterations"], np.asarray(im.iterations, np.float32))
+    np.testing.assert_array_equal(back["N.Z"], np.asarray(im.normal)[..., 2])
     assert meta["field"] == "sphere"
     hit = back["trace.hit"] > 0
     # World positions of hit pixels lie on the sphere.

@@ -74,7 +74,7 @@ def test_fields_model_dir_in_mesh_units(tmp_path):
     from dmf import network
     from dmf.mesh import Normalization
     from dmf.model_io import save_model
-    from dmf.train import preset
+    from dmf.training import preset
 
     params = network.init(jax.random.PRNGKey(0), preset("quick").network)
     norm = Normalization(center=np.array([10.0, -2.0, 3.0]), scale=0.25)
@@ -88,3 +88,10 @@ def test_fields_model_dir_in_mesh_units(tmp_path):
     phi = np.asarray(network.sdf(params, q), np.float64)
     np.testing.assert_allclose(out["sdf"], phi / norm.scale, rtol=1e-4, atol=1e-5)
     assert np.all(out["medial"] >= np.abs(out["sdf"]) * (1 - 1e-5))
+
+
+def test_fields_out_a_directory_is_one_line(tmp_path, capsys):
+    np.save(tmp_path / "p.npy", np.zeros((2, 3)))
+    assert main(["fields", "torus", "--points", str(tmp_path / "p.npy"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "directory" in err[0]

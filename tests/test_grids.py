@@ -6,7 +6,7 @@ import pytest
 from conftest import shared_mesh
 
 from dmf import grids
-from dmf.fields import field_from_grid
+from dmf.grids import field_from_grid
 
 
 def test_trilinear_is_exact_on_affine_functions_and_matches_scipy(key):
@@ -33,7 +33,7 @@ def test_outside_box_bound_never_oversteps(key):
     n, r = 17, 0.5
     lo, hi = np.full(3, -0.8), np.full(3, 0.8)
     sdf = np.linalg.norm(grids.grid_points(n, lo, hi), axis=-1) - r
-    params = {"sdf": jnp.asarray(sdf, jnp.float32), "lo": jnp.asarray(lo, jnp.float32), "hi": jnp.asarray(hi, jnp.float32)}
+    params = grids.Grid(*(jnp.asarray(a, jnp.float32) for a in (sdf, lo, hi)))
     u = np.asarray(jax.random.normal(key, (400, 3)), np.float64)
     x = u / np.linalg.norm(u, axis=1, keepdims=True) * np.asarray(jax.random.uniform(key, (400, 1), minval=1.4, maxval=5.0))
     x = x[np.abs(x).max(1) > 0.8]
@@ -65,8 +65,8 @@ def posed_grids(posed_mesh):
 
 
 def _cell_samples(grid, cells, per_cell, key):
-    n = grid["sdf"].shape[0]
-    lo, hi = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64)
+    n = grid.sdf.shape[0]
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
     h = (hi - lo) / (n - 1)
     u = np.asarray(jax.random.uniform(key, (len(cells), per_cell, 3)), np.float64)
     # Include the corners and edges of each cell, where trilinear interpolation is most exposed.
@@ -78,8 +78,8 @@ def test_corrected_bdf_never_exceeds_the_true_bdf(posed_mesh, posed_grids, key):
     from dmf.exact import backface_distance_bruteforce
 
     grid, info = posed_grids
-    n = grid["sdf"].shape[0]
-    lo, hi = np.asarray(grid["lo"], np.float64), np.asarray(grid["hi"], np.float64)
+    n = grid.sdf.shape[0]
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
     h = (hi - lo) / (n - 1)
     idx = np.stack(np.meshgrid(*[np.arange(n - 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
     phi_c = posed_mesh.signed_distance(lo + (idx + 0.5) * h)[0]
@@ -96,7 +96,7 @@ def test_corrected_bdf_never_exceeds_the_true_bdf(posed_mesh, posed_grids, key):
     b_brute = backface_distance_bruteforce(posed_mesh.mesh, x[sub])
     assert np.all(b_interp[sub] <= b_brute + 1e-6)
     # The raw (uncorrected) grid does exceed it: the test has teeth.
-    b_raw = np.asarray(grids.grid_bdf(grids.with_bdf(grid, "bdf_raw"), jnp.asarray(x, jnp.float32)))
+    b_raw = np.asarray(grids.grid_bdf(grids.with_bdf(grid, grid.bdf_raw), jnp.asarray(x, jnp.float32)))
     assert np.mean(b_raw > b_true + 1e-4) > 0.05
     # And the correction is not just the SDF: at this coarse resolution it keeps a (small) part of the gain.
     phi = posed_mesh.signed_distance(x)[0]
@@ -106,7 +106,7 @@ def test_corrected_bdf_never_exceeds_the_true_bdf(posed_mesh, posed_grids, key):
 def test_corrected_bdf_equals_the_discrete_sdf_where_the_surface_is(posed_grids):
     """In every cell whose SDF corners change sign, the corrected BDF corners are exactly the SDF corners."""
     grid, _ = posed_grids
-    sdf, bdf = np.asarray(grid["sdf"]), np.asarray(grid["bdf"])
+    sdf, bdf = np.asarray(grid.sdf), np.asarray(grid.bdf)
     m = sdf.shape[0] - 1
     corners = np.stack([sdf[dx:dx + m, dy:dy + m, dz:dz + m] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
     crossing = (corners.min(0) < 0) & (corners.max(0) > 0)
@@ -124,7 +124,7 @@ def test_corrected_bdf_traces_the_discrete_sdf_silhouette_and_normals(posed_grid
     from dmf.tracers import Tracer
 
     grid, _ = posed_grids
-    centre = (np.asarray(grid["lo"]) + np.asarray(grid["hi"])) / 2
+    centre = (np.asarray(grid.lo) + np.asarray(grid.hi)) / 2
     tracer = dict(epsilon=1e-4, t_max=8.0, max_iterations=300)
     results = {}
     render_jit = jax.jit(render)  # the camera is traced data: the second view reuses each compilation
@@ -132,12 +132,12 @@ def test_corrected_bdf_traces_the_discrete_sdf_silhouette_and_normals(posed_grid
         cam = orbit(az, 25.0, 4.2, target=tuple(centre), width=48)
         ref = render_jit(field_from_grid("sdf"), grid, cam, Tracer("sphere", **tracer))
         got = render_jit(field_from_grid("bdf"), grid, cam, Tracer("backface", **tracer))
-        raw = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, "bdf_raw"), cam, Tracer("backface", **tracer))
-        hs, hb, hr = (np.asarray(im["hit"]) for im in (ref, got, raw))
+        raw = render_jit(field_from_grid("bdf"), grids.with_bdf(grid, grid.bdf_raw), cam, Tracer("backface", **tracer))
+        hs, hb, hr = (np.asarray(im.hit) for im in (ref, got, raw))
         assert 0.1 < hs.mean() < 0.9
         iou = (hs & hb).sum() / (hs | hb).sum()
         both = hs & hb
-        cos = np.clip(np.sum(np.asarray(ref["normal"])[both] * np.asarray(got["normal"])[both], -1), -1, 1)
+        cos = np.clip(np.sum(np.asarray(ref.normal)[both] * np.asarray(got.normal)[both], -1), -1, 1)
         results[az] = (iou, np.median(np.degrees(np.arccos(cos))), (hs & hr).sum() / (hs | hr).sum())
     for iou, angle, _ in results.values():
         assert iou >= 0.995 and angle <= 1.0, results
@@ -153,3 +153,21 @@ def test_relaxed_cell_bdf_is_the_exact_bdf_for_a_point_cell_and_shrinks_with_the
     np.testing.assert_allclose(point, exact, rtol=1e-5, atol=1e-5)
     wide = grids.relaxed_cell_bdf(posed_mesh, x, np.full(3, 0.05))
     assert np.all(wide <= point + 1e-9) and np.mean(wide < point - 1e-4) > 0.1
+
+
+def test_with_bdf_gives_only_the_arrays_the_field_reads(posed_grids):
+    """The field's params are a pytree of exactly sdf, lo, hi, b and the stacked [b, Φ], whichever b is chosen."""
+    grid, _ = posed_grids
+    assert grid.bdf_raw is not None and grid.bdf_raw_band is not None
+    for b in (grid.bdf, grid.bdf_raw, grid.bdf_raw_band):
+        params = grids.with_bdf(grid, b)
+        assert params.bdf is b and params.bdf_raw is None and params.bdf_raw_band is None
+        assert len(jax.tree_util.tree_leaves(params)) == 5
+        np.testing.assert_array_equal(np.asarray(params.bdf_sdf), np.stack([np.asarray(b), np.asarray(grid.sdf)], -1))
+    sdf_only = grids.Grid(grid.sdf, grid.lo, grid.hi)
+    x = jnp.asarray(np.asarray(grid.lo) + 0.37 * (np.asarray(grid.hi) - np.asarray(grid.lo)), jnp.float32)[None]
+    lookup = jax.jit(grids.grid_sdf)
+    assert lookup(sdf_only, x) == lookup(grid, x)
+    assert field_from_grid("bdf") is field_from_grid("bdf") and field_from_grid("sdf").bdf is None
+    with pytest.raises(Exception, match="grid kind"):
+        field_from_grid("medial")

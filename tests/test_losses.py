@@ -1,10 +1,12 @@
-"""dmf.losses on analytic fields: exact sphere and torus SDFs with their closed-form medial fields."""
+"""dmf.losses on analytic fields (exact sphere and torus SDFs with their closed-form medial fields), the weighted
+total over a Batch, and the weights' dict round trip."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dmf import losses, network
+from dmf.errors import DmfInputError
 
 R_SPHERE = 0.4
 R_MAJOR, R_TUBE = 0.35, 0.1
@@ -149,19 +151,23 @@ def test_relative_medial_supervision_does_not_reward_shrinking():
     assert abs(best - geometric) < 2e-3 and best > 0.4
 
 
+def _batch(ks, n):
+    return losses.Batch(
+        surface=jax.random.normal(ks[0], (n, 3)) * 0.3, normals=jnp.tile(jnp.eye(3)[:1], (n, 1)),
+        volume=jax.random.normal(ks[1], (n, 3)) * 0.3, volume_sdf=jnp.zeros(n),
+        medial=jax.random.normal(ks[2], (n, 3)) * 0.3, medial_target=jnp.full((n,), 0.2),
+        medial_inside=jnp.arange(n) % 2 == 0, medial_valid=jnp.ones(n, bool),
+        curvature=jax.random.normal(ks[3], (8, 3)) * 0.3,
+    )
+
+
 def test_total_loss_is_the_weighted_sum_of_its_terms(key):
     cfg = network.NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16,
                                 depth=2, head_width=8, head_depth=1)
     params = network.init(key, cfg)
     ks = jax.random.split(key, 4)
     n = 32
-    batch = {
-        "surface": jax.random.normal(ks[0], (n, 3)) * 0.3, "normals": jnp.tile(jnp.eye(3)[:1], (n, 1)),
-        "volume": jax.random.normal(ks[1], (n, 3)) * 0.3, "volume_sdf": jnp.zeros(n),
-        "medial": jax.random.normal(ks[2], (n, 3)) * 0.3, "medial_target": jnp.full((n,), 0.2),
-        "medial_inside": jnp.arange(n) % 2 == 0, "medial_valid": jnp.ones(n, bool),
-        "curvature": jax.random.normal(ks[3], (8, 3)) * 0.3,
-    }
+    batch = _batch(ks, n)
     weights = losses.LossWeights(volume_sdf=3.0, medial_inner=2.0, medial_outer=5.0)
     progress = jnp.float32(0.25)
     total, terms = jax.jit(lambda p, b: losses.total_loss(p, b, weights, progress))(params, batch)
@@ -174,3 +180,25 @@ def test_total_loss_is_the_weighted_sum_of_its_terms(key):
     assert "inscription" not in few and "orthogonality" not in few and "curvature" not in few
     np.testing.assert_allclose(float(losses.curvature_weight(1.0, jnp.float32(0.0))), 0.1, rtol=1e-6)
     np.testing.assert_allclose(float(losses.curvature_weight(1.0, jnp.float32(1.0))), 1e-5, rtol=1e-5)
+
+
+def test_batch_is_a_pytree_with_an_optional_curvature_field(key):
+    cfg = network.NetworkConfig(dim=3, fourier_features=0, width=8, depth=1, head_width=4, head_depth=1)
+    params = network.init(key, cfg)
+    batch = _batch(jax.random.split(key, 4), 16)._replace(curvature=None)
+    assert len(jax.tree_util.tree_leaves(batch)) == len(losses.Batch._fields) - 1  # None is an empty subtree
+    doubled = jax.tree_util.tree_map(lambda a: a, batch)
+    assert isinstance(doubled, losses.Batch) and doubled.curvature is None
+    weights = losses.LossWeights(curvature=0.0)
+    terms = jax.jit(lambda p, b: losses.loss_terms(p, b, weights))(params, batch)
+    assert "curvature" not in terms and "zero_set_sdf" in terms
+    with pytest.raises(ValueError, match="no curvature points"):
+        losses.loss_terms(params, batch, losses.LossWeights(curvature=1.0))
+
+
+def test_loss_weights_dict_round_trip_rejects_unknown_keys():
+    w = losses.LossWeights(volume_sdf=3.0, orthogonality_normalised=False)
+    assert losses.LossWeights.from_dict(w.as_dict()) == w
+    assert losses.LossWeights.from_dict({"eikonal": 2.0}) == losses.LossWeights(eikonal=2.0)
+    with pytest.raises(DmfInputError, match="loss weights: unknown keys 'eikonall'"):
+        losses.LossWeights.from_dict({**w.as_dict(), "eikonall": 1.0})

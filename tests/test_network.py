@@ -1,4 +1,5 @@
-"""dmf.network: shapes, architecture recovery, autodiff gradient vs finite differences, medial identities."""
+"""dmf.network: shapes, architecture recovery and its dict round trip, autodiff gradient vs finite differences,
+medial identities."""
 import dataclasses
 
 import jax
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from dmf import network
+from dmf.errors import DmfInputError
 from dmf.network import NetworkConfig
 
 SMALL = NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16, depth=2,
@@ -34,6 +36,18 @@ def test_config_recovered_from_params(key):
     no_ff = dataclasses.replace(SMALL, fourier_features=0, dim=2)
     assert network.config_from_params(network.init(key, no_ff)).fourier_features == 0
     assert NetworkConfig.from_dict(SMALL.as_dict()) == SMALL
+
+
+def test_config_from_dict_rejects_unknown_keys():
+    assert NetworkConfig.from_dict({"width": 8}) == NetworkConfig(width=8)
+    with pytest.raises(DmfInputError, match="network config: unknown keys 'depht', 'widht'"):
+        NetworkConfig.from_dict({**SMALL.as_dict(), "widht": 8, "depht": 2})
+
+
+def test_signed_medial_takes_each_head_on_its_side():
+    out = network.NetworkOutput(sdf=jnp.array([-0.1, 0.0, 0.2]), grad=jnp.zeros((3, 3)),
+                                medial_inner=jnp.array([1.0, 2.0, 3.0]), medial_outer=jnp.array([4.0, 5.0, 6.0]))
+    np.testing.assert_array_equal(np.asarray(network.signed_medial(out)), [1.0, 5.0, 6.0])
 
 
 def test_paper_architecture_size(key):

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from dmf import proxies, scenes
+from dmf import model_io, network, proxies, scenes, training
+from dmf.cli import main
+from dmf.exact import ExactMesh
 from dmf.fields import field_from_scene
+from dmf.mesh import load_mesh
 
 
 def _brute_force_eq12(c, r, k, eps, valid=None):
@@ -129,9 +132,7 @@ def test_error_metrics():
 
 def test_learned_candidates_on_a_network(key):
     """The trained-model path: the network's medial spheres, shapes and finiteness (untrained weights)."""
-    from dmf import network, train
-
-    params = network.init(key, train.preset("quick").network)
+    params = network.init(key, training.preset("quick").network)
     sdf_fn, net_field = proxies.network_functions(params)
     x = np.asarray(jax.random.uniform(key, (100, 3), jnp.float32, -0.3, 0.3))
     c, r = proxies.learned_candidates(net_field, params, x)
@@ -141,17 +142,12 @@ def test_learned_candidates_on_a_network(key):
 def test_proxies_command(tmp_path, monkeypatch, capsys):
     """The command end to end, with a closed-form capsule field standing in for the trained network, and a
     non-trivial normalisation so that mesh coordinates are checked."""
-    from dmf import model_io, network, train
-    from dmf.cli import main
-    from dmf.exact import ExactMesh
-    from dmf.mesh import load_mesh
-
     sc = scenes.capsule(half_length=0.3, radius=0.15)
     field = field_from_scene(sc)
     sdf = lambda x: np.asarray(sc.sdf(jnp.asarray(x, jnp.float32)), np.float64)  # noqa: E731
     monkeypatch.setattr(proxies, "network_functions", lambda params: (sdf, field))
     center, scale = np.array([1.0, 2.0, 3.0]), 0.5
-    params = network.init(jax.random.PRNGKey(0), train.preset("quick").network)
+    params = network.init(jax.random.PRNGKey(0), training.preset("quick").network)
     model_io.save_model(tmp_path / "m", params, {"dim": 3, "normalization": {"center": center.tolist(), "scale": scale}})
     mesh = trimesh.creation.capsule(height=0.6, radius=0.15, count=[24, 24])  # axis z, like the scene
     mesh.apply_scale(1 / scale)

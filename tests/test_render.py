@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.camera import camera_rays, look_at, orbit, pixel_rays
+from dmf.camera import camera_rays, look_at, orbit, orbit_views, pixel_rays
 from dmf.fields import Field, field_from_functions
 from dmf.render import iteration_stats, render
 from dmf.tracers import Tracer
@@ -37,6 +37,14 @@ def test_orbit_distance_and_target():
     np.testing.assert_allclose(np.asarray(cam.rotation) @ np.asarray(cam.rotation).T, np.eye(3), atol=1e-6)
 
 
+def test_orbit_views_are_evenly_spaced_from_the_first_azimuth():
+    cams = orbit_views(4, 10.0, first_azimuth_degrees=30.0, distance=2.0, target=(0.1, 0.0, 0.0), width=4)
+    for i, cam in enumerate(cams):
+        want = orbit(30.0 + 90.0 * i, 10.0, 2.0, target=(0.1, 0.0, 0.0), width=4)
+        np.testing.assert_array_equal(np.asarray(cam.eye), np.asarray(want.eye))
+        np.testing.assert_array_equal(np.asarray(cam.rotation), np.asarray(want.rotation))
+
+
 def test_render_depth_matches_closed_form_sphere():
     cam = look_at((0.0, 0.0, 2.0), width=16)
     im = render(sphere_field(), None, cam, Tracer("sphere", epsilon=1e-5))
@@ -44,12 +52,12 @@ def test_render_depth_matches_closed_form_sphere():
     b = np.sum(o * d, 1)
     disc = b * b - (np.sum(o * o, 1) - 0.25)
     want = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf).reshape(16, 16)
-    hit = np.asarray(im["hit"])
+    hit = np.asarray(im.hit)
     np.testing.assert_array_equal(hit, np.isfinite(want))
-    np.testing.assert_allclose(np.asarray(im["depth"])[hit], want[hit], atol=2e-4)
-    assert np.all(np.isinf(np.asarray(im["depth"])[~hit]))
-    assert im["rgb"].shape == (16, 16, 3) and im["position"].shape == (16, 16, 3)
-    s = iteration_stats(im["iterations"], im["hit"])
+    np.testing.assert_allclose(np.asarray(im.depth)[hit], want[hit], atol=2e-4)
+    assert np.all(np.isinf(np.asarray(im.depth)[~hit]))
+    assert im.rgb.shape == (16, 16, 3) and im.position.shape == (16, 16, 3)
+    s = iteration_stats(im.iterations, im.hit)
     assert s["hit_fraction"] == hit.mean() and s["iterations_hit"]["min"] >= 2
 
 
@@ -59,9 +67,9 @@ def test_chunked_render_equals_unchunked():
     a = render(field, None, cam, "medial" if field.medial else "sphere", chunk_size=1000)
     b = render(field, None, cam, "sphere", chunk_size=5)  # 63 rays: 13 chunks, the last padded
     for k in ("hit", "iterations"):
-        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+        np.testing.assert_array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)))
     for k in ("depth", "normal", "shading"):  # equal up to the vectorisation of float reductions
-        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)), rtol=1e-6, atol=1e-7)
 
 
 def test_jit_render_from_user_code():
@@ -69,7 +77,7 @@ def test_jit_render_from_user_code():
     cam = orbit(0.0, 0.0, 2.0, width=8)
     eager = render(field, None, cam, Tracer("enhanced"))
     jitted = jax.jit(render)(field, None, cam, Tracer("enhanced"))
-    np.testing.assert_allclose(np.asarray(jitted["depth"]), np.asarray(eager["depth"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jitted.depth), np.asarray(eager.depth), rtol=1e-6)
 
     @jax.jit
     def mean_depth_over_orbit(distance):
@@ -77,7 +85,7 @@ def test_jit_render_from_user_code():
         c = orbit(0.0, 0.0, 2.0, width=8)
         c = type(c)(c.eye * distance / 2.0, c.rotation, c.tan_half_fov, c.width, c.height)
         im = render(field, None, c, Tracer("sphere"))
-        return jnp.sum(jnp.where(im["hit"], im["depth"], 0.0)) / jnp.sum(im["alpha"])
+        return jnp.sum(jnp.where(im.hit, im.depth, 0.0)) / jnp.sum(im.alpha)
 
     near, far = float(mean_depth_over_orbit(2.0)), float(mean_depth_over_orbit(3.0))
     assert far > near + 0.9  # the camera moved back by 1
@@ -123,7 +131,7 @@ def test_render_gradient_matches_finite_differences(tiny_params):
     cam = orbit(20.0, 10.0, 1.8, width=12)
     tracer = Tracer("sphere", epsilon=1e-6, max_iterations=200)
     base = render(field, tiny_params, cam, tracer)
-    hit = np.asarray(base["hit"])
+    hit = np.asarray(base.hit)
     # Only pixels whose 3×3 neighbourhood is all hit: a silhouette pixel flipping is a discontinuity, not a
     # derivative; the weights are fixed data, so the scalar is smooth in the params.
     pad = np.pad(hit, 1)
@@ -137,8 +145,8 @@ def test_render_gradient_matches_finite_differences(tiny_params):
     @jax.jit
     def scalar(params):
         im = render(field, params, cam, tracer)
-        depth = jnp.where(im["hit"], im["depth"], 0.0)
-        return jnp.sum(w * im["shading"]) + jnp.sum(w * depth) + jnp.sum(w[..., None] * im["normal"][..., :1])
+        depth = jnp.where(im.hit, im.depth, 0.0)
+        return jnp.sum(w * im.shading) + jnp.sum(w * depth) + jnp.sum(w[..., None] * im.normal[..., :1])
 
     grad = jax.grad(scalar)(tiny_params)
     leaves = jax.tree_util.tree_leaves(grad)
@@ -177,7 +185,7 @@ def test_render_gradient_with_respect_to_the_camera():
     def centre_depth(z):
         cam = look_at(jnp.stack([0.0, 0.0, z]), width=3)
         im = render(field, None, cam, Tracer("sphere", epsilon=1e-6))
-        return im["depth"][1, 1]
+        return im.depth[1, 1]
 
     assert float(centre_depth(2.0)) == pytest.approx(1.5, abs=1e-5)
     assert float(jax.jit(jax.grad(centre_depth))(2.0)) == pytest.approx(1.0, abs=1e-4)
@@ -192,15 +200,15 @@ def test_hard_shadows_of_a_sphere_on_a_plane():
     cam = look_at((0.0, 2.5, 2.0), (0.0, 0.0, 0.0), width=40)
     light = jnp.array([0.0, 1.0, 0.0])
     im = render(field, None, cam, Tracer("sphere", t_max=8.0, max_iterations=300), light=light, shadows=True)
-    pos = np.asarray(im["position"])
-    on_plane = np.asarray(im["hit"]) & (np.abs(pos[..., 1]) < 1e-3)
+    pos = np.asarray(im.position)
+    on_plane = np.asarray(im.hit) & (np.abs(pos[..., 1]) < 1e-3)
     r = np.hypot(pos[..., 0], pos[..., 2])
     clear = on_plane & (np.abs(r - 0.3) > 0.02)
     assert clear.sum() > 200 and (on_plane & (r < 0.28)).sum() > 5
-    np.testing.assert_array_equal(np.asarray(im["shadow"])[clear], (r < 0.3)[clear])
-    shading = np.asarray(im["shading"])
+    np.testing.assert_array_equal(np.asarray(im.shadow)[clear], (r < 0.3)[clear])
+    shading = np.asarray(im.shading)
     np.testing.assert_allclose(shading[clear & (r < 0.3)], 0.2, atol=1e-5)  # ambient only
-    assert (np.asarray(im["shadow_iterations"])[clear] > 0).all()
+    assert (np.asarray(im.shadow_iterations)[clear] > 0).all()
 
 
 # ---- the dmf render command ----------------------------------------------------------------------------

@@ -170,8 +170,8 @@ def test_backface_takes_fewer_iterations_than_sphere_on_spheres(key):
     means = {}
     for kind in ("sphere", "backface"):
         im = render(field, None, cam, Tracer(kind, epsilon=1e-4, t_max=12.0, max_iterations=200))
-        means[kind] = float(np.asarray(im["iterations"]).mean())
-        hit_fraction = float(np.asarray(im["hit"]).mean())
+        means[kind] = float(np.asarray(im.iterations).mean())
+        hit_fraction = float(np.asarray(im.hit).mean())
         assert 0.3 < hit_fraction < 0.95
     assert means["backface"] < 0.9 * means["sphere"], means
 

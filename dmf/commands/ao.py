@@ -38,21 +38,9 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _load(model_dir, mesh_path):
-    from dmf.exact import ExactMesh
-    from dmf.fields import field_from_network
-    from dmf.mesh import load_mesh, normalize_mesh
-    from dmf.model_io import load_model, load_normalization
-
-    params, config = load_model(model_dir)
-    if int(config.get("dim", 3)) != 3:
-        raise DmfInputError(f"{model_dir}: ambient occlusion needs a 3D model")
-    norm = load_normalization(config)
-    mesh, _ = normalize_mesh(load_mesh(mesh_path), norm)
-    return field_from_network(), params, ExactMesh(mesh), norm
-
-
 def run(args) -> int:
+    # The library (JAX, libigl, embree) is imported in the two steps below, not at the top, so that
+    # `dmf --help` and argument errors stay instant.
     if args.target[0] == "calibrate":
         if len(args.target) != 2:
             raise DmfInputError("usage: dmf ao calibrate MODEL_DIR --mesh MESH")
@@ -71,12 +59,13 @@ def _check(args):
 
 def run_calibrate(args, model_dir) -> int:
     from dmf import ambient_occlusion as ao
+    from dmf import ao_views
 
     _check(args)
     if args.points < 64:
         raise DmfInputError(f"--points must be at least 64, got {args.points}")
-    field, params, exact, _ = _load(model_dir, args.mesh)
-    medial_at, normal_at = ao.field_medial_numpy(field, params)
+    field, params, exact, _ = ao_views.load_model_and_mesh(model_dir, args.mesh)
+    medial_at, normal_at = ao_views.field_medial_numpy(field, params)
     print(f"dmf ao calibrate: reference AO at {args.points} surface points ({args.samples} rays each)", file=sys.stderr)
     points, faces = ao.calibration_points(exact, args.points, args.seed)
     reference = ao.reference_ao(exact, points, faces, args.samples)
@@ -118,9 +107,11 @@ def _figure(path, views, metrics):
 
 def run_render(args, model_dir) -> int:
     import jax
+    from tqdm import tqdm
 
     from dmf import __version__
     from dmf import ambient_occlusion as ao
+    from dmf import ao_views
     from dmf.atomic import save_json
     from dmf.camera import framing_distance, orbit
     from dmf.exr import write_exr
@@ -131,7 +122,7 @@ def run_render(args, model_dir) -> int:
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise DmfInputError(f"--out must be a directory, got the file {out}")
-    field, params, exact, norm = _load(model_dir, args.mesh)
+    field, params, exact, norm = ao_views.load_model_and_mesh(model_dir, args.mesh)
     if args.constants == "release":
         constants, which = ao.RELEASE_CONSTANTS, "release"
     else:
@@ -143,11 +134,9 @@ def run_render(args, model_dir) -> int:
     cameras = [orbit(args.view[0] + 40.0 * i, args.view[1], distance, target=tuple(centre.tolist()),
                      width=args.res, height=args.res) for i in range(2)]
     views = []
-    from tqdm import tqdm
-
     for i, cam in enumerate(tqdm(cameras, desc="dmf ao views", file=sys.stderr, leave=False)):
-        views.append(ao.ao_images(field, params, exact, cam, constants, jax.random.PRNGKey(args.seed + i),
-                                  samples=args.samples, exact_mfao=args.exact_mfao))
+        views.append(ao_views.ao_images(field, params, exact, cam, constants, jax.random.PRNGKey(args.seed + i),
+                                        samples=args.samples, exact_mfao=args.exact_mfao))
     methods = [k for k in ("mfao", "mfao_exact", "ssao") if k in views[0]]
     metrics = {"views": [], "constants": {"which": which, **constants.as_dict()}}
     for v, cam in zip(views, cameras):

@@ -2,25 +2,27 @@
 
 1. Ground truth: the exact fields of a torus mesh built in code (signed distance, medial field, backface
    distance) on a slice through its tube, checked against the torus's closed forms (slice.exr, slice.png).
-2. Training: `dmf train` with the quick preset on that mesh (model/).
-3. Rendering: `dmf render` with sphere tracing and with medial sphere tracing (EXR + PNG preview + stats),
-   then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
+2. Training: what `dmf train` does, with the quick preset on that mesh (model/).
+3. Rendering: what `dmf render` does, with sphere tracing and with medial sphere tracing (EXR + PNG preview +
+   stats), then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
 """
 from __future__ import annotations
 
 import pathlib
+import sys
 import time
 
 import numpy as np
 
 from dmf.atomic import atomic_path, save_json
+from dmf.errors import DmfInputError
 
 MAJOR, MINOR = 1.0, 0.35
 # The quick preset, with a short LBFGS phase after SGD: 600 SGD steps alone leave the tiny net without a
 # clean zero set (sdf_mae_near 0.036, no hits), 200 + 400 LBFGS reach 0.0037 on this torus.
 DEMO_STEPS = 200
 DEMO_LBFGS_STEPS = 400
-VIEW = ("30", "35", "1.7")
+VIEW = (30.0, 35.0, 1.7)  # azimuth, elevation (degrees), distance (normalised units)
 
 
 def register(sub) -> None:
@@ -55,8 +57,8 @@ def closed_form_torus(x: np.ndarray):
 
 
 def run(args) -> int:
-    from dmf.errors import DmfInputError
-
+    # The library (JAX, libigl, training) is imported in the steps below, not at the top, so that `dmf --help`
+    # and argument errors stay instant.
     if args.steps < 0 or args.lbfgs_steps < 0 or args.steps + args.lbfgs_steps < 1:
         raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
     if not 16 <= args.render_res <= 4096:
@@ -73,7 +75,6 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
 
     import trimesh
 
-    from dmf.cli import main as cli
     from dmf.exr import read_exr
 
     mesh = builtin_torus()
@@ -83,16 +84,14 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
     model = out / "model"
     print(f"\n[2/3] training the quick preset on {mesh_path} ({args.steps} SGD + {args.lbfgs_steps} LBFGS steps)")
     t0 = time.perf_counter()
-    _check(cli(["train", str(mesh_path), "--preset", "quick", "--steps", str(args.steps),
-                "--lbfgs-steps", str(args.lbfgs_steps), "--out", str(model), "--no-resume"]), "train")
+    train_quick_model(mesh_path, model, args.steps, args.lbfgs_steps)
     t_train = time.perf_counter() - t0
     print("[3/3] rendering with sphere tracing and medial sphere tracing")
     images, stats = {}, {}
     for tracer in ("sphere", "medial"):
         exr = out / f"render_{tracer}.exr"
-        _check(cli(["render", "--model", str(model), "--tracer", tracer, "--res", str(args.render_res),
-                    "--view", *VIEW, "--out", str(exr), "--stats", str(out / f"render_{tracer}.json"),
-                    "--preview", str(out / f"render_{tracer}.png")]), "render")
+        render_model(model, tracer, args.render_res, exr, out / f"render_{tracer}.json", out / f"render_{tracer}.png")
+        # Read back by channel name, as any user of the EXR would.
         images[tracer], _ = read_exr(exr)
         stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
     comparison = compare_tracers(images["sphere"], images["medial"])
@@ -105,20 +104,67 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
     print(f"  sphere   {s['mean_iterations_hit']:8.2f}                  {s['mean_iterations_all']:8.2f}")
     print(f"  medial   {m['mean_iterations_hit']:8.2f}                  {m['mean_iterations_all']:8.2f}")
     print(f"  medial / sphere = {comparison['ratio_hit']:.2f} on hit pixels; depth agreement "
-          f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3)")
+          f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3 of the farthest depth)")
     print(f"  wrote {out}/render_sphere.exr, render_medial.exr, iterations.png, summary.json "
           f"({summary['total_seconds']:.0f} s in all)")
 
 
-def _check(rc: int, what: str) -> None:
-    if rc != 0:
-        from dmf.errors import DmfInputError
+def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, lbfgs_steps: int, seed: int = 0) -> None:
+    """What `dmf train MESH --preset quick --steps S --lbfgs-steps L --out MODEL --no-resume` does."""
+    import dataclasses
 
-        raise DmfInputError(f"demo: dmf {what} failed with exit code {rc}")
+    from dmf import network, training
+    from dmf.geometry import load_geometry
+
+    geometry = load_geometry(mesh_path)
+    config = dataclasses.replace(training.preset("quick", geometry.dim), steps=steps, lbfgs_steps=lbfgs_steps)
+    model.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    print(f"dmf train: building sample pools for {mesh_path}", file=sys.stderr)
+    pools = training.build_pools(geometry, config, seed)
+    budget = None if config.time_budget_s is None else config.time_budget_s - (time.perf_counter() - t0)
+    result = training.train(geometry, config, seed=seed, checkpoint_path=model / "checkpoint.npz", resume=False,
+                            show_progress=True, pools=pools, log=[], time_budget_s=budget)
+    config_dict = training.model_config(result.params, config, preset="quick", source=mesh_path, geometry=geometry,
+                                        seed=seed)
+    metrics = {"steps": config.steps + config.lbfgs_steps, "steps_done": result.steps_done,
+               "param_count": network.param_count(result.params), "wall_s": round(time.perf_counter() - t0, 3),
+               "pool_s": round(result.pool_seconds, 3), "final": result.log[-1] if result.log else {}}
+    training.save_trained_model(model, result.params, config_dict, result.log, metrics)
+    print(f"dmf train: wrote {model}", file=sys.stderr)
+
+
+def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, stats_path: pathlib.Path,
+                 preview: pathlib.Path) -> None:
+    """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P` does."""
+    from dmf import source_options as defaults
+    from dmf.exr import write_preview_png, write_render_exr
+    from dmf.sources import framed_orbit, load_field_source, render_metadata, render_source
+    from dmf.tracers import Tracer
+
+    source = load_field_source(model=str(model))
+    camera, t_max = framed_orbit(source, *VIEW, width=res, height=res)
+    tracer = Tracer(kind, epsilon=defaults.EPSILON, t_max=float(t_max), max_iterations=defaults.MAX_ITERATIONS,
+                    understep=defaults.UNDERSTEP)
+    rendered = render_source(source, camera, tracer, defaults.CHUNK, desc=f"render {res}x{res} {kind}")
+    metadata = render_metadata(source, camera, tracer, shadows=False)
+    write_render_exr(exr, rendered.images, metadata)
+    write_preview_png(preview, rendered.images.rgb, rendered.images.alpha)
+    save_json(stats_path, {"stats": rendered.stats, **metadata})
+    st = rendered.stats
+    h = st["iterations_hit"]["mean"]
+    print(f"dmf: {exr}: {res}x{res} {kind}, hit {st['hit_fraction']:.3f}, iterations {st['iterations_all']['mean']:.2f} "
+          f"(hit {h if h is None else round(h, 2)}), compile {st['compile_s']:.2f} s, run {st['run_s']:.2f} s",
+          file=sys.stderr)
 
 
 def compare_tracers(sphere: dict, medial: dict) -> dict:
-    """Iterations of both tracers and their depth agreement, from EXR channels looked up by name."""
+    """Iterations of both tracers and their depth agreement, from EXR channels looked up by name.
+
+    The depth tolerance is 1e-3 of the farthest sphere-traced depth (at least 1e-3): the EXRs' Z is in mesh
+    units, so an absolute tolerance would depend on the mesh's size."""
+    from dmf.tracing_metrics import depth_agreement
+
     out = {}
     for name, img in (("sphere", sphere), ("medial", medial)):
         hit = img["trace.hit"] > 0.5
@@ -126,10 +172,8 @@ def compare_tracers(sphere: dict, medial: dict) -> dict:
         out[name] = {"mean_iterations_hit": float(it[hit].mean()) if hit.any() else float("nan"),
                      "mean_iterations_all": float(it.mean()), "hit_fraction": float(hit.mean())}
     hs, hm = sphere["trace.hit"] > 0.5, medial["trace.hit"] > 0.5
-    both_hit = hs & hm
-    close = np.zeros_like(hs)
-    close[both_hit] = np.abs(sphere["Z"][both_hit] - medial["Z"][both_hit]) <= 1e-3 * max(1.0, float(np.max(sphere["Z"][hs], initial=1.0)))
-    out["depth_agreement"] = float(np.mean((~hs & ~hm) | close))
+    tolerance = 1e-3 * max(1.0, float(np.max(sphere["Z"][hs], initial=1.0)))
+    out["depth_agreement"] = depth_agreement(hs, sphere["Z"], hm, medial["Z"], tolerance)
     out["ratio_hit"] = out["medial"]["mean_iterations_hit"] / out["sphere"]["mean_iterations_hit"]
     return out
 
@@ -159,7 +203,6 @@ def _plot_iterations(path, sphere, medial, comparison):
 def exact_fields_slice(args, out: pathlib.Path) -> dict:
     from tqdm import tqdm
 
-    from dmf.errors import DmfInputError
     from dmf.exact import ExactMesh
     from dmf.exr import write_exr
 

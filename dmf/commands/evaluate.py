@@ -4,6 +4,8 @@ from __future__ import annotations
 import pathlib
 import sys
 
+from dmf.errors import DmfInputError
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluate a trained model directory against the exact geometry",
@@ -17,9 +19,9 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from dmf import atomic, evaluate, model_io, train
+    # The library (jax) is imported here, not at the top, so that `dmf --help` stays instant.
+    from dmf import atomic, evaluate, model_io
     from dmf.geometry import load_geometry
-    from dmf.errors import DmfInputError
 
     if args.points < 100:
         raise DmfInputError("--points must be >= 100")

@@ -22,29 +22,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def load_array(path: str, columns: int, what: str) -> np.ndarray:
-    """A non-empty, finite, numeric (N, columns) .npy as float64 (no pickles); DmfInputError otherwise."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DmfInputError(f"{what} file not found: {path}")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except Exception as e:
-        raise DmfInputError(f"cannot read {what} {path}: {str(e).splitlines()[0][:200]}") from None
-    if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] != columns or len(arr) == 0:
-        raise DmfInputError(f"{what} {path} must be a non-empty (N, {columns}) array, got shape {getattr(arr, 'shape', '?')}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise DmfInputError(f"{what} {path} must be numeric, got dtype {arr.dtype}")
-    arr = arr.astype(np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise DmfInputError(f"{what} {path} contain NaN or inf")
-    return arr
-
-
-def load_points(path: str, dim: int = 3) -> np.ndarray:
-    return load_array(path, dim, "points")
-
-
 def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool = True) -> dict[str, np.ndarray]:
     """Exact fields of a mesh at points in mesh units (computed in the normalised frame, mapped back)."""
     from tqdm import tqdm
@@ -104,15 +81,20 @@ def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndar
         medial = np.asarray(jax.jit(scene.medial)(x), np.float64)
         finite = np.isfinite(medial)
         m = np.where(finite, medial, 0.0)
-        # proj_M(x) = x + sign(Φ)·n̂·(M − |Φ|) (ALGORITHMS.md §1, eq. 5)
+        # proj_M(x) = x + sign(Φ)·n̂·(M − |Φ|) (docs/algorithms.md §1, eq. 5)
         center = np.where(finite[:, None], points + (np.sign(sdf) * (m - np.abs(sdf)))[:, None] * unit, np.inf)
         medial = np.where(finite, medial, cap)
     return {"sdf": sdf, "closest": closest, "medial": medial, "medial_center": center, "bdf": bdf}
 
 
 def run(args) -> int:
+    # The library (JAX, libigl) is imported here and in the helpers above, not at the top, so that
+    # `dmf --help` and argument errors stay instant.
+    from dmf.inputs import load_points
     from dmf.mesh import MESH_SUFFIXES
 
+    if pathlib.Path(args.out).is_dir():
+        raise DmfInputError(f"--out must be an .npz file, got the directory {args.out}")
     points = load_points(args.points)
     if args.cap <= 0:
         raise DmfInputError(f"--cap must be positive, got {args.cap}")

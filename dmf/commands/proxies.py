@@ -38,49 +38,13 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-class ExactShape:
-    """The exact shape in the model's normalised frame: Φ and bounds (3D mesh or 2D silhouette)."""
-
-    def __init__(self, path, normalization, dim: int):
-        self.path = str(path)
-        self.dim = dim
-        if dim == 3:
-            from dmf.exact import ExactMesh
-            from dmf.mesh import load_mesh, normalize_mesh
-
-            mesh, _ = normalize_mesh(load_mesh(path), normalization)
-            self.exact = ExactMesh(mesh)
-            self.lo, self.hi = mesh.bounds
-        else:
-            from dmf.shape2d import Silhouette
-
-            if pathlib.Path(path).suffix.lower() != ".png":
-                raise DmfInputError(f"a 2D model needs a PNG silhouette for --mesh, got {path}")
-            self.exact = None
-            self.silhouette = Silhouette.from_png(path)
-            self._model_norm = normalization
-            # Silhouette coordinates are its own normalisation; map through its pixel frame.
-            self.lo = self._from_silhouette(self.silhouette.lo)
-            self.hi = self._from_silhouette(self.silhouette.hi)
-
-    def _to_silhouette(self, x):
-        return self.silhouette.normalization.to_normalized(self._model_norm.to_mesh(x))
-
-    def _from_silhouette(self, x):
-        return self._model_norm.to_normalized(self.silhouette.normalization.to_mesh(x))
-
-    def sdf(self, x) -> np.ndarray:
-        if self.exact is not None:
-            return self.exact.signed_distance(np.ascontiguousarray(x, np.float64))[0]
-        ratio = self._model_norm.scale / self.silhouette.normalization.scale
-        return self.silhouette.signed_distance(self._to_silhouette(np.asarray(x, np.float64))) * ratio
-
-
 def run(args) -> int:
+    # The library (JAX, libigl) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     import jax.numpy as jnp  # noqa: F401  (imports jax before the first field call)
 
     from dmf import __version__, proxies
     from dmf.atomic import save_json
+    from dmf.geometry import load_geometry
     from dmf.model_io import load_model, load_normalization
 
     if not str(args.out).lower().endswith(".json"):
@@ -100,11 +64,18 @@ def run(args) -> int:
     params, config = load_model(args.model)
     norm = load_normalization(config)
     dim = int(config.get("dim", config.get("network", {}).get("dim", 3)))
-    shape = ExactShape(args.mesh, norm, dim) if args.mesh else None
+    shape = None
+    if args.mesh:
+        # Checked on the name, before loading: a silhouette for a 3D model (or a mesh for a 2D one) is a mix-up.
+        if (pathlib.Path(args.mesh).suffix.lower() == ".png") != (dim == 2):
+            wanted = "a PNG silhouette" if dim == 2 else "a triangle mesh (.obj .ply .stl .off), not a PNG,"
+            raise DmfInputError(f"a {dim}D model needs {wanted} for --mesh, got {args.mesh}")
+        shape = load_geometry(args.mesh, normalization=norm)
+        shape_lo, shape_hi = shape.bounds(0.0)
     sdf_fn, net_field = proxies.network_functions(params)
     if shape is not None:
-        margin = 0.05 * float(np.max(shape.hi - shape.lo))
-        lo, hi = shape.lo - margin, shape.hi + margin
+        margin = 0.05 * float(np.max(shape_hi - shape_lo))
+        lo, hi = shape_lo - margin, shape_hi + margin
     else:
         # The median-vertex centre and unit largest extent put every shape inside [-1, 1]^d.
         lo, hi = -np.ones(dim), np.ones(dim)
@@ -112,7 +83,7 @@ def run(args) -> int:
     print(f"dmf proxies: sampling {args.points} interior points (emcee)", file=sys.stderr)
     points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
     centers, radii = proxies.learned_candidates(net_field, params, points.astype(np.float32))
-    inside_fn = {"exact": shape.sdf if shape else None, "learned": sdf_fn, "none": None}[inside]
+    inside_fn = {"exact": shape.signed_distance if shape else None, "learned": sdf_fn, "none": None}[inside]
     epsilon = proxies.SEPARATION_EPSILON if args.epsilon is None else float(args.epsilon)
     spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn,
                                      epsilon=epsilon)
@@ -127,12 +98,12 @@ def run(args) -> int:
         "units": "mesh", "dmf_version": __version__,
     }
     if shape is not None:
-        q, diag = proxies.evaluation_points(shape.lo, shape.hi, args.eval_points, args.seed + 1)
-        phi_exact = shape.sdf(q)
+        q, diag = proxies.evaluation_points(shape_lo, shape_hi, args.eval_points, args.seed + 1)
+        phi_exact = shape.signed_distance(q)
         error = proxies.proxy_error(proxies.union_of_spheres_sdf(spheres.centers, spheres.radii, q), phi_exact, diag)
-        error.update({"mesh": shape.path, "eval_points": int(args.eval_points), "box_pad": proxies.BOX_PAD,
+        error.update({"mesh": str(args.mesh), "eval_points": int(args.eval_points), "box_pad": proxies.BOX_PAD,
                       "max_inside_violation_mesh_units":
-                          float(norm.length_to_mesh(max(0.0, float(np.max(spheres.radii + shape.sdf(spheres.centers))))))})
+                          float(norm.length_to_mesh(max(0.0, float(np.max(spheres.radii + shape.signed_distance(spheres.centers))))))})
         result["error"] = error
     save_json(args.out, result)
     msg = f"dmf proxies: {args.out}: {args.spheres} spheres"

@@ -12,8 +12,8 @@ import sys
 
 import numpy as np
 
-from dmf.commands.render import add_source_arguments, load_source, make_tracer, trace_in_chunks
 from dmf.errors import DmfInputError
+from dmf.source_options import add_source_arguments, check_tracer_arguments
 
 
 def register(sub) -> None:
@@ -26,26 +26,21 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def load_rays(path: str) -> tuple[np.ndarray, np.ndarray]:
-    from dmf.commands.fields import load_array
-
-    rays = load_array(path, 6, "rays")
-    o, d = rays[:, :3], rays[:, 3:]
-    norm = np.linalg.norm(d, axis=1)
-    bad = np.abs(norm - 1.0) > 1e-3
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise DmfInputError(f"rays {path}: direction {i} has length {norm[i]:.6g}; directions must be unit vectors")
-    return o, d / norm[:, None]
-
-
 def run(args) -> int:
+    # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     from dmf.atomic import save_npz
+    from dmf.inputs import load_rays
+    from dmf.ambient_occlusion import medial_field_ao
+    from dmf.render import trace_in_chunks
+    from dmf.sources import load_field_source
+    from dmf.tracers import Tracer
 
     if not str(args.out).lower().endswith(".npz"):
         raise DmfInputError(f"--out must be an .npz file, got {args.out}")
     origins, directions = load_rays(args.rays)
-    source = load_source(args, need_bdf=args.tracer == "backface")
+    source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
+                               need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
+                               subdivisions=args.grid_subdivisions)
     if args.tracer == "medial" or args.ao == "mfao":
         source.field.require("medial")
     o = source.to_field(origins)
@@ -58,21 +53,23 @@ def run(args) -> int:
         lo, hi = (np.asarray(b, np.float64) for b in source.bounds)
         centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
         t_max = float(np.max(np.linalg.norm(o - centre, axis=1))) + 2 * radius
-    tracer = make_tracer(args, t_max=t_max)
-    out, timings = trace_in_chunks(source, tracer, o, directions, args.chunk, desc=f"trace {args.tracer}")
-    hit = out["hit"]
+    check_tracer_arguments(args)
+    tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
+                    max_iterations=int(args.max_iterations), understep=float(args.understep))
+    out, timings = trace_in_chunks(source.field, source.params, tracer, o, directions, args.chunk,
+                                   desc=f"trace {args.tracer}")
+    hit = out.hit
     result = {
-        "t": np.where(hit, source.length_to_source(out["depth"]), np.inf),
+        "t": np.where(hit, source.length_to_source(out.depth), np.inf),
         "hit": hit,
-        "position": source.to_source(out["position"]),  # misses: the point at t_max
-        "normal": out["normal"].astype(np.float64),
-        "iterations": out["iterations"].astype(np.int32),
+        "position": source.to_source(out.position),  # misses: the point at t_max
+        "normal": out.normal.astype(np.float64),
+        "iterations": out.iterations.astype(np.int32),
     }
     if args.ao == "mfao":
-        from dmf.commands.render import medial_field_ao
-
-        result["ao"] = medial_field_ao(source, args, out["position"], out["normal"], hit).astype(np.float64)
+        result["ao"] = medial_field_ao(source.field, source.params, out.position, out.normal, hit,
+                                       source.ao_constants()).astype(np.float64)
     save_npz(args.out, result)
-    print(f"dmf: {args.out}: {len(hit)} rays, hit {hit.mean():.3f}, mean iterations {out['iterations'].mean():.2f}, "
+    print(f"dmf: {args.out}: {len(hit)} rays, hit {hit.mean():.3f}, mean iterations {out.iterations.mean():.2f}, "
           f"compile {timings['compile_s']:.2f} s, run {timings['run_s']:.2f} s", file=sys.stderr)
     return 0

@@ -7,6 +7,7 @@ import sys
 import time
 
 from dmf.errors import DmfInputError
+from dmf.source_options import PRESET_NAMES
 
 
 def register(subparsers) -> None:
@@ -14,7 +15,8 @@ def register(subparsers) -> None:
                               description=__doc__)
     p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl) or PNG silhouette (dark = inside)")
     p.add_argument("--out", default=None, help="model directory (default runs/<source>_<preset>)")
-    p.add_argument("--preset", default="default", choices=["quick", "default", "paper"])
+    p.add_argument("--preset", default="default", choices=PRESET_NAMES, metavar="PRESET",
+                   help="one of: %(choices)s (default %(default)s)")
     p.add_argument("--steps", type=int, default=None, help="main-phase steps (default: the preset's)")
     p.add_argument("--lbfgs-steps", type=int, default=None, help="final LBFGS iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
@@ -32,7 +34,8 @@ def _remaining(budget, t0):
 
 
 def run(args) -> int:
-    from dmf import atomic, model_io, network, train
+    # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
+    from dmf import network, training
     from dmf.geometry import load_geometry
 
     if args.steps is not None and args.steps < 0:
@@ -40,7 +43,7 @@ def run(args) -> int:
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise DmfInputError("--checkpoint-every must be >= 1")
     geometry = load_geometry(args.source)
-    config = train.preset(args.preset, geometry.dim)
+    config = training.preset(args.preset, geometry.dim)
     changes = {}
     if args.steps is not None:
         changes["steps"] = args.steps
@@ -52,33 +55,23 @@ def run(args) -> int:
     out = pathlib.Path(args.out or f"runs/{pathlib.Path(args.source).stem}_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / "checkpoint.npz"
-    log = [] if args.no_resume else train.read_log(out / "train_log.csv")
+    log = [] if args.no_resume else training.read_log(out / training.LOG)
     t0 = time.perf_counter()
     print(f"dmf train: building sample pools for {args.source}", file=sys.stderr)
-    pools = train.build_pools(geometry, config, args.seed)
-    result = train.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
-                         resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log,
-                         time_budget_s=_remaining(args.time_budget if args.time_budget is not None else config.time_budget_s, t0))
-    config_dict = {
-        "network": network.config_from_params(result.params).as_dict(),
-        "preset": args.preset,
-        "source": str(pathlib.Path(args.source).resolve()),
-        "kind": "mesh" if geometry.dim == 3 else "silhouette",
-        "dim": geometry.dim,
-        "normalization": geometry.normalization.as_dict(),
-        "seed": args.seed,
-        "train": config.as_dict(),
-    }
-    model_io.save_model(out, result.params, config_dict)
-    train.write_log(out / "train_log.csv", result.log)
-    last = result.log[-1] if result.log else {}
-    atomic.save_json(out / "metrics.json", {
+    pools = training.build_pools(geometry, config, args.seed)
+    result = training.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
+                            resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log,
+                            time_budget_s=_remaining(args.time_budget if args.time_budget is not None else config.time_budget_s, t0))
+    config_dict = training.model_config(result.params, config, preset=args.preset, source=args.source,
+                                        geometry=geometry, seed=args.seed)
+    metrics = {
         "steps": config.steps + config.lbfgs_steps,
         "steps_done": result.steps_done,
         "param_count": network.param_count(result.params),
         "wall_s": round(time.perf_counter() - t0, 3),
         "pool_s": round(result.pool_seconds, 3),
-        "final": last,
-    })
+        "final": result.log[-1] if result.log else {},
+    }
+    training.save_trained_model(out, result.params, config_dict, result.log, metrics)
     print(f"dmf train: wrote {out}", file=sys.stderr)
     return 0

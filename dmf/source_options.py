@@ -1,0 +1,88 @@
+"""The command-line options that pick a field source and a tracer (`dmf render`, `dmf trace`), and their defaults.
+
+Nothing here imports JAX: the options are registered whenever the parser is built, also for `dmf --help`,
+which must stay instant. Choices that the library defines (tracer kinds, scene names, presets) are
+therefore `LibraryNames`, read from their module when argparse first checks or lists them.
+"""
+from __future__ import annotations
+
+import importlib
+
+from dmf.errors import DmfInputError
+
+DEFAULT_GRID = 64
+GRID_RANGE = (4, 512)
+# The BDF correction of a source's grid uses the plain whole-cell rule (k = 1): the grid is rebuilt on every
+# `dmf render --mesh`, and k³ sub-cells cost k³ times the face search. `dmf.grids` defaults to 2 for the
+# stored grids of the experiments; each value is what its users have always had.
+GRID_SUBDIVISIONS = 1
+# The tracer options' defaults (the papers' fixed ε and iteration cap, the release's medial understep).
+EPSILON = 1e-4
+MAX_ITERATIONS = 100
+UNDERSTEP = 0.95
+CHUNK = 65536
+
+
+class LibraryNames:
+    """A tuple of names defined by a library module, imported on first use (argparse `choices`)."""
+
+    def __init__(self, module: str, attribute: str):
+        self.module = module
+        self.attribute = attribute
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(getattr(importlib.import_module(self.module), self.attribute))
+
+    def __contains__(self, name) -> bool:
+        return name in self.names()
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __str__(self) -> str:
+        return " ".join(self.names())
+
+
+TRACER_NAMES = LibraryNames("dmf.tracers", "TRACERS")
+SCENE_NAMES = LibraryNames("dmf.scenes", "SCENE_NAMES")
+PRESET_NAMES = LibraryNames("dmf.training", "PRESETS")
+
+
+def add_source_arguments(p) -> None:
+    """--model | --scene | --mesh [--grid ...], and the tracer options."""
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", metavar="DIR", help="trained model directory (dmf train)")
+    scene = src.add_argument("--scene", metavar="NAME", help="analytic scene: %(scene_names)s")
+    # Read by the help formatter only ("%(scene_names)s"): an unknown name is the loader's one-line error.
+    scene.scene_names = SCENE_NAMES
+    src.add_argument("--mesh", metavar="MESH", help="triangle mesh, traced as discrete SDF/BDF grids")
+    p.add_argument("--grid", type=int, default=None, metavar="N",
+                   help=f"grid resolution N³ for --mesh (default {DEFAULT_GRID})")
+    p.add_argument("--raw-bdf", action="store_true",
+                   help="--mesh: trace the raw (uncorrected, unsafe) BDF grid instead of the corrected one")
+    p.add_argument("--grid-subdivisions", type=int, default=GRID_SUBDIVISIONS, metavar="K",
+                   help=f"--mesh: bound each cell by K³ sub-cells in the BDF correction (default {GRID_SUBDIVISIONS})")
+    p.add_argument("--tracer", required=True, choices=TRACER_NAMES, metavar="TRACER", help="one of: %(choices)s")
+    p.add_argument("--max-iterations", type=int, default=MAX_ITERATIONS, metavar="K",
+                   help=f"iteration cap (default {MAX_ITERATIONS})")
+    p.add_argument("--epsilon", type=float, default=EPSILON, help=f"hit threshold in field units (default {EPSILON:g})")
+    p.add_argument("--understep", type=float, default=UNDERSTEP,
+                   help=f"medial tracer step factor (default {UNDERSTEP})")
+    p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
+    p.add_argument("--ao", choices=("none", "mfao"), default="none",
+                   help="add an 'ao' channel/array: medial-field AO (MODEL_DIR/ao.json constants if present, "
+                        "else the release's)")
+
+
+def check_tracer_arguments(args) -> None:
+    """The tracer options' user errors (one line each, exit 2)."""
+    if args.max_iterations < 1:
+        raise DmfInputError(f"--max-iterations must be at least 1, got {args.max_iterations}")
+    if not args.epsilon > 0:
+        raise DmfInputError(f"--epsilon must be positive, got {args.epsilon}")
+    if args.chunk < 1:
+        raise DmfInputError(f"--chunk must be positive, got {args.chunk}")
+
+
+__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "LibraryNames", "TRACER_NAMES", "SCENE_NAMES",
+           "PRESET_NAMES", "add_source_arguments", "check_tracer_arguments"]

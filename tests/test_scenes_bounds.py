@@ -1,0 +1,11 @@
+"""dmf.scenes.bounds: the point validation every scene field goes through."""
+import jax.numpy as jnp
+import pytest
+
+from dmf import scenes
+from dmf.errors import DmfInputError
+
+
+def test_points_of_the_wrong_shape_raise_input_error():
+    with pytest.raises(DmfInputError):
+        scenes.sphere().sdf(jnp.zeros((4, 2)))

@@ -1,0 +1,108 @@
+"""Field sources, the chunked host-side tracing path and its typed outputs, and the CLI's option registry."""
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from dmf import source_options
+from dmf.errors import DmfInputError
+from dmf.ambient_occlusion import medial_field_ao
+from dmf.render import Images, OVERHEAD_LIGHT, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
+from dmf.sources import FieldSource, framed_orbit, load_field_source, render_metadata, render_source
+from dmf.tracers import TRACERS, Tracer
+
+
+def test_a_scene_source_is_a_typed_pytree():
+    source = load_field_source(scene="sphere")
+    assert isinstance(source, FieldSource) and source.params is None
+    assert source.description == {"kind": "scene", "name": "sphere"}
+    x = np.array([[0.1, 0.2, 0.3]])
+    np.testing.assert_array_equal(source.to_source(source.to_field(x)), x)
+    assert source.ao_constants().a == 2.5  # no model: the release's constants
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({}, "exactly one"),
+    ({"scene": "sphere", "mesh": "m.ply"}, "exactly one"),
+    ({"scene": "sphere", "grid": 16}, "--grid applies only to --mesh"),
+    ({"scene": "nosuch"}, "unknown scene"),
+    ({"mesh": "m.ply", "grid": 2}, "--grid must be between"),
+])
+def test_bad_sources_are_one_line_errors(kwargs, message):
+    with pytest.raises(DmfInputError, match=message):
+        load_field_source(**kwargs)
+
+
+def test_a_mesh_source_is_traced_as_grids_in_mesh_units(tmp_path):
+    import trimesh
+
+    path = tmp_path / "box.obj"
+    trimesh.creation.box(extents=(2.0, 1.0, 1.0)).export(path)
+    source = load_field_source(mesh=str(path), grid=12, need_bdf=True, progress=False)
+    assert source.field.bdf is not None and source.description["grid"] == 12
+    assert source.description["bdf"] == "corrected" and source.description["faces"] == 12
+    np.testing.assert_allclose(source.bounds, ((-0.5, -0.25, -0.25), (0.5, 0.25, 0.25)), atol=1e-12)
+    assert float(source.length_to_source(1.0)) == pytest.approx(2.0)
+
+
+def test_trace_in_chunks_equals_one_render_rays_call():
+    source = load_field_source(scene="torus")
+    camera, t_max = framed_orbit(source, 30.0, 20.0, width=9, height=7)
+    tracer = Tracer("sphere", t_max=t_max)
+    from dmf.camera import camera_rays
+
+    o, d = (np.asarray(a) for a in camera_rays(camera))
+    chunked, timings = trace_in_chunks(source.field, None, tracer, o, d, chunk=10, shadows=True)  # 63 rays: 7 chunks
+    assert isinstance(chunked, RayOutputs) and set(timings) == {"compile_s", "run_s"}
+    whole = jax.device_get(jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))(
+        source.field, None, o, d, tracer, np.asarray(OVERHEAD_LIGHT, np.float32), shadows=True, chunk_size=63))
+    for name in RayOutputs._fields:
+        np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-6, atol=1e-6)
+    without, _ = trace_in_chunks(source.field, None, tracer, o, d, chunk=64)
+    assert without.shadow is None and without.shadow_iterations is None
+
+
+def test_render_returns_images_that_are_pytrees():
+    source = load_field_source(scene="sphere")
+    camera, t_max = framed_orbit(source, 0.0, 0.0, width=6, height=4)
+    images = jax.jit(render)(source.field, None, camera, Tracer("sphere", t_max=t_max))
+    assert isinstance(images, Images) and images.rgb.shape == (4, 6, 3) and images.shadow is None
+    leaves = jax.tree_util.tree_leaves(images)
+    assert len(leaves) == 8  # the two shadow fields are None: no leaves
+    np.testing.assert_array_equal(images.alpha, np.asarray(images.hit, np.float32))
+    rays = RayOutputs(*(np.zeros(24) for _ in range(6)))
+    assert images_from_rays(rays, 4, 6).rgb.shape == (4, 6, 3)
+
+
+def test_render_source_gives_depth_in_source_units_and_mfao():
+    source = load_field_source(scene="sphere")
+    camera, t_max = framed_orbit(source, 0.0, 0.0, 3.0, width=8, height=8)
+    view = render_source(source, camera, Tracer("medial", t_max=t_max), chunk=64, mfao=True)
+    hit = view.images.hit
+    assert hit.any() and np.isinf(view.images.depth[~hit]).all()
+    assert view.ao.shape == (8, 8) and np.all(view.ao[~hit] == 0.0) and np.all(view.ao[hit] > 0)
+    assert view.stats["hit_fraction"] == pytest.approx(hit.mean())
+    meta = render_metadata(source, camera, Tracer("medial", t_max=t_max), shadows=False)
+    assert meta["field"] == "scene:sphere" and meta["source"]["kind"] == "scene"
+    with pytest.raises(DmfInputError, match="distance must be positive"):
+        framed_orbit(source, 0.0, 0.0, -1.0)
+    with pytest.raises(DmfInputError, match="provides no medial"):
+        medial_field_ao(load_field_source(scene="gears").field, None, np.zeros((1, 3)), np.zeros((1, 3)),
+                        np.ones(1, bool))
+
+
+def test_the_cli_choices_are_the_librarys():
+    from dmf import scenes, training
+
+    assert tuple(source_options.TRACER_NAMES) == TRACERS and "medial" in source_options.TRACER_NAMES
+    assert tuple(source_options.SCENE_NAMES) == scenes.SCENE_NAMES
+    assert tuple(source_options.PRESET_NAMES) == training.PRESETS
+    assert str(source_options.SCENE_NAMES) == " ".join(scenes.SCENE_NAMES)
+
+
+def test_building_the_parser_imports_no_jax():
+    code = "import sys; from dmf.cli import build_parser; build_parser(); print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -1,0 +1,102 @@
+"""dmf.training.loop: kill-and-resume equality through `dmf train`, in-process stop and resume, the log."""
+import dataclasses
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from dmf import atomic, training
+from dmf.cli import main as cli_main
+from dmf.geometry import load_geometry
+from dmf.model_io import flatten_params
+from training_testing import dmf_command, icosphere_ply
+
+
+@pytest.fixture(scope="module")
+def sphere_path(tmp_path_factory):
+    return icosphere_ply(tmp_path_factory.mktemp("mesh"))
+
+
+def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
+    common = ["--preset", "quick", "--steps", "200", "--checkpoint-every", "20", "--quiet", "--seed", "3"]
+    cmd_a, env = dmf_command("train", sphere_path, "--out", tmp_path / "a", *common)
+    cmd_b, _ = dmf_command("train", sphere_path, "--out", tmp_path / "b", *common)
+    ref = subprocess.Popen(cmd_a, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    victim = subprocess.Popen(cmd_b, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = tmp_path / "b" / "checkpoint.npz"
+    deadline = time.monotonic() + 600  # generous: a loaded shared CI machine compiles slowly
+    while not checkpoint.exists() and victim.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    assert checkpoint.exists(), "no checkpoint before the kill"
+    assert not (tmp_path / "b" / "params.npz").exists(), "the run finished before it was killed"
+    killed_at = int(atomic.load_npz(checkpoint)["step"])
+    assert 0 < killed_at < 200
+    resumed = subprocess.run(cmd_b, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert resumed.returncode == 0, resumed.stderr.decode()[-2000:]
+    assert ref.wait() == 0, ref.stderr.read().decode()[-2000:]
+    a = atomic.load_npz(tmp_path / "a" / "params.npz")
+    b = atomic.load_npz(tmp_path / "b" / "params.npz")
+    assert set(a) == set(b)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    log_a = training.read_log(tmp_path / "a" / "train_log.csv")
+    log_b = training.read_log(tmp_path / "b" / "train_log.csv")
+    assert [r["step"] for r in log_a] == [r["step"] for r in log_b] == list(range(10, 201, 10))
+    np.testing.assert_array_equal([r["loss"] for r in log_a], [r["loss"] for r in log_b])
+    # it trains (from step 10 on: the medial heads start near typical radii, so the early drop is small)
+    assert log_a[-1]["loss"] < 0.95 * log_a[0]["loss"]
+    # and the trained model evaluates
+    assert cli_main(["eval", str(tmp_path / "a"), "--points", "400", "--resolution", "24"]) == 0
+    metrics = json.loads((tmp_path / "a" / "eval.json").read_text())
+    for k in ("sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner", "medial_median_outer", "maximality_violation",
+              "orthogonality_rms", "chamfer", "timings"):
+        assert k in metrics
+    assert metrics["maximality_violation"] == 0.0  # M = |Φ| + softplus(·) by construction
+    # A tiny net after 200 steps: its zero set must be a sphere-like surface (Φ ≡ 0 or a diverged run has
+    # no zero crossing: chamfer = inf) and it must beat Φ ≡ 0 away from the surface.
+    # 200 quick steps on a sphere: 0.118 at 24³ since the medial heads start at typical radii (below 0.1 before)
+    assert metrics["chamfer"] < 0.15
+    assert metrics["sdf_mae_near"] < 0.06
+
+
+def test_stop_after_then_resume_in_process(sphere_path, tmp_path):
+    geometry = load_geometry(sphere_path)
+    config = dataclasses.replace(training.preset("quick"), steps=30, checkpoint_every=25)
+    pools = training.build_pools(geometry, config, 0)
+    whole = training.train(geometry, config, seed=0, show_progress=False, pools=pools)
+    assert isinstance(whole, training.TrainResult) and whole.steps_done == 30
+    assert [r["step"] for r in whole.log] == [10, 20, 30]
+    checkpoint = tmp_path / "checkpoint.npz"
+    first = training.train(geometry, config, seed=0, checkpoint_path=checkpoint, show_progress=False, pools=pools,
+                           stop_after=13)
+    # the stop step is logged and checkpointed, and the log is written beside the checkpoint
+    assert first.steps_done == 13 and [r["step"] for r in first.log] == [10, 13]
+    assert int(atomic.load_npz(checkpoint)["step"]) == 13
+    assert [r["step"] for r in training.read_log(tmp_path / training.LOG)] == [10, 13]
+    # A run killed between writing the log and the checkpoint has logged past the checkpoint: the resumed
+    # run drops those rows and logs them again.
+    logged_past = training.read_log(tmp_path / training.LOG) + [{"step": 20, "loss": -1.0, "seconds": 9.0}]
+    rest = training.train(geometry, config, seed=0, checkpoint_path=checkpoint, show_progress=False, pools=pools,
+                          log=logged_past)
+    assert rest.steps_done == 17 and [r["step"] for r in rest.log] == [10, 13, 20, 30]
+    assert rest.log[2]["loss"] == whole.log[1]["loss"]
+    assert rest.log[-1]["loss"] == whole.log[-1]["loss"]
+    fa, fb = flatten_params(whole.params), flatten_params(rest.params)
+    for name in fa:
+        np.testing.assert_array_equal(fa[name], fb[name], err_msg=name)
+
+
+def test_log_round_trip_keeps_the_known_columns(tmp_path):
+    log = [{"step": 10, "loss": 1.5, "eikonal": 0.25, "seconds": 0.5}, {"step": 20, "loss": 1.0, "seconds": 1.0}]
+    training.write_log(tmp_path / "log.csv", log)
+    header = (tmp_path / "log.csv").read_text().splitlines()[0]
+    assert header == "step,loss,eikonal,seconds"  # LOG_COLUMNS' order, only the columns a row has
+    assert training.read_log(tmp_path / "log.csv") == log
+    assert training.read_log(tmp_path / "missing.csv") == []
+    training.write_log(tmp_path / "empty.csv", [])
+    assert (tmp_path / "empty.csv").read_text().strip() == "step,loss,seconds"
