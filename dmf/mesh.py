@@ -12,6 +12,7 @@ import pathlib
 import warnings
 
 import numpy as np
+import trimesh
 
 from dmf.errors import MeshError
 
@@ -77,8 +78,6 @@ class Normalization:
 
 
 def _read_trimesh(path: pathlib.Path):
-    import trimesh
-
     try:
         loaded = trimesh.load(str(path), process=False, force=None)
     except Exception as e:  # trimesh raises many types on malformed files; all mean "cannot parse"
@@ -132,8 +131,6 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> Mesh:
     """Drop degenerate faces and unreferenced vertices, then warn about holes and inconsistent winding."""
-    import trimesh
-
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     extent = float(np.max(vertices.max(0) - vertices.min(0))) if len(vertices) else 0.0

@@ -17,16 +17,19 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
+import skimage.io
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage import measure
+from skimage.morphology import medial_axis
 
+from dmf.atomic import atomic_path
 from dmf.errors import DmfInputError
+from dmf.mesh import Normalization
 
 
 def load_mask(path) -> np.ndarray:
     """Boolean mask (rows, cols), True inside (dark pixels)."""
-    import skimage.io
-
     try:
         img = np.asarray(skimage.io.imread(str(path)))
     except Exception as e:  # noqa: BLE001 - any reader failure is a bad input file
@@ -49,10 +52,6 @@ class Silhouette:
     has_backface = False
 
     def __init__(self, mask: np.ndarray, path: str | None = None):
-        from skimage import measure
-
-        from dmf.mesh import Normalization
-
         self.path = path
         self.name = pathlib.Path(path).stem if path else "silhouette"
         self.mask = np.asarray(mask, bool)
@@ -174,8 +173,6 @@ class Silhouette:
 
     def skeleton(self) -> tuple[np.ndarray, np.ndarray]:
         """skimage's interior medial axis: skeleton pixel centres and radii, in normalised units."""
-        from skimage.morphology import medial_axis
-
         skel, dist = medial_axis(self.mask, return_distance=True)
         rows, cols = np.nonzero(skel)
         q = self._to_frame(np.stack([rows, cols], axis=1).astype(np.float64))
@@ -190,13 +187,9 @@ class Silhouette:
 
 def write_disk_png(path, size: int = 128, radius_fraction: float = 0.3) -> None:
     """A black disk on white (for tests and demos)."""
-    import skimage.io
-
     yy, xx = np.mgrid[0:size, 0:size]
     c = (size - 1) / 2.0
     disk = (xx - c) ** 2 + (yy - c) ** 2 <= (radius_fraction * size) ** 2
     img = np.where(disk, 0, 255).astype(np.uint8)
-    from dmf.atomic import atomic_path
-
     with atomic_path(pathlib.Path(path), suffix=".png") as tmp:
         skimage.io.imsave(str(tmp), img, check_contrast=False)
