@@ -28,7 +28,6 @@ METADATA_PREFIX = "dmf:"
 def write_exr(path: str | os.PathLike, channels: Mapping[str, Any], metadata: Mapping[str, Any] | None = None) -> None:
     """Write named (H, W) channels as float32 EXR, atomically. Metadata values become string attributes
     (non-strings as JSON) named 'dmf:<key>'."""
-    oiio = oiio
     names = list(channels)
     if not names:
         raise DmfInputError("no channels to write")
@@ -64,7 +63,6 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, Any], metadata: Ma
 
 def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(channels by name, metadata) of an EXR; metadata values are parsed back from JSON where they can be."""
-    oiio = oiio
     if not os.path.exists(path):
         raise DmfInputError(f"no such file: {path}")
     inp = oiio.ImageInput.open(str(path))
@@ -119,7 +117,6 @@ def write_render_exr(path, images, metadata: Mapping[str, Any] | None = None, ao
 def write_preview_png(path, rgb: Any, alpha: Any | None = None, exposure: float = 1.0, white: float = 4.0) -> None:
     """A tone-mapped 8-bit PNG of linear RGB, written atomically: extended Reinhard (`white` maps to 1),
     then the sRGB transfer curve."""
-    oiio = oiio
     x = np.clip(np.asarray(rgb, np.float64) * exposure, 0.0, None)
     x = x * (1.0 + x / (white * white)) / (1.0 + x)
     x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
