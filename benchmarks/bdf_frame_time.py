@@ -13,11 +13,11 @@ import time
 import jax
 import numpy as np
 
-from dmf import scenes
-from dmf.camera import framing_distance, orbit
+from dmf.geometry import scenes
+from dmf.render.camera import framing_distance, orbit
 from dmf.fields import field_from_scene
 from dmf.render import render
-from dmf.tracers import Tracer
+from dmf.render.tracers import Tracer
 
 
 def main(argv=None):

@@ -17,9 +17,9 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from dmf.atomic import save_json, save_text
-from dmf.exact import ExactMesh
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry import shared_mesh
-from dmf.mesh import Mesh, load_normalized_mesh
+from dmf.geometry.mesh import Mesh, load_normalized_mesh
 
 
 def posed(tm, seed, scale):

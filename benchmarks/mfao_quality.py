@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import ambient_occlusion as ao
-from dmf.ao_views import ao_images, field_medial_numpy, load_model_and_mesh
+from dmf.apps import ambient_occlusion as ao
+from dmf.apps.ao_views import ao_images, field_medial_numpy, load_model_and_mesh
 from dmf.atomic import save_json
-from dmf.camera import framing_distance, orbit
+from dmf.render.camera import framing_distance, orbit
 
 
 def main(argv=None):

@@ -20,12 +20,12 @@ import matplotlib
 import numpy as np
 import trimesh
 
-from dmf import proxies
+from dmf.apps import proxies
 from dmf.atomic import atomic_path, save_json
-from dmf.exact import ExactMesh
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry import shared_mesh
-from dmf.mesh import load_mesh, mesh_from_trimesh, normalization_of, normalize_mesh
-from dmf.model_io import load_model, load_normalization
+from dmf.geometry.mesh import load_mesh, mesh_from_trimesh, normalization_of, normalize_mesh
+from dmf.model.model_io import load_model, load_normalization
 
 DEFAULT_KS = (8, 16, 32, 64, 128, 256, 512)
 

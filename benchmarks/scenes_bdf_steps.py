@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf.scenes import get_scene
+from dmf.geometry.scenes import get_scene
 
 
 def make_tracer(field, eps: float, t_max: float, cap: int):

@@ -4,9 +4,9 @@
                                            [--grids 64] [--grid-mesh bunny_20k.ply] [--out results.json]
 
 Network section (docs/algorithms.md §2, issue 4 item 8):
-- the network has `dmf.training.preset("default")`'s architecture. Without --model its backbone is the random
+- the network has `dmf.model.training.preset("default")`'s architecture. Without --model its backbone is the random
   initialisation and every head's output layer is fitted by ridge least squares to the exact fields of
-  bunny_2k (Φ, ∇Φ direction, M⁻ and M⁺ from `dmf.exact`), so the field is bunny-shaped and the iteration
+  bunny_2k (Φ, ∇Φ direction, M⁻ and M⁺ from `dmf.geometry.exact`), so the field is bunny-shaped and the iteration
   counts are meaningful; with --model a trained model is used instead.
 - rays/s for each tracer at RES² (the marching alone, and the full per-ray render with normals and shading),
   iterations, and the fraction of the dense-matmul peak (a jitted 2048² float32 matmul, measured in the
@@ -31,17 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import grids, network, training
+from dmf.fields import grids
+from dmf.model import network, training
 from dmf.atomic import save_text
-from dmf.camera import camera_rays, orbit
-from dmf.exact import ExactMesh
+from dmf.render.camera import camera_rays, orbit
+from dmf.geometry.exact import ExactMesh
 from dmf.fields import field_from_network
 from dmf.geometry import shared_mesh
-from dmf.grids import field_from_grid
-from dmf.mesh import load_normalized_mesh
-from dmf.model_io import load_model
+from dmf.fields.grids import field_from_grid
+from dmf.geometry.mesh import load_normalized_mesh
+from dmf.model.model_io import load_model
 from dmf.render import render, render_rays
-from dmf.tracers import Tracer, march_queue
+from dmf.render.tracers import Tracer, march_queue
 
 
 def _compiled(fn, *args):
@@ -116,7 +117,7 @@ def fitted_default_network(seed: int = 0, n_points: int = 12000):
     grad = spoke * np.sign(phi)[:, None]
     cap = float(params["constants"]["exterior_cap"])
     m, _, _ = exact.medial_field(x, cap=cap)
-    # dmf.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
+    # dmf.model.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
     radius = np.clip(np.nan_to_num(m, posinf=cap), 1e-3, None)
     outer = np.clip(radius / cap, 1e-3, 0.999)
     targets = {"sdf": phi[:, None], "grad": grad,

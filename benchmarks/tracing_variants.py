@@ -3,7 +3,7 @@
     python -m benchmarks.tracing_variants [--scene bunny_20k] [--res 160] [--views 8]
                                           [--variant JSON ...] [--models out/models]
 
-Each variant is a JSON dict of `dmf.tracers.Tracer` fields for the medial tracer (e.g. '{"medial_check": 1.0}',
+Each variant is a JSON dict of `dmf.render.tracers.Tracer` fields for the medial tracer (e.g. '{"medial_check": 1.0}',
 '{"understep": 1.0}', '{"medial_scale": 0.8}'), plus "cone": c, which sets the hit test of *both* tracers to
 |f| < ε + cone·t with the pixel footprint (c × half a pixel's angle, ε = that footprint at the near side of the
 bounding sphere). Rays, views and the exact-hit reference are those of experiments.tracing_iterations (default
@@ -18,13 +18,13 @@ import pathlib
 
 import numpy as np
 
-from dmf.camera import camera_rays
+from dmf.render.camera import camera_rays
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry, shared_mesh
-from dmf.tracers import Tracer
-from dmf.tracing_metrics import view_metrics
-from dmf.training import trained_model
-from dmf.view_tracing import bounding_sphere_start, framed_views, render_rays_np
+from dmf.render.tracers import Tracer
+from dmf.render.metrics import view_metrics
+from dmf.model.training import trained_model
+from dmf.render.views import bounding_sphere_start, framed_views, render_rays_np
 
 DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',
                     '{"medial_check": 1.0}', '{"medial_check": 1.5}', '{"medial_check": 1.0, "understep": 1.0}',

@@ -7,7 +7,7 @@ For each scene it runs `dmf train` (as a subprocess, so each scene's wall time i
 runs) then `dmf eval`, and prints one table row per scene plus the median over scenes. `--budget-s` stops
 the main phase of a run after that many seconds of wall time (used for the fixed-budget `paper` row).
 With `--models DIR` the models come from (or go into) the experiments' model cache instead, trained in
-this process by `dmf.training.trained_model`, so `python -m experiments.tracing_iterations` run
+this process by `dmf.model.training.trained_model`, so `python -m experiments.tracing_iterations` run
 afterwards reuses them; the wall time is then the one recorded when the cached model was trained.
 Quote the machine and its load (printed) with the figures.
 """
@@ -25,7 +25,7 @@ import numpy as np
 
 from dmf import atomic
 from dmf.geometry import load_geometry, shared_mesh
-from dmf.training import trained_model
+from dmf.model.training import trained_model
 
 DMF_SCENES = ["armadillo_20k", "bunny_20k", "horse_20k", "lucy_20k", "mechanical1_20k", "rocker-arm"]
 TARGETS = {"sdf_mae_near": 2e-3, "medial_mae_inner": 2e-2, "medial_median_outer": 5e-2, "maximality_violation": 0.02}

@@ -4,11 +4,11 @@
                                         [--out runs/variants]
 
 Every variant trains on the same cached pools (built once per scene and pool configuration) and is scored
-by `dmf.evaluate.field_metrics` against one cached ground truth (the `dmf eval` points, without the
+by `dmf.model.evaluate.field_metrics` against one cached ground truth (the `dmf eval` points, without the
 chamfer), so that rows differ only by the variant. One JSON row per variant is printed and appended to
 OUT/variants.jsonl. Run variants one after another on an otherwise idle machine: the budget is wall time.
 
-The variants are the ones BUILD_NOTES.md reports; `committed` is the preset as it is in dmf/training/config.py.
+The variants are the ones BUILD_NOTES.md reports; `committed` is the preset as it is in dmf/model/training/config.py.
 """
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ import pathlib
 import sys
 import time
 
-from dmf import atomic, evaluate, training
+from dmf import atomic
+from dmf.model import evaluate, training
 from dmf.geometry import load_geometry, shared_mesh
 
 

@@ -13,7 +13,7 @@ from dmf.errors import DmfInputError
 DEFAULT_GRID = 64
 GRID_RANGE = (4, 512)
 # The BDF correction of a source's grid uses the plain whole-cell rule (k = 1): the grid is rebuilt on every
-# `dmf render --mesh`, and k³ sub-cells cost k³ times the face search. `dmf.grids` defaults to 2 for the
+# `dmf render --mesh`, and k³ sub-cells cost k³ times the face search. `dmf.fields.grids` defaults to 2 for the
 # stored grids of the experiments; each value is what its users have always had.
 GRID_SUBDIVISIONS = 1
 # The tracer options' defaults (the papers' fixed ε and iteration cap, the release's medial understep).
@@ -43,9 +43,9 @@ class LibraryNames:
         return " ".join(self.names())
 
 
-TRACER_NAMES = LibraryNames("dmf.tracers", "TRACERS")
-SCENE_NAMES = LibraryNames("dmf.scenes", "SCENE_NAMES")
-PRESET_NAMES = LibraryNames("dmf.training", "PRESETS")
+TRACER_NAMES = LibraryNames("dmf.render.tracers", "TRACERS")
+SCENE_NAMES = LibraryNames("dmf.geometry.scenes", "SCENE_NAMES")
+PRESET_NAMES = LibraryNames("dmf.model.training", "PRESETS")
 
 
 def add_source_arguments(p) -> None:

@@ -3,8 +3,8 @@
     python -m experiments.bdf_table [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR] [--res N]
                                     [--repeats R] [--grid N]
 
-Scenes: Spheres, Gears, Mountain (analytic `dmf.scenes`, their exact or conservative BDFs) and Bunny mesh,
-Skull mesh (discrete N³ SDF grid and the conservatively corrected BDF grid, `dmf.grids.mesh_grids`, from
+Scenes: Spheres, Gears, Mountain (analytic `dmf.geometry.scenes`, their exact or conservative BDFs) and Bunny mesh,
+Skull mesh (discrete N³ SDF grid and the conservatively corrected BDF grid, `dmf.fields.grids.mesh_grids`, from
 bunny_20k and skull_20k; grids are cached under --models/grids). Any mesh path also works.
 
 Tracers: ST (sphere), RT (relaxed, ω = 1.6), ET (enhanced, ω = 0.88), BDF (backface), ε = 1e-4. Each
@@ -13,7 +13,7 @@ render: marching, Newton refinement, normal, shading, and with shadows a second 
 then timed over --repeats frames at a fixed resolution, the four tracers of a (cap, shadows) group in
 interleaved rounds so that a changing load hits them alike; we quote the median time per frame (seconds) and the
 mean iterations per pixel (primary + shadow rays). RT/ET/BDF are given as % of ST's time and iterations.
-`agreement` (`dmf.tracing_metrics.depth_agreement`) is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
+`agreement` (`dmf.render.metrics.depth_agreement`) is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
 Target: BDF ≤ 80% of ST's time and ≤ 70% of its iterations on every scene (paper: 71–91% in time).
 """
 from __future__ import annotations
@@ -25,17 +25,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import atomic, grids, scenes
-from dmf.camera import camera_rays
-from dmf.exact import ExactMesh
-from dmf.exr import write_preview_png, write_render_exr
+from dmf import atomic
+from dmf.fields import grids
+from dmf.geometry import scenes
+from dmf.render.camera import camera_rays
+from dmf.geometry.exact import ExactMesh
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.fields import field_from_scene
-from dmf.grids import field_from_grid
-from dmf.mesh import load_normalized_mesh
+from dmf.fields.grids import field_from_grid
+from dmf.geometry.mesh import load_normalized_mesh
 from dmf.render import default_light, render_rays
-from dmf.tracers import Tracer
-from dmf.tracing_metrics import depth_agreement
-from dmf.view_tracing import framed_views, images_of, numpy_outputs
+from dmf.render.tracers import Tracer
+from dmf.render.metrics import depth_agreement
+from dmf.render.views import framed_views, images_of, numpy_outputs
 from experiments import common
 
 NAME = "bdf_table"
@@ -77,7 +79,7 @@ def mesh_source(spec, cfg, args):
     """(field, params, bounds) of a mesh scene: SDF + corrected BDF grids, cached by mesh hash and N."""
     n = cfg["grid"]
     mesh, _ = load_normalized_mesh(spec.path)
-    # The key holds dmf/grids.py's own hash: a changed correction algorithm must not reuse old grids.
+    # The key holds dmf/fields/grids.py's own hash: a changed correction algorithm must not reuse old grids.
     code = common.file_sha256(grids.__file__)[:8]
     cache = args.models / "grids" / f"{common.file_sha256(spec.path)[:12]}-n{n}-{code}.npz"
     if cache.is_file():

@@ -7,7 +7,7 @@ Trained models are cached under ``--models`` (default ``out/models``) as
 ``<sha256(mesh file)[:12]>-<preset>-<sha256(train config)[:8]>``, so a rerun (or another experiment on the
 same mesh and preset) loads the model instead of training it again.
 
-Tracing whole views (framed cameras, bounding-sphere starts, numpy renders) is `dmf.view_tracing`.
+Tracing whole views (framed cameras, bounding-sphere starts, numpy renders) is `dmf.render.views`.
 """
 from __future__ import annotations
 
@@ -29,9 +29,9 @@ from tqdm import tqdm
 from dmf.atomic import atomic_path, save_json, save_text
 from dmf.errors import DmfInputError
 from dmf.geometry import shared_dir
-from dmf.shape2d import write_disk_png
+from dmf.geometry.shape2d import write_disk_png
 # The trained-model cache lives in the library so that the benchmarks share it; re-exported for the experiments.
-from dmf.training.cache import TrainedModel, config_hash, file_sha256, model_key, trained_model  # noqa: F401
+from dmf.model.training.cache import TrainedModel, config_hash, file_sha256, model_key, trained_model  # noqa: F401
 
 SHARED = shared_dir()
 MESHES = SHARED / "meshes"

@@ -4,7 +4,7 @@
 
 For each silhouette (default the six in ../shared/shapes2d: giraffe koch m maple octopus statue; any PNG path
 also works, dark = inside): train the 2D preset (cached), evaluate the learned Φ and M on an N² grid over the
-shape's box padded by 10%, and compare with the exact 2D medial field (`dmf.shape2d.Silhouette.medial_field`,
+shape's box padded by 10%, and compare with the exact 2D medial field (`dmf.geometry.shape2d.Silhouette.medial_field`,
 bisection along the spoke against the boundary polyline).
 
 - M errors (normalised units, largest extent 1): mean |M − M*| inside where M* is finite; median outside
@@ -23,7 +23,8 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dmf import evaluate, exr
+from dmf.model import evaluate
+from dmf.render import exr
 from dmf.geometry import load_geometry
 from experiments import common
 

@@ -3,8 +3,8 @@
     python -m experiments.mfao [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR]
 
 For each mesh (default bunny, armadillo, horse at 20k faces): train the preset (cached), fit MFAO's a, p, ε
-against embree AO at surface points of the mesh (`dmf.ambient_occlusion.calibrate`), then render two orbit
-views 40° apart (`dmf.ao_views.ao_images`): MFAO with the calibrated and with the release's constants
+against embree AO at surface points of the mesh (`dmf.apps.ambient_occlusion.calibrate`), then render two orbit
+views 40° apart (`dmf.apps.ao_views.ao_images`): MFAO with the calibrated and with the release's constants
 (a = 2.5, p = 0.3, ε = 0.01), SSAO from the depth buffer, and the ray-traced reference (libigl embree on the
 exact mesh). Metrics against the reference over pixels where both surfaces are hit: MAE, SSIM, Pearson.
 View consistency: |ΔAO| at the same surface points seen from both views (MFAO is view-independent by
@@ -18,12 +18,12 @@ import time
 import jax
 import numpy as np
 
-from dmf import ambient_occlusion as ao
-from dmf.ao_views import ao_images, field_medial_numpy
-from dmf.exr import write_exr
+from dmf.apps import ambient_occlusion as ao
+from dmf.apps.ao_views import ao_images, field_medial_numpy
+from dmf.render.exr import write_exr
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
-from dmf.view_tracing import framed_views
+from dmf.render.views import framed_views
 from experiments import common
 
 NAME = "mfao"

@@ -5,12 +5,12 @@
 Scenes: 3D meshes (default bunny = bunny_20k, armadillo = armadillo_20k) and 2D silhouettes (default
 maple and octopus from ../shared/shapes2d); a .png path is a 2D scene, any other path a mesh. For each:
 train the preset (cached), draw N uniform points inside the exact solid (rejection), map each to its learned
-medial sphere (one evaluation), and pick K spheres by eq. 12 (`dmf.proxies`), shrunk to lie inside the
-exact shape. Baselines (`dmf.proxies`): K random learned spheres; eq. 12 on the *exact* medial spheres
+medial sphere (one evaluation), and pick K spheres by eq. 12 (`dmf.apps.proxies`), shrunk to lie inside the
+exact shape. Baselines (`dmf.apps.proxies`): K random learned spheres; eq. 12 on the *exact* medial spheres
 (3D); voxel occupancy grids (one float per cell); the oriented bounding box (3D, 10 floats).
 
 % MAE = mean |Φ_proxy − Φ_exact| over uniform points of the box padded by 10%, in % of its diagonal
-(`dmf.proxies.proxy_error`, with the volume IoU). A sphere costs d + 1 floats.
+(`dmf.apps.proxies.proxy_error`, with the volume IoU). A sphere costs d + 1 floats.
 Outputs: proxies_<scene>.png (the proxies drawn over the shape), mae_vs_floats.png, and for 3D scenes an
 EXR/PNG render of the largest furthest-sphere proxy set (sphere-traced union of spheres).
 """
@@ -24,14 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.patches import Circle
 
-from dmf import proxies
-from dmf.camera import camera_rays
-from dmf.exr import write_preview_png, write_render_exr
+from dmf.apps import proxies
+from dmf.render.camera import camera_rays
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.fields import field_from_functions
 from dmf.geometry import load_geometry
 from dmf.render import default_light
-from dmf.tracers import Tracer
-from dmf.view_tracing import framed_views, images_of, render_rays_np
+from dmf.render.tracers import Tracer
+from dmf.render.views import framed_views, images_of, render_rays_np
 from experiments import common
 
 NAME = "physics_proxies"

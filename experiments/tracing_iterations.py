@@ -12,12 +12,12 @@ diagonal) and end at t_max = its diameter; pixels whose ray misses the bounding 
 for both tracers (the paper does not say how it bounds rays; this keeps counts about the shape, not the
 camera distance). Per-pixel means are over every pixel of the image.
 
-- depth_agreement (`dmf.tracing_metrics`): the fraction of pixels where both tracers miss, or both hit within 1e-3 in depth
+- depth_agreement (`dmf.render.metrics`): the fraction of pixels where both tracers miss, or both hit within 1e-3 in depth
   (normalised units, largest extent 1).
 - tunnelling: the fraction of pixels where exact ray casting against the mesh (libigl) hits but the medial
   tracer misses. `sphere_tunnelling` is the same for sphere tracing: the part that is the network's own
   surface error rather than the medial step's.
-- medial_checked: the same medial tracer with our back-check (`dmf.tracers.Tracer.medial_check`, --medial-check,
+- medial_checked: the same medial tracer with our back-check (`dmf.render.tracers.Tracer.medial_check`, --medial-check,
   default 1.0): each step must also be covered by the landing point's medial sphere looking back.
 Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling ≤ 0.1% (paper: about 0.64).
 """
@@ -28,13 +28,13 @@ import time
 
 import numpy as np
 
-from dmf.camera import camera_rays
-from dmf.exr import write_preview_png, write_render_exr
+from dmf.render.camera import camera_rays
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
-from dmf.tracers import Tracer
-from dmf.tracing_metrics import view_metrics
-from dmf.view_tracing import bounding_sphere_start, framed_views, images_of, render_rays_np
+from dmf.render.tracers import Tracer
+from dmf.render.metrics import view_metrics
+from dmf.render.views import bounding_sphere_start, framed_views, images_of, render_rays_np
 from experiments import common
 
 NAME = "tracing_iterations"

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from dmf import ambient_occlusion as ao
-from dmf import scenes
-from dmf.camera import camera_rays, look_at
-from dmf.exact import ExactMesh
+from dmf.apps import ambient_occlusion as ao
+from dmf.geometry import scenes
+from dmf.render.camera import camera_rays, look_at
+from dmf.geometry.exact import ExactMesh
 from dmf.fields import field_from_scene
-from dmf.mesh import mesh_from_trimesh
+from dmf.geometry.mesh import mesh_from_trimesh
 
 
 def test_mfao_is_the_formula_and_monotone_in_m(key):

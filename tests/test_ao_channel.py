@@ -1,10 +1,10 @@
 """The MFAO `ao` channel of `dmf render` and the `ao` array of `dmf trace --ao mfao`."""
 import numpy as np
 
-from dmf.ambient_occlusion import RELEASE_CONSTANTS, mfao
+from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS, mfao
 from dmf.atomic import load_npz
 from dmf.cli import main
-from dmf.exr import read_exr
+from dmf.render.exr import read_exr
 
 
 def test_render_and_trace_write_mfao(tmp_path):

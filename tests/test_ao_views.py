@@ -6,9 +6,11 @@ import jax
 import numpy as np
 import trimesh
 
-from dmf import ao_views, model_io, network, scenes, training
+from dmf.apps import ao_views
+from dmf.model import model_io, network, training
+from dmf.geometry import scenes
 from dmf.cli import main
-from dmf.exr import read_exr
+from dmf.render.exr import read_exr
 from dmf.fields import Field, field_from_scene
 
 

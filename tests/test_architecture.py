@@ -6,7 +6,7 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PACKAGES = ("dmf", "experiments", "benchmarks")
+PACKAGES = ("dmf", "experiments", "benchmarks", "tests")
 # NamedTuple's public API has leading underscores.
 NAMEDTUPLE_API = {"_replace", "_asdict", "_fields", "_make", "_field_defaults"}
 
@@ -147,14 +147,14 @@ def test_no_private_attribute_of_another_object():
 
 
 @pytest.mark.parametrize("layer, forbidden", [
-    ("dmf", ("dmf.commands", "dmf.cli", "experiments", "benchmarks")),
-    ("benchmarks", ("experiments", "dmf.commands", "dmf.cli")),
-    ("experiments", ("benchmarks", "dmf.commands", "dmf.cli")),
+    ("dmf", ("dmf.cli", "experiments", "benchmarks")),
+    ("benchmarks", ("experiments", "dmf.cli")),
+    ("experiments", ("benchmarks", "dmf.cli")),
 ])
 def test_layers_import_downwards(layer, forbidden):
     bad = []
     for module, (path, tree) in SOURCES.items():
-        if module.split(".")[0] != layer or module.startswith(("dmf.commands", "dmf.cli")):
+        if module.split(".")[0] != layer or module.startswith("dmf.cli"):
             continue
         for target, _, line in _imports(module, tree):
             if any(target == f or target.startswith(f + ".") for f in forbidden):
@@ -162,13 +162,41 @@ def test_layers_import_downwards(layer, forbidden):
     assert bad == []
 
 
+# The pipeline's layers, bottom up (BUILD_NOTES.md, "Architecture"); every other dmf module is the base layer.
+LAYERS = ("dmf.geometry", "dmf.model", "dmf.fields", "dmf.render", "dmf.apps", "dmf.cli")
+
+
+def _layer(module: str) -> int:
+    for i, prefix in enumerate(LAYERS, start=1):
+        if module == prefix or module.startswith(prefix + "."):
+            return i
+    return 0
+
+
+def test_every_module_is_in_a_layer_or_the_small_base():
+    base = sorted(m for m in SOURCES if m.startswith("dmf") and _layer(m) == 0)
+    assert base == ["dmf", "dmf.atomic", "dmf.chunking", "dmf.errors", "dmf.inputs", "dmf.source_options"]
+
+
+def test_dmf_modules_import_only_their_own_layer_or_lower_ones():
+    bad = []
+    for module, (path, tree) in SOURCES.items():
+        if not module.startswith("dmf"):
+            continue
+        for target, _, line in _imports(module, tree):
+            if target.split(".")[0] == "dmf" and _layer(target) > _layer(module):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: {LAYERS[_layer(module) - 1] if _layer(module) else 'base'}"
+                           f" imports {target}")
+    assert bad == []
+
+
 def test_commands_do_not_import_each_other():
     bad = []
     for module, (path, tree) in SOURCES.items():
-        if not module.startswith("dmf.commands."):
+        if not module.startswith("dmf.cli.commands."):
             continue
         for target, _, line in _imports(module, tree):
-            if (target.startswith("dmf.commands.") and target != module) or target.startswith("dmf.cli"):
+            if target.startswith("dmf.cli") and target not in (module, "dmf.cli.commands"):
                 bad.append(f"{path.relative_to(ROOT)}:{line}: {target}")
     assert bad == []
 
@@ -177,3 +205,8 @@ def test_no_optax_anywhere():
     for module, (path, tree) in SOURCES.items():
         for target, _, line in _imports(module, tree):
             assert target.split(".")[0] != "optax", f"{path}:{line}"
+
+
+def test_layers_are_ordered_as_the_pipeline():
+    assert [_layer(m) for m in ("dmf.errors", "dmf.geometry.exact", "dmf.model.training.loop", "dmf.fields.grids",
+                                "dmf.render.tracers", "dmf.apps.proxies", "dmf.cli.commands.render")] == list(range(7))

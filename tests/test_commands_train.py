@@ -6,7 +6,8 @@ import sys
 
 import jax.numpy as jnp
 
-from dmf import model_io, network, shape2d, training
+from dmf.model import model_io, network, training
+from dmf.geometry import shape2d
 from dmf.cli import main as cli_main
 
 
@@ -40,6 +41,6 @@ def test_train_2d_silhouette(tmp_path):
 
 def test_importing_training_prints_no_jaxopt_warning():
     # -W default shows the DeprecationWarnings that Python hides by default: jaxopt's must still not appear.
-    run = subprocess.run([sys.executable, "-W", "default", "-c", "import dmf.training"], capture_output=True, text=True)
+    run = subprocess.run([sys.executable, "-W", "default", "-c", "import dmf.model.training"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "JAXopt" not in run.stderr

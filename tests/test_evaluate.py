@@ -1,9 +1,9 @@
-"""dmf.evaluate: the metric definitions, checked against truths built from a network's own field."""
+"""dmf.model.evaluate: the metric definitions, checked against truths built from a network's own field."""
 import jax
 import numpy as np
 import pytest
 
-from dmf import evaluate, network
+from dmf.model import evaluate, network
 
 SMALL = network.NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16,
                               depth=2, head_width=8, head_depth=1)

@@ -1,4 +1,4 @@
-"""Exact mesh geometry (dmf.exact) against closed forms on posed, scaled shapes and against brute force."""
+"""Exact mesh geometry (dmf.geometry.exact) against closed forms on posed, scaled shapes and against brute force."""
 import warnings
 
 import numpy as np
@@ -7,9 +7,9 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from conftest import shared_mesh
-from dmf import exact as exact_mod
-from dmf.exact import ExactMesh, backface_distance_bruteforce
-from dmf.mesh import Mesh, MeshWarning, load_normalized_mesh, mesh_from_trimesh
+from dmf.geometry import exact as exact_mod
+from dmf.geometry.exact import ExactMesh, backface_distance_bruteforce
+from dmf.geometry.mesh import Mesh, MeshWarning, load_normalized_mesh, mesh_from_trimesh
 
 
 class Pose:
@@ -222,7 +222,7 @@ def _box_faces_removed(k):
 
 
 def test_open_mesh_warns_and_keeps_sign(tmp_path):
-    from dmf.mesh import load_mesh
+    from dmf.geometry.mesh import load_mesh
 
     path = tmp_path / "open_box.obj"
     _box_faces_removed(1).export(path)
@@ -235,7 +235,7 @@ def test_open_mesh_warns_and_keeps_sign(tmp_path):
 
 
 def test_inconsistent_winding_warns_and_keeps_sign(tmp_path):
-    from dmf.mesh import load_mesh
+    from dmf.geometry.mesh import load_mesh
 
     tm = trimesh.creation.icosphere(subdivisions=2)
     faces = np.asarray(tm.faces).copy()

@@ -15,7 +15,7 @@ import pytest
 
 from conftest import shared_mesh  # noqa: F401  (skips with a reason when ../shared is absent)
 
-from dmf.exr import read_exr
+from dmf.render.exr import read_exr
 from dmf.geometry import MeshGeometry
 from experiments import bdf_table, common, medial_2d, mfao, physics_proxies, tracing_iterations
 

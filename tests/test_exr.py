@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dmf.errors import DmfInputError
-from dmf.exr import RENDER_CHANNELS, read_exr, render_channels, write_exr, write_preview_png, write_render_exr
+from dmf.render.exr import RENDER_CHANNELS, read_exr, render_channels, write_exr, write_preview_png, write_render_exr
 
 
 def test_round_trip_by_channel_name(tmp_path, key):
@@ -29,7 +29,7 @@ def test_round_trip_by_channel_name(tmp_path, key):
 
 
 def test_render_channels_from_images(tmp_path):
-    from dmf.camera import look_at
+    from dmf.render.camera import look_at
     from dmf.fields import field_from_functions
     from dmf.render import render
 

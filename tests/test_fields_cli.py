@@ -47,7 +47,7 @@ def test_fields_scene_sphere(tmp_path):
     assert main(["fields", "sphere", "--points", str(tmp_path / "p.npy"), "--out", str(tmp_path / "f.npz")]) == 0
     out = load_npz(tmp_path / "f.npz")
     _check_keys(out, len(p))
-    from dmf import scenes
+    from dmf.geometry import scenes
 
     R = float(scenes.get_scene("sphere").bounds[1][0])  # the registered sphere is centred at the origin
     D = np.linalg.norm(p, axis=1)
@@ -71,10 +71,10 @@ def test_fields_model_dir_in_mesh_units(tmp_path):
     """`dmf fields MODEL_DIR`: the learned field at mesh points equals the network at the normalised points."""
     import jax
 
-    from dmf import network
-    from dmf.mesh import Normalization
-    from dmf.model_io import save_model
-    from dmf.training import preset
+    from dmf.model import network
+    from dmf.geometry.mesh import Normalization
+    from dmf.model.model_io import save_model
+    from dmf.model.training import preset
 
     params = network.init(jax.random.PRNGKey(0), preset("quick").network)
     norm = Normalization(center=np.array([10.0, -2.0, 3.0]), scale=0.25)

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.errors import DmfInputError
 from dmf.geometry import Geometry, MeshGeometry, Reframed, SceneGeometry, load_geometry, shared_dir
-from dmf.mesh import Normalization
-from dmf.shape2d import Silhouette, write_disk_png
+from dmf.geometry.mesh import Normalization
+from dmf.geometry.shape2d import Silhouette, write_disk_png
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from conftest import shared_mesh
 
-from dmf import grids
-from dmf.grids import field_from_grid
+from dmf.fields import grids
+from dmf.fields.grids import field_from_grid
 
 
 def test_trilinear_is_exact_on_affine_functions_and_matches_scipy(key):
@@ -47,8 +47,8 @@ def test_outside_box_bound_never_oversteps(key):
 @pytest.fixture(scope="module")
 def posed_mesh():
     """bunny_2k normalised, then rotated, scaled and moved off the origin."""
-    from dmf.exact import ExactMesh
-    from dmf.mesh import Mesh, load_normalized_mesh
+    from dmf.geometry.exact import ExactMesh
+    from dmf.geometry.mesh import Mesh, load_normalized_mesh
 
     mesh, _ = load_normalized_mesh(shared_mesh("bunny_2k.ply"))
     q, _ = np.linalg.qr(np.asarray(jax.random.normal(jax.random.PRNGKey(3), (3, 3)), np.float64))
@@ -75,7 +75,7 @@ def _cell_samples(grid, cells, per_cell, key):
 
 
 def test_corrected_bdf_never_exceeds_the_true_bdf(posed_mesh, posed_grids, key):
-    from dmf.exact import backface_distance_bruteforce
+    from dmf.geometry.exact import backface_distance_bruteforce
 
     grid, info = posed_grids
     n = grid.sdf.shape[0]
@@ -119,9 +119,9 @@ def test_corrected_bdf_equals_the_discrete_sdf_where_the_surface_is(posed_grids)
 
 
 def test_corrected_bdf_traces_the_discrete_sdf_silhouette_and_normals(posed_grids):
-    from dmf.camera import orbit
+    from dmf.render.camera import orbit
     from dmf.render import render
-    from dmf.tracers import Tracer
+    from dmf.render.tracers import Tracer
 
     grid, _ = posed_grids
     centre = (np.asarray(grid.lo) + np.asarray(grid.hi)) / 2

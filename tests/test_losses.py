@@ -1,11 +1,11 @@
-"""dmf.losses on analytic fields (exact sphere and torus SDFs with their closed-form medial fields), the weighted
+"""dmf.model.losses on analytic fields (exact sphere and torus SDFs with their closed-form medial fields), the weighted
 total over a Batch, and the weights' dict round trip."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf import losses, network
+from dmf.model import losses, network
 from dmf.errors import DmfInputError
 
 R_SPHERE = 0.4

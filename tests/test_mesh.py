@@ -1,4 +1,4 @@
-"""Mesh loading (dmf.mesh): formats, normalisation, and every bad input with its one-line error and exit code 2."""
+"""Mesh loading (dmf.geometry.mesh): formats, normalisation, and every bad input with its one-line error and exit code 2."""
 import os
 import subprocess
 import sys
@@ -9,7 +9,7 @@ import trimesh
 
 from dmf.cli import main
 from dmf.errors import MeshError
-from dmf.mesh import MeshWarning, load_mesh, load_normalized_mesh, normalization_of, normalize_mesh
+from dmf.geometry.mesh import MeshWarning, load_mesh, load_normalized_mesh, normalization_of, normalize_mesh
 
 BAD_FILES = {
     "garbage.ply": (b"garbage\x00\x01 not a ply", "cannot read mesh"),
@@ -111,7 +111,7 @@ def test_inverted_mesh_is_reoriented(tmp_path):
 def test_normalisation_median_centre_unit_extent_and_inverse():
     tm = trimesh.creation.box(extents=(2.0, 4.0, 1.0))
     tm.apply_translation([10.0, -3.0, 7.0])
-    from dmf.mesh import mesh_from_trimesh
+    from dmf.geometry.mesh import mesh_from_trimesh
 
     mesh = mesh_from_trimesh(tm)
     norm = normalization_of(mesh)

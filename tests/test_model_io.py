@@ -1,10 +1,11 @@
-"""dmf.model_io: a model directory round trip, flat parameter names, and the field at mesh coordinates."""
+"""dmf.model.model_io: a model directory round trip, flat parameter names, and the field at mesh coordinates."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf import atomic, model_io, network, training
+from dmf import atomic
+from dmf.model import model_io, network, training
 from dmf.errors import DmfInputError
 
 

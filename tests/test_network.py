@@ -1,4 +1,4 @@
-"""dmf.network: shapes, architecture recovery and its dict round trip, autodiff gradient vs finite differences,
+"""dmf.model.network: shapes, architecture recovery and its dict round trip, autodiff gradient vs finite differences,
 medial identities."""
 import dataclasses
 
@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf import network
+from dmf.model import network
 from dmf.errors import DmfInputError
-from dmf.network import NetworkConfig
+from dmf.model.network import NetworkConfig
 
 SMALL = NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16, depth=2,
                       head_width=8, head_depth=1, softplus_beta=4.0, exterior_cap=2.0)

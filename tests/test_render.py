@@ -4,10 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.camera import camera_rays, look_at, orbit, orbit_views, pixel_rays
+from dmf.render.camera import camera_rays, look_at, orbit, orbit_views, pixel_rays
 from dmf.fields import Field, field_from_functions
 from dmf.render import iteration_stats, render
-from dmf.tracers import Tracer
+from dmf.render.tracers import Tracer
 
 
 def sphere_field(radius=0.5):
@@ -108,8 +108,8 @@ def test_render_memory_is_bounded_by_the_chunk():
 # ---- gradients ---------------------------------------------------------------------------------------
 
 def _tiny_network_field():
-    """A sphere perturbed by a tiny dmf.network: Φ = |x| − 0.5 + 0.05·net(x)."""
-    from dmf import network
+    """A sphere perturbed by a tiny dmf.model.network: Φ = |x| − 0.5 + 0.05·net(x)."""
+    from dmf.model import network
 
     def sdf(params, x):
         return jnp.linalg.norm(x, axis=-1) - 0.5 + 0.05 * network.apply(params, x).sdf
@@ -119,7 +119,7 @@ def _tiny_network_field():
 
 @pytest.fixture(scope="module")
 def tiny_params():
-    from dmf import network
+    from dmf.model import network
 
     config = network.NetworkConfig(fourier_features=4, fourier_sigma=1.0, width=16, depth=2, head_width=8,
                                    head_depth=1, softplus_beta=10.0)
@@ -217,7 +217,7 @@ def test_render_command_writes_exr_and_stats(tmp_path):
     import json
 
     from dmf.cli import main
-    from dmf.exr import RENDER_CHANNELS, read_exr
+    from dmf.render.exr import RENDER_CHANNELS, read_exr
 
     out, stats, preview = tmp_path / "s.exr", tmp_path / "s.json", tmp_path / "s.png"
     rc = main(["render", "--scene", "sphere", "--tracer", "medial", "--res", "24", "16", "--view", "0", "0", "3",

@@ -1,10 +1,10 @@
-"""dmf.samplers: pool indexing, noise, box points; emcee vs rejection on a thin torus."""
+"""dmf.model.samplers: pool indexing, noise, box points; emcee vs rejection on a thin torus."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from dmf import samplers
+from dmf.model import samplers
 
 R_MAJOR, R_TUBE = 0.4, 0.02
 LO, HI = [-0.5] * 3, [0.5] * 3

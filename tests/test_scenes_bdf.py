@@ -1,4 +1,4 @@
-"""dmf.scenes.bdf_scenes: the lattice of spheres in closed form, and the lower-bound Φ and conservative b of
+"""dmf.geometry.scenes.bdf_scenes: the lattice of spheres in closed form, and the lower-bound Φ and conservative b of
 the gears and the mountain against marching-cubes meshes with a numpy per-face BDF."""
 import jax
 import jax.numpy as jnp
@@ -8,8 +8,8 @@ import scipy.ndimage
 import skimage.measure
 from scenes_testing import brute_bdf_outside, f32, outward, points_around
 
-from dmf import scenes
-from dmf.scenes.bdf_scenes import octave_bounds
+from dmf.geometry import scenes
+from dmf.geometry.scenes.bdf_scenes import octave_bounds
 
 
 # ----------------------------------------------------------------------------------------------------------------

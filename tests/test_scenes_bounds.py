@@ -1,8 +1,8 @@
-"""dmf.scenes.bounds: the point validation every scene field goes through."""
+"""dmf.geometry.scenes.bounds: the point validation every scene field goes through."""
 import jax.numpy as jnp
 import pytest
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.errors import DmfInputError
 
 

@@ -1,9 +1,9 @@
-"""dmf.scenes.combinators: argument checks, and the exact b of a disjoint union against the tangent lengths."""
+"""dmf.geometry.scenes.combinators: argument checks, and the exact b of a disjoint union against the tangent lengths."""
 import numpy as np
 import pytest
 from scenes_testing import f32, points_around
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.errors import DmfInputError
 
 

@@ -1,4 +1,4 @@
-"""dmf.scenes.primitives against brute force: fine trimesh meshes with libigl / a numpy per-face BDF, the
+"""dmf.geometry.scenes.primitives against brute force: fine trimesh meshes with libigl / a numpy per-face BDF, the
 closed-form medial fields against their defining properties and spoke bisection, and `Scene` under jit."""
 import igl
 import jax
@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scenes_testing import brute_bdf_outside, f32, outward, points_around
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.errors import DmfInputError
 
 
@@ -44,7 +44,7 @@ def facet_error(scene, V, F) -> float:
     return float(np.abs(np.asarray(scene.sdf(jnp.asarray(centroids, jnp.float32)))).max())
 
 
-# meshes of the primitives, built by trimesh (independent of dmf.scenes) and posed the same way
+# meshes of the primitives, built by trimesh (independent of dmf.geometry.scenes) and posed the same way
 PRIMITIVES = {
     "sphere": (lambda: scenes.sphere(0.8), lambda: trimesh.creation.icosphere(subdivisions=5, radius=0.8)),
     "box": (lambda: scenes.box((0.5, 0.3, 0.7)), lambda: trimesh.creation.box(extents=(1.0, 0.6, 1.4))),

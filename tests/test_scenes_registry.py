@@ -1,9 +1,9 @@
-"""dmf.scenes.registry: every named scene is there, hashable, with float bounds that contain the solid."""
+"""dmf.geometry.scenes.registry: every named scene is there, hashable, with float bounds that contain the solid."""
 import numpy as np
 import pytest
 from scenes_testing import f32, points_around
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.errors import DmfInputError
 
 

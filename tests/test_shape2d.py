@@ -1,9 +1,9 @@
-"""dmf.shape2d on a disk and an annulus: SDF, boundary samples and medial field against closed forms,
+"""dmf.geometry.shape2d on a disk and an annulus: SDF, boundary samples and medial field against closed forms,
 and the bisection medial field against skimage's medial_axis radii."""
 import numpy as np
 import pytest
 
-from dmf import shape2d
+from dmf.geometry import shape2d
 from dmf.errors import DmfInputError
 
 SIZE = 200

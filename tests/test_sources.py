@@ -8,10 +8,10 @@ import pytest
 
 from dmf import source_options
 from dmf.errors import DmfInputError
-from dmf.ambient_occlusion import medial_field_ao
+from dmf.apps.ambient_occlusion import medial_field_ao
 from dmf.render import Images, OVERHEAD_LIGHT, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
-from dmf.sources import FieldSource, framed_orbit, load_field_source, render_metadata, render_source
-from dmf.tracers import TRACERS, Tracer
+from dmf.apps.sources import FieldSource, framed_orbit, load_field_source, render_metadata, render_source
+from dmf.render.tracers import TRACERS, Tracer
 
 
 def test_a_scene_source_is_a_typed_pytree():
@@ -51,7 +51,7 @@ def test_trace_in_chunks_equals_one_render_rays_call():
     source = load_field_source(scene="torus")
     camera, t_max = framed_orbit(source, 30.0, 20.0, width=9, height=7)
     tracer = Tracer("sphere", t_max=t_max)
-    from dmf.camera import camera_rays
+    from dmf.render.camera import camera_rays
 
     o, d = (np.asarray(a) for a in camera_rays(camera))
     chunked, timings = trace_in_chunks(source.field, None, tracer, o, d, chunk=10, shadows=True)  # 63 rays: 7 chunks
@@ -94,7 +94,8 @@ def test_render_source_gives_depth_in_source_units_and_mfao():
 
 
 def test_the_cli_choices_are_the_librarys():
-    from dmf import scenes, training
+    from dmf.geometry import scenes
+    from dmf.model import training
 
     assert tuple(source_options.TRACER_NAMES) == TRACERS and "medial" in source_options.TRACER_NAMES
     assert tuple(source_options.SCENE_NAMES) == scenes.SCENE_NAMES

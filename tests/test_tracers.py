@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dmf import scenes
+from dmf.geometry import scenes
 from dmf.fields import Field, field_from_functions, field_from_scene
-from dmf.tracers import TRACERS, Tracer, medial_step, trace
+from dmf.render.tracers import TRACERS, Tracer, medial_step, trace
 
 # ---- exact intersections in float64 ------------------------------------------------------------------
 
@@ -162,7 +162,7 @@ def test_inside_origin_finds_exit_point():
 
 
 def test_backface_takes_fewer_iterations_than_sphere_on_spheres(key):
-    from dmf.camera import orbit
+    from dmf.render.camera import orbit
     from dmf.render import render
 
     field = field_from_scene(scenes.get_scene("spheres"))
@@ -396,11 +396,11 @@ def _hidden(layers, h, beta, drop_last):
 
 @pytest.fixture(scope="module")
 def tiny_sphere_network():
-    """A small dmf.network fitted to a sphere of radius 0.35: its random backbone and head hidden layers are kept
+    """A small dmf.model.network fitted to a sphere of radius 0.35: its random backbone and head hidden layers are kept
     as features and every head's output layer is solved by ridge least squares (seconds, unlike an optimiser on
     this shared CPU). Targets: Φ, the gradient head = x/|x|, M⁻ = R inside, M⁺ = 0.99·cap outside (the true M⁺
     of a sphere is ∞)."""
-    from dmf import network
+    from dmf.model import network
 
     config = network.NetworkConfig(fourier_features=0, width=64, depth=2, head_width=64, head_depth=1,
                                    exterior_cap=3.0, softplus_beta=10.0)
@@ -409,7 +409,7 @@ def tiny_sphere_network():
     phi = np.linalg.norm(x, axis=-1) - 0.35
     beta = float(params["constants"]["softplus_beta"])
     h = _hidden(params["backbone"], jnp.asarray(x, jnp.float32), beta, drop_last=False)
-    # dmf.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
+    # dmf.model.network's medial heads predict a radius h (M = smooth max(h, |Φ|)): h⁻ = softplus(z⁻), h⁺ = cap·σ(z⁺).
     targets = {
         "sdf": phi[:, None],
         "grad": x / np.linalg.norm(x, axis=-1, keepdims=True),
@@ -435,7 +435,7 @@ def tiny_sphere_network():
 
 
 def test_medial_tracing_matches_sphere_tracing_on_a_network(tiny_sphere_network):
-    from dmf.camera import orbit, camera_rays
+    from dmf.render.camera import orbit, camera_rays
     from dmf.fields import field_from_network
 
     field = field_from_network()
@@ -479,7 +479,7 @@ def test_trace_command_maps_model_coordinates(tmp_path, tiny_sphere_network):
     from dmf.atomic import load_npz
     from dmf.cli import main
     from dmf.fields import field_from_network
-    from dmf.model_io import save_model
+    from dmf.model.model_io import save_model
 
     center, scale = np.array([10.0, -2.0, 3.0]), 0.25  # normalised = (x − center)·scale
     save_model(tmp_path / "model", tiny_sphere_network,

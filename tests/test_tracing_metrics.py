@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dmf.tracing_metrics import DEPTH_TOLERANCE, agreeing_pixels, depth_agreement, view_metrics
+from dmf.render.metrics import DEPTH_TOLERANCE, agreeing_pixels, depth_agreement, view_metrics
 
 
 def test_view_metrics_closed_form():

@@ -1,10 +1,10 @@
-"""dmf.training.cache: a model is trained once per (source, preset, config, seed), then loaded."""
+"""dmf.model.training.cache: a model is trained once per (source, preset, config, seed), then loaded."""
 import json
 
 import numpy as np
 import pytest
 
-from dmf import model_io, training
+from dmf.model import model_io, training
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from training_testing import icosphere_ply

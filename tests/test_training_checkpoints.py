@@ -1,10 +1,10 @@
-"""dmf.training.checkpoints: a checkpoint round trip, and a checkpoint that does not fit the solver state."""
+"""dmf.model.training.checkpoints: a checkpoint round trip, and a checkpoint that does not fit the solver state."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf import network, training
+from dmf.model import network, training
 from dmf.errors import DmfInputError
 
 

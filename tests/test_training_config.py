@@ -1,10 +1,10 @@
-"""dmf.training.config: the presets, and TrainConfig's dict round trip that rejects unknown keys."""
+"""dmf.model.training.config: the presets, and TrainConfig's dict round trip that rejects unknown keys."""
 import dataclasses
 import json
 
 import pytest
 
-from dmf import training
+from dmf.model import training
 from dmf.errors import DmfInputError
 
 

@@ -1,4 +1,4 @@
-"""dmf.training.loop: kill-and-resume equality through `dmf train`, in-process stop and resume, the log."""
+"""dmf.model.training.loop: kill-and-resume equality through `dmf train`, in-process stop and resume, the log."""
 import dataclasses
 import json
 import signal
@@ -8,10 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from dmf import atomic, training
+from dmf import atomic
+from dmf.model import training
 from dmf.cli import main as cli_main
 from dmf.geometry import load_geometry
-from dmf.model_io import flatten_params
+from dmf.model.model_io import flatten_params
 from training_testing import dmf_command, icosphere_ply
 
 

@@ -1,13 +1,13 @@
-"""dmf.training.model_dir: what a trained model directory holds, in which order it is written, and its
+"""dmf.model.training.model_dir: what a trained model directory holds, in which order it is written, and its
 train config read back."""
 import json
 
 import numpy as np
 import pytest
 
-from dmf import model_io, network, training
+from dmf.model import model_io, network, training
 from dmf.errors import DmfInputError
-from dmf.mesh import Normalization
+from dmf.geometry.mesh import Normalization
 
 
 class _Geometry:

@@ -1,4 +1,4 @@
-"""dmf.training.pools: the pools against the sphere's closed forms, and the per-step Batch."""
+"""dmf.model.training.pools: the pools against the sphere's closed forms, and the per-step Batch."""
 import dataclasses
 
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf import losses, training
+from dmf.model import losses, training
 from dmf.geometry import load_geometry
 from training_testing import RADIUS, icosphere_ply
 

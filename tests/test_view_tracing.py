@@ -2,12 +2,12 @@
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import scenes
-from dmf.camera import camera_rays
+from dmf.geometry import scenes
+from dmf.render.camera import camera_rays
 from dmf.fields import field_from_scene
 from dmf.render import ALBEDO, render_rays
-from dmf.tracers import Tracer
-from dmf.view_tracing import bounding_sphere_start, framed_views, images_of, render_rays_np
+from dmf.render.tracers import Tracer
+from dmf.render.views import bounding_sphere_start, framed_views, images_of, render_rays_np
 
 
 def test_bounding_sphere_start():

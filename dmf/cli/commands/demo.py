@@ -1,0 +1,289 @@
+"""`dmf demo`: the main job, end to end on a built-in shape, with no file argument.
+
+1. Ground truth: the exact fields of a torus mesh built in code (signed distance, medial field, backface
+   distance) on a slice through its tube, checked against the torus's closed forms (slice.exr, slice.png).
+2. Training: what `dmf train` does, with the quick preset on that mesh (model/).
+3. Rendering: what `dmf render` does, with sphere tracing and with medial sphere tracing (EXR + PNG preview +
+   stats), then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from dmf.atomic import atomic_path, save_json
+from dmf.errors import DmfInputError
+
+MAJOR, MINOR = 1.0, 0.35
+# The quick preset, with a short LBFGS phase after SGD: 600 SGD steps alone leave the tiny net without a
+# clean zero set (sdf_mae_near 0.036, no hits), 200 + 400 LBFGS reach 0.0037 on this torus.
+DEMO_STEPS = 200
+DEMO_LBFGS_STEPS = 400
+VIEW = (30.0, 35.0, 1.7)  # azimuth, elevation (degrees), distance (normalised units)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="run the main job on a built-in shape (no arguments needed)")
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--res", type=int, default=96, help="slice resolution (default 96)")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"SGD steps (default {DEMO_STEPS})")
+    p.add_argument("--lbfgs-steps", type=int, default=DEMO_LBFGS_STEPS, help=f"LBFGS steps after SGD (default {DEMO_LBFGS_STEPS})")
+    p.add_argument("--render-res", type=int, default=160, help="render resolution (default 160²)")
+    p.set_defaults(func=run)
+
+
+def builtin_torus():
+    import trimesh
+
+    from dmf.geometry.mesh import Mesh
+
+    tm = trimesh.creation.torus(major_radius=MAJOR, minor_radius=MINOR, major_sections=128, minor_sections=48)
+    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+
+
+def closed_form_torus(x: np.ndarray):
+    """sdf and M (interior M⁻ = r; exterior M⁺ on spokes towards the axis, else inf) of the smooth torus."""
+    rho = np.hypot(x[:, 0], x[:, 1])
+    q = np.stack([rho - MAJOR, x[:, 2]], axis=1)
+    d = np.linalg.norm(q, axis=1)
+    sdf = d - MINOR
+    u = q / np.maximum(d, 1e-12)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m_out = np.where(u[:, 0] < -1e-9, (MAJOR + MINOR * u[:, 0]) / -u[:, 0], np.inf)
+    return sdf, np.where(sdf < 0, MINOR, m_out)
+
+
+def run(args) -> int:
+    # The library (JAX, libigl, training) is imported in the steps below, not at the top, so that `dmf --help`
+    # and argument errors stay instant.
+    if args.steps < 0 or args.lbfgs_steps < 0 or args.steps + args.lbfgs_steps < 1:
+        raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
+    if not 16 <= args.render_res <= 4096:
+        raise DmfInputError(f"--render-res must be within 16..4096, got {args.render_res}")
+    t_start = time.perf_counter()
+    out = pathlib.Path(args.out)
+    ground_truth = exact_fields_slice(args, out)
+    train_and_render(args, out, ground_truth, t_start)
+    return 0
+
+
+def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float) -> None:
+    import json
+
+    import trimesh
+
+    from dmf.render.exr import read_exr
+
+    mesh = builtin_torus()
+    mesh_path = out / "torus.ply"
+    with atomic_path(mesh_path, suffix=".ply") as tmp:
+        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
+    model = out / "model"
+    print(f"\n[2/3] training the quick preset on {mesh_path} ({args.steps} SGD + {args.lbfgs_steps} LBFGS steps)")
+    t0 = time.perf_counter()
+    train_quick_model(mesh_path, model, args.steps, args.lbfgs_steps)
+    t_train = time.perf_counter() - t0
+    print("[3/3] rendering with sphere tracing and medial sphere tracing")
+    images, stats = {}, {}
+    for tracer in ("sphere", "medial"):
+        exr = out / f"render_{tracer}.exr"
+        render_model(model, tracer, args.render_res, exr, out / f"render_{tracer}.json", out / f"render_{tracer}.png")
+        # Read back by channel name, as any user of the EXR would.
+        images[tracer], _ = read_exr(exr)
+        stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
+    comparison = compare_tracers(images["sphere"], images["medial"])
+    summary = {"ground_truth": ground_truth, "train_seconds": t_train, "tracers": comparison,
+               "render_stats": stats, "total_seconds": time.perf_counter() - t_start}
+    _plot_iterations(out / "iterations.png", images["sphere"], images["medial"], comparison)
+    save_json(out / "summary.json", summary)
+    s, m = comparison["sphere"], comparison["medial"]
+    print("\n  tracer   mean iterations (hit pixels)  (all pixels)")
+    print(f"  sphere   {s['mean_iterations_hit']:8.2f}                  {s['mean_iterations_all']:8.2f}")
+    print(f"  medial   {m['mean_iterations_hit']:8.2f}                  {m['mean_iterations_all']:8.2f}")
+    print(f"  medial / sphere = {comparison['ratio_hit']:.2f} on hit pixels; depth agreement "
+          f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3 of the farthest depth)")
+    print(f"  wrote {out}/render_sphere.exr, render_medial.exr, iterations.png, summary.json "
+          f"({summary['total_seconds']:.0f} s in all)")
+
+
+def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, lbfgs_steps: int, seed: int = 0) -> None:
+    """What `dmf train MESH --preset quick --steps S --lbfgs-steps L --out MODEL --no-resume` does."""
+    import dataclasses
+
+    from dmf.model import network, training
+    from dmf.geometry import load_geometry
+
+    geometry = load_geometry(mesh_path)
+    config = dataclasses.replace(training.preset("quick", geometry.dim), steps=steps, lbfgs_steps=lbfgs_steps)
+    model.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    print(f"dmf train: building sample pools for {mesh_path}", file=sys.stderr)
+    pools = training.build_pools(geometry, config, seed)
+    budget = None if config.time_budget_s is None else config.time_budget_s - (time.perf_counter() - t0)
+    result = training.train(geometry, config, seed=seed, checkpoint_path=model / "checkpoint.npz", resume=False,
+                            show_progress=True, pools=pools, log=[], time_budget_s=budget)
+    config_dict = training.model_config(result.params, config, preset="quick", source=mesh_path, geometry=geometry,
+                                        seed=seed)
+    metrics = {"steps": config.steps + config.lbfgs_steps, "steps_done": result.steps_done,
+               "param_count": network.param_count(result.params), "wall_s": round(time.perf_counter() - t0, 3),
+               "pool_s": round(result.pool_seconds, 3), "final": result.log[-1] if result.log else {}}
+    training.save_trained_model(model, result.params, config_dict, result.log, metrics)
+    print(f"dmf train: wrote {model}", file=sys.stderr)
+
+
+def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, stats_path: pathlib.Path,
+                 preview: pathlib.Path) -> None:
+    """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P` does."""
+    from dmf import source_options as defaults
+    from dmf.render.exr import write_preview_png, write_render_exr
+    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
+    from dmf.render.tracers import Tracer
+
+    source = load_field_source(model=str(model))
+    camera, t_max = framed_orbit(source, *VIEW, width=res, height=res)
+    tracer = Tracer(kind, epsilon=defaults.EPSILON, t_max=float(t_max), max_iterations=defaults.MAX_ITERATIONS,
+                    understep=defaults.UNDERSTEP)
+    rendered = render_source(source, camera, tracer, defaults.CHUNK, desc=f"render {res}x{res} {kind}")
+    metadata = render_metadata(source, camera, tracer, shadows=False)
+    write_render_exr(exr, rendered.images, metadata)
+    write_preview_png(preview, rendered.images.rgb, rendered.images.alpha)
+    save_json(stats_path, {"stats": rendered.stats, **metadata})
+    st = rendered.stats
+    h = st["iterations_hit"]["mean"]
+    print(f"dmf: {exr}: {res}x{res} {kind}, hit {st['hit_fraction']:.3f}, iterations {st['iterations_all']['mean']:.2f} "
+          f"(hit {h if h is None else round(h, 2)}), compile {st['compile_s']:.2f} s, run {st['run_s']:.2f} s",
+          file=sys.stderr)
+
+
+def compare_tracers(sphere: dict, medial: dict) -> dict:
+    """Iterations of both tracers and their depth agreement, from EXR channels looked up by name.
+
+    The depth tolerance is 1e-3 of the farthest sphere-traced depth (at least 1e-3): the EXRs' Z is in mesh
+    units, so an absolute tolerance would depend on the mesh's size."""
+    from dmf.render.metrics import depth_agreement
+
+    out = {}
+    for name, img in (("sphere", sphere), ("medial", medial)):
+        hit = img["trace.hit"] > 0.5
+        it = img["trace.iterations"]
+        out[name] = {"mean_iterations_hit": float(it[hit].mean()) if hit.any() else float("nan"),
+                     "mean_iterations_all": float(it.mean()), "hit_fraction": float(hit.mean())}
+    hs, hm = sphere["trace.hit"] > 0.5, medial["trace.hit"] > 0.5
+    tolerance = 1e-3 * max(1.0, float(np.max(sphere["Z"][hs], initial=1.0)))
+    out["depth_agreement"] = depth_agreement(hs, sphere["Z"], hm, medial["Z"], tolerance)
+    out["ratio_hit"] = out["medial"]["mean_iterations_hit"] / out["sphere"]["mean_iterations_hit"]
+    return out
+
+
+def _plot_iterations(path, sphere, medial, comparison):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vmax = float(max(np.percentile(sphere["trace.iterations"], 99), 1))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4), constrained_layout=True)
+    rgb = np.stack([medial["R"], medial["G"], medial["B"]], axis=-1)
+    axes[0].imshow(np.clip(rgb, 0, 1) ** (1 / 2.2))
+    axes[0].set_title("medial sphere tracing (shaded)")
+    for ax, img, name in ((axes[1], sphere, "sphere"), (axes[2], medial, "medial")):
+        im = ax.imshow(img["trace.iterations"], cmap="magma", vmin=0, vmax=vmax)
+        ax.set_title(f"{name} tracing: {comparison[name]['mean_iterations_hit']:.1f} iterations/hit pixel")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    for ax in axes:
+        ax.set_axis_off()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def exact_fields_slice(args, out: pathlib.Path) -> dict:
+    from tqdm import tqdm
+
+    from dmf.geometry.exact import ExactMesh
+    from dmf.render.exr import write_exr
+
+    if args.res < 8 or args.res > 2048:
+        raise DmfInputError(f"--res must be within 8..2048, got {args.res}")
+    mesh = builtin_torus()
+    exact = ExactMesh(mesh)
+    # The x-z half-plane slice cuts the tube in two discs: interior, hole and outside are all on it.
+    n = args.res
+    xs = np.linspace(-1.6, 1.6, n)
+    zs = np.linspace(-0.8, 0.8, n // 2)
+    X, Z = np.meshgrid(xs, zs[::-1])
+    pts = np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], axis=1)
+
+    t0 = time.perf_counter()
+    sdf, _, _ = exact.signed_distance(pts)
+    t_sdf = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with tqdm(total=len(pts), desc="medial field", unit="pt") as bar:
+        medial, _, _ = exact.medial_field(pts, progress=bar.update)
+    t_medial = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bdf = exact.backface_distance(pts, sdf=sdf)
+    t_bdf = time.perf_counter() - t0
+
+    sdf_true, m_true = closed_form_torus(pts)
+    inside = sdf < -0.01
+    steep_out = (sdf > 0.01) & np.isfinite(m_true) & (m_true < 1.1)
+    summary = {
+        "shape": f"torus R={MAJOR} r={MINOR}, {len(mesh.faces)} faces (built in code)",
+        "slice": {"plane": "y = 0", "resolution": [int(X.shape[1]), int(X.shape[0])]},
+        "sdf_max_error_vs_closed_form": float(np.max(np.abs(sdf - sdf_true))),
+        "medial_inner_p95_error": float(np.percentile(np.abs(medial[inside] - MINOR), 95)),
+        "medial_outer_median_error_steep_spokes": float(np.median(np.abs(medial[steep_out] - m_true[steep_out]))),
+        "bdf_ge_sdf_outside": bool(np.all(bdf[sdf > 0] >= sdf[sdf > 0] - 1e-12)),
+        "bdf_eq_sdf_inside": bool(np.array_equal(bdf[sdf < 0], sdf[sdf < 0])),
+        "seconds": {"sdf": t_sdf, "medial": t_medial, "bdf": t_bdf},
+        "points": int(len(pts)),
+    }
+    img = lambda a: a.reshape(X.shape)
+    finite_m = np.where(np.isfinite(medial), medial, -1.0)  # EXR viewers choke on inf; -1 marks unbounded
+    write_exr(
+        out / "slice.exr",
+        {"sdf": img(sdf), "medial": img(finite_m), "bdf": img(bdf), "P.X": X, "P.Z": Z},
+        metadata={"source": summary["shape"], "slice": "y=0", "note": "medial = -1 where the spoke is unbounded"},
+    )
+    _plot(out / "slice.png", X, Z, img(sdf), img(medial), img(bdf))
+    print(f"[1/3] dmf demo: exact fields of a {summary['shape']} on a {X.shape[1]}x{X.shape[0]} slice")
+    print(f"  sdf max error vs closed form      {summary['sdf_max_error_vs_closed_form']:.2e}")
+    print(f"  interior M p95 error (M⁻ = r)      {summary['medial_inner_p95_error']:.2e}")
+    print(f"  exterior M median error (to axis)  {summary['medial_outer_median_error_steep_spokes']:.2e}")
+    print(f"  BDF = SDF inside, BDF >= SDF outside: {summary['bdf_eq_sdf_inside'] and summary['bdf_ge_sdf_outside']}")
+    print(f"  times: sdf {t_sdf:.2f}s, medial {t_medial:.2f}s, bdf {t_bdf:.2f}s")
+    print(f"  wrote {out / 'slice.exr'}, {out / 'slice.png'}")
+    return summary
+
+
+def _plot(path, X, Z, sdf, medial, bdf):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.2), constrained_layout=True)
+    extent = (X.min(), X.max(), Z.min(), Z.max())
+    m = np.where(np.isfinite(medial), medial, np.nan)
+    for ax, data, title, cmap in (
+        (axes[0], sdf, "signed distance Φ", "RdBu_r"),
+        (axes[1], m, "medial field M (white: unbounded)", "viridis"),
+        (axes[2], bdf - sdf, "b − Φ: the backface step's gain", "magma"),
+    ):
+        if cmap == "RdBu_r":
+            kw = {"vmin": -np.nanmax(np.abs(data)), "vmax": np.nanmax(np.abs(data))}
+        else:
+            kw = {"vmin": 0.0, "vmax": 1.5 if cmap == "viridis" else float(np.nanmax(data))}
+        im = ax.imshow(data, extent=extent, cmap=cmap, **kw)
+        ax.contour(X, Z, sdf, levels=[0], colors="k", linewidths=0.8)
+        ax.set_title(title)
+        ax.set_xlabel("x")
+        fig.colorbar(im, ax=ax, shrink=0.85)
+    axes[0].set_ylabel("z")
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,42 @@
+"""`dmf eval DIR`: measure a trained model against the exact ground truth; writes DIR/eval.json."""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+from dmf.errors import DmfInputError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a trained model directory against the exact geometry",
+                              description=__doc__)
+    p.add_argument("model_dir")
+    p.add_argument("--points", type=int, default=20000, help="near-surface and uniform points (each)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--resolution", type=int, default=None, help="marching-cubes grid (default 128; 512 in 2D)")
+    p.add_argument("--source", default=None, help="override the source recorded in config.json")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    # The library (jax) is imported here, not at the top, so that `dmf --help` stays instant.
+    from dmf import atomic
+    from dmf.model import evaluate, model_io
+    from dmf.geometry import load_geometry
+
+    if args.points < 100:
+        raise DmfInputError("--points must be >= 100")
+    params, config = model_io.load_model(args.model_dir)
+    source = args.source or config.get("source")
+    if not source:
+        raise DmfInputError(f"{args.model_dir}: config.json records no source; pass --source")
+    geometry = load_geometry(source)
+    metrics = evaluate.evaluate(params, geometry, n_points=args.points, seed=args.seed, resolution=args.resolution)
+    metrics["source"] = str(source)
+    metrics["preset"] = config.get("preset")
+    out = pathlib.Path(args.model_dir) / "eval.json"
+    atomic.save_json(out, metrics)
+    summary = {k: metrics[k] for k in ("sdf_mae_near", "medial_mae_inner", "medial_median_outer",
+                                       "maximality_violation", "chamfer")}
+    print(" ".join(f"{k}={v:.4g}" for k, v in summary.items()), file=sys.stderr)
+    return 0

@@ -1,0 +1,110 @@
+"""`dmf fields SOURCE --points P.npy --out F.npz [--cap C]`: ground truth (or a trained field) at the user's points.
+
+SOURCE is a mesh file, an analytic scene name, or a trained model directory. Points and every output
+are in the source's own coordinates and units.
+"""
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+from dmf.atomic import save_npz
+from dmf.errors import DmfInputError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fields", help="exact (or learned) fields at points: sdf, closest, medial, medial_center, bdf")
+    p.add_argument("source", help="mesh file (.obj .ply .stl .off), analytic scene name, or trained model directory")
+    p.add_argument("--points", required=True, help="(N, 3) float .npy in the source's coordinates")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--cap", type=float, default=np.inf, help="value of M where a spoke never meets the medial axis (default inf)")
+    p.set_defaults(func=run)
+
+
+def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool = True) -> dict[str, np.ndarray]:
+    """Exact fields of a mesh at points in mesh units (computed in the normalised frame, mapped back)."""
+    from tqdm import tqdm
+
+    from dmf.geometry.exact import ExactMesh
+    from dmf.geometry.mesh import load_normalized_mesh
+
+    mesh, norm = load_normalized_mesh(mesh_path)
+    exact = ExactMesh(mesh)
+    q = norm.to_normalized(points)
+    sdf, closest, _ = exact.signed_distance(q)
+    with tqdm(total=len(q), desc="medial field", unit="pt", disable=not progress, leave=False) as bar:
+        medial, center, _ = exact.medial_field(q, progress=bar.update)
+    bdf = exact.backface_distance(q, sdf=sdf)
+    return {
+        "sdf": norm.length_to_mesh(sdf),
+        "closest": norm.to_mesh(closest),
+        # The cap is applied in mesh units, so that it comes back exactly as the user gave it.
+        "medial": np.where(np.isfinite(medial), norm.length_to_mesh(medial), cap),
+        "medial_center": np.where(np.isfinite(center), norm.to_mesh(np.where(np.isfinite(center), center, 0.0)), np.inf),
+        "bdf": norm.length_to_mesh(bdf),
+    }
+
+
+def model_fields(directory, points: np.ndarray) -> dict[str, np.ndarray]:
+    """A trained model's fields at mesh-coordinate points: the mesh keys (no bdf: networks have none) plus grad."""
+    from dmf.model.model_io import fields_at, load_model
+
+    params, config = load_model(directory)
+    out = fields_at(params, config, points)
+    unit = out["grad"] / np.maximum(np.linalg.norm(out["grad"], axis=1, keepdims=True), 1e-12)
+    out["closest"] = points - out["sdf"][:, None] * unit  # one Newton step onto the learned zero set
+    return out
+
+
+def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndarray]:
+    """Closed-form fields of an analytic scene; medial is NaN where the scene has no closed form."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from dmf.geometry import scenes
+
+    scene = scenes.get_scene(name)
+    x = jnp.asarray(points, dtype=jnp.float32)
+    sdf, grad = jax.jit(lambda p: scenes.sdf_and_grad(scene, p))(x)
+    sdf, grad = np.asarray(sdf, np.float64), np.asarray(grad, np.float64)
+    unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+    closest = points - sdf[:, None] * unit
+    bdf = np.asarray(jax.jit(scene.bdf)(x), np.float64)
+    if scene.medial is None:
+        warnings.warn(f"scene '{name}' has no closed-form medial field; medial and medial_center are NaN")
+        medial = np.full(len(points), np.nan)
+        center = np.full((len(points), 3), np.nan)
+    else:
+        medial = np.asarray(jax.jit(scene.medial)(x), np.float64)
+        finite = np.isfinite(medial)
+        m = np.where(finite, medial, 0.0)
+        # proj_M(x) = x + sign(Φ)·n̂·(M − |Φ|) (docs/algorithms.md §1, eq. 5)
+        center = np.where(finite[:, None], points + (np.sign(sdf) * (m - np.abs(sdf)))[:, None] * unit, np.inf)
+        medial = np.where(finite, medial, cap)
+    return {"sdf": sdf, "closest": closest, "medial": medial, "medial_center": center, "bdf": bdf}
+
+
+def run(args) -> int:
+    # The library (JAX, libigl) is imported here and in the helpers above, not at the top, so that
+    # `dmf --help` and argument errors stay instant.
+    from dmf.inputs import load_points
+    from dmf.geometry.mesh import MESH_SUFFIXES
+
+    if pathlib.Path(args.out).is_dir():
+        raise DmfInputError(f"--out must be an .npz file, got the directory {args.out}")
+    points = load_points(args.points)
+    if args.cap <= 0:
+        raise DmfInputError(f"--cap must be positive, got {args.cap}")
+    src = pathlib.Path(args.source)
+    if src.is_dir():
+        out = model_fields(src, points)
+    elif src.suffix.lower() in MESH_SUFFIXES or src.exists():
+        out = mesh_fields(str(src), points, args.cap)
+    else:
+        out = scene_fields(args.source, points, args.cap)
+    save_npz(args.out, out)
+    print(f"wrote {args.out}: {', '.join(f'{k} {v.shape}' for k, v in out.items())}")
+    return 0

@@ -1,0 +1,114 @@
+"""`dmf proxies MODEL_DIR --spheres K --out S.json [--mesh MESH] [--points N] [--seed S]
+[--selection furthest|random] [--inside exact|learned|none]`
+
+Collision proxies by furthest sphere sampling (paper eq. 12): N points drawn inside the learned solid by
+the emcee interior sampler, each mapped to its medial sphere (centre proj_M(x), radius M(x)) by the model,
+then K spheres picked greedily by normalised separation. S.json holds {"spheres": [[x, y, (z,) r], ...]}
+in mesh coordinates plus metadata. So that the proxies lie inside the shape, each candidate is shrunk to
+r ≤ −Φ(c) before the selection: with the exact Φ of --mesh (default when given) or the learned Φ.
+With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in % of its
+diagonal) and the volume IoU are added.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+
+from dmf.errors import DmfInputError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("proxies", help="sphere collision proxies of a trained medial field (furthest sphere sampling)",
+                       description=__doc__)
+    p.add_argument("model", metavar="MODEL_DIR", help="trained model directory (dmf train)")
+    p.add_argument("--spheres", type=int, required=True, metavar="K", help="number of spheres")
+    p.add_argument("--out", required=True, help="output .json")
+    p.add_argument("--mesh", default=None, help="the exact shape (mesh, or PNG for 2D): inside constraint and error")
+    p.add_argument("--points", type=int, default=8192, metavar="N", help="interior sample points (default 8192)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--selection", choices=("furthest", "random"), default="furthest")
+    p.add_argument("--inside", choices=("exact", "learned", "none"), default=None,
+                   help="shrink spheres to lie inside the exact (needs --mesh) or learned Φ (default: exact "
+                        "with --mesh, else learned)")
+    p.add_argument("--epsilon", type=float, default=None,
+                   help="ε of eq. 12 in normalised units (default 0.3, proxies.SEPARATION_EPSILON)")
+    p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    # The library (JAX, libigl) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
+    import jax.numpy as jnp  # noqa: F401  (imports jax before the first field call)
+
+    from dmf import __version__
+    from dmf.apps import proxies
+    from dmf.atomic import save_json
+    from dmf.geometry import load_geometry
+    from dmf.model.model_io import load_model, load_normalization
+
+    if not str(args.out).lower().endswith(".json"):
+        raise DmfInputError(f"--out must be a .json file, got {args.out}")
+    if args.spheres < 1:
+        raise DmfInputError(f"--spheres must be at least 1, got {args.spheres}")
+    if args.points < max(2 * args.spheres, 128):
+        raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
+    if args.epsilon is not None and not args.epsilon >= 0:
+        raise DmfInputError(f"--epsilon must be non-negative, got {args.epsilon}")
+    if args.eval_points < 1000:
+        raise DmfInputError(f"--eval-points must be at least 1000, got {args.eval_points}")
+    inside = args.inside or ("exact" if args.mesh else "learned")
+    if inside == "exact" and not args.mesh:
+        raise DmfInputError("--inside exact needs --mesh")
+
+    params, config = load_model(args.model)
+    norm = load_normalization(config)
+    dim = int(config.get("dim", config.get("network", {}).get("dim", 3)))
+    shape = None
+    if args.mesh:
+        # Checked on the name, before loading: a silhouette for a 3D model (or a mesh for a 2D one) is a mix-up.
+        if (pathlib.Path(args.mesh).suffix.lower() == ".png") != (dim == 2):
+            wanted = "a PNG silhouette" if dim == 2 else "a triangle mesh (.obj .ply .stl .off), not a PNG,"
+            raise DmfInputError(f"a {dim}D model needs {wanted} for --mesh, got {args.mesh}")
+        shape = load_geometry(args.mesh, normalization=norm)
+        shape_lo, shape_hi = shape.bounds(0.0)
+    sdf_fn, net_field = proxies.network_functions(params)
+    if shape is not None:
+        margin = 0.05 * float(np.max(shape_hi - shape_lo))
+        lo, hi = shape_lo - margin, shape_hi + margin
+    else:
+        # The median-vertex centre and unit largest extent put every shape inside [-1, 1]^d.
+        lo, hi = -np.ones(dim), np.ones(dim)
+
+    print(f"dmf proxies: sampling {args.points} interior points (emcee)", file=sys.stderr)
+    points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
+    centers, radii = proxies.learned_candidates(net_field, params, points.astype(np.float32))
+    inside_fn = {"exact": shape.signed_distance if shape else None, "learned": sdf_fn, "none": None}[inside]
+    epsilon = proxies.SEPARATION_EPSILON if args.epsilon is None else float(args.epsilon)
+    spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn,
+                                     epsilon=epsilon)
+
+    result = {
+        "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
+                                  axis=1).tolist(),
+        "model": str(pathlib.Path(args.model).resolve()),
+        "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
+        "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
+        "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside],
+        "units": "mesh", "dmf_version": __version__,
+    }
+    if shape is not None:
+        q, diag = proxies.evaluation_points(shape_lo, shape_hi, args.eval_points, args.seed + 1)
+        phi_exact = shape.signed_distance(q)
+        error = proxies.proxy_error(proxies.union_of_spheres_sdf(spheres.centers, spheres.radii, q), phi_exact, diag)
+        error.update({"mesh": str(args.mesh), "eval_points": int(args.eval_points), "box_pad": proxies.BOX_PAD,
+                      "max_inside_violation_mesh_units":
+                          float(norm.length_to_mesh(max(0.0, float(np.max(spheres.radii + shape.signed_distance(spheres.centers))))))})
+        result["error"] = error
+    save_json(args.out, result)
+    msg = f"dmf proxies: {args.out}: {args.spheres} spheres"
+    if shape is not None:
+        msg += f", MAE {result['error']['mae_percent']:.3f}% of the diagonal, IoU {result['error']['iou']:.3f}"
+    print(msg, file=sys.stderr)
+    return 0

@@ -1,0 +1,73 @@
+"""`dmf render (--model DIR | --scene NAME | --mesh MESH [--grid N]) --tracer T [--res W [H]] [--view AZ EL [DIST]]
+[--max-iterations K] --out FILE.exr [--stats S.json] [--preview P.png] [--shadows]`
+
+Renders a field with one tracer into an EXR (channels R G B A Z P.* N.* trace.iterations trace.hit). Fields
+live in their own coordinates (normalised for models and meshes); Z and P are written in the source's units
+(mesh units for --model and --mesh). The rays are traced in fixed-size jitted chunks, so memory stays bounded
+and a progress bar shows the work; compile and run times are measured separately.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from dmf.errors import DmfInputError
+from dmf.source_options import add_source_arguments, check_tracer_arguments
+
+
+def register(sub) -> None:
+    p = sub.add_parser("render", help="render a model, scene or mesh grid with one tracer into an EXR")
+    add_source_arguments(p)
+    p.add_argument("--res", type=int, nargs="+", default=[512], metavar=("W", "H"), help="resolution (default 512²)")
+    p.add_argument("--view", type=float, nargs="+", default=None, metavar="DEG",
+                   help="orbit view: AZIMUTH ELEVATION [DISTANCE] in degrees (distance in field units; "
+                        "default 30 20 and a distance that frames the bounds)")
+    p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
+    p.add_argument("--shadows", action="store_true", help="trace hard shadow rays towards the light")
+    p.add_argument("--out", required=True, help="output .exr")
+    p.add_argument("--stats", default=None, help="write iteration statistics and timings to this JSON")
+    p.add_argument("--preview", default=None, help="also write a tone-mapped PNG preview")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
+    from dmf.atomic import save_json
+    from dmf.render.exr import write_preview_png, write_render_exr
+    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
+    from dmf.render.tracers import Tracer
+
+    if not str(args.out).lower().endswith(".exr"):
+        raise DmfInputError(f"--out must be an .exr file, got {args.out}")
+    if len(args.res) not in (1, 2) or min(args.res) < 1 or max(args.res) > 16384:
+        raise DmfInputError("--res takes W [H], each between 1 and 16384")
+    width = args.res[0]
+    height = args.res[1] if len(args.res) == 2 else width
+    view = args.view if args.view is not None else [30.0, 20.0]
+    if len(view) not in (2, 3):
+        raise DmfInputError("--view takes AZIMUTH ELEVATION [DISTANCE]")
+    source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
+                               need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
+                               subdivisions=args.grid_subdivisions)
+    if args.tracer == "medial" or args.ao == "mfao":
+        source.field.require("medial")
+    camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
+                                 width, height)
+    check_tracer_arguments(args)
+    tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
+                    max_iterations=int(args.max_iterations), understep=float(args.understep))
+    rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",
+                             desc=f"render {width}x{height} {args.tracer}")
+    images, stats = rendered.images, rendered.stats
+    metadata = render_metadata(source, camera, tracer, args.shadows)
+    write_render_exr(args.out, images, metadata, ao=rendered.ao)
+    if args.preview:
+        write_preview_png(args.preview, images.rgb, images.hit.astype(np.float32))
+    if args.stats:
+        save_json(args.stats, {"stats": stats, **metadata})
+    h = stats["iterations_hit"]["mean"]
+    print(f"dmf: {args.out}: {width}x{height} {args.tracer}, hit {stats['hit_fraction']:.3f}, "
+          f"iterations {stats['iterations_all']['mean']:.2f} (hit {h if h is None else round(h, 2)}), "
+          f"compile {stats['compile_s']:.2f} s, run {stats['run_s']:.2f} s", file=sys.stderr)
+    return 0

@@ -1,0 +1,115 @@
+"""One field interface for every tracer: analytic scenes, trained networks and discrete grids (whose adapter,
+`field_from_grid`, lives with the grids in `dmf.fields.grids`).
+
+A `Field` is a frozen, hashable description made of pure functions of ``(params, x)`` with x of shape
+(..., 3). It is a pytree with no leaves, so it can be passed straight through ``jax.jit`` (it becomes
+static aux data); the arrays it needs travel separately as ``params`` and are traced. Tracers call only
+what they need per step:
+
+- ``sdf(params, x) -> Φ``                                       sphere, relaxed and enhanced tracing
+- ``medial(params, x) -> (Φ, g, M)``                             medial tracing; g is a direction whose
+  normalisation points along ∇Φ (a gradient head or the autodiff gradient), M ≥ 0 may be inf
+- ``bdf(params, x) -> b``                                        backface tracing
+- ``normal(params, x)``                                          autodiff of ``sdf``, once per ray at the end
+
+All functions must be pointwise (each output depends only on its own input point), which is what makes
+``normal`` a gradient of a sum.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+
+from dmf.model import network
+from dmf.errors import DmfInputError
+
+Params = Any
+
+
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class Field:
+    name: str
+    sdf: Callable[[Params, jax.Array], jax.Array]
+    medial: Optional[Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]] = None
+    bdf: Optional[Callable[[Params, jax.Array], jax.Array]] = None
+
+    def sdf_and_grad(self, params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        value, vjp = jax.vjp(lambda p: self.sdf(params, p), x)
+        (grad,) = vjp(jnp.ones_like(value))
+        return value, grad
+
+    def normal(self, params: Params, x: jax.Array) -> jax.Array:
+        """Unit outward normal from the SDF (never from the BDF: outside, ∇b is not the surface normal)."""
+        _, grad = self.sdf_and_grad(params, x)
+        return unit(grad)
+
+    def require(self, what: str) -> None:
+        if getattr(self, what) is None:
+            raise DmfInputError(f"field '{self.name}' provides no {what}; choose another tracer")
+
+
+def unit(v: jax.Array) -> jax.Array:
+    """v/‖v‖, and 0 (not NaN) where v is 0; safe under autodiff."""
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    safe = jnp.where(sq > 1e-30, sq, 1.0)
+    return jnp.where(sq > 1e-30, v * jax.lax.rsqrt(safe), 0.0)
+
+
+def _autodiff_medial(sdf_fn: Callable, medial_fn: Callable) -> Callable:
+    """(Φ, ∇Φ, M) for fields whose medial function returns only M."""
+
+    def medial(params, x):
+        value, vjp = jax.vjp(lambda p: sdf_fn(params, p), x)
+        (grad,) = vjp(jnp.ones_like(value))
+        return value, grad, medial_fn(params, x)
+
+    return medial
+
+
+# ---- adapters ----------------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def field_from_scene(scene) -> Field:
+    """An analytic `dmf.geometry.scenes.Scene`. params are unused (pass None or ()); cached so that the same scene
+    gives the same (equal, hashable) Field and jit does not retrace."""
+    sdf = lambda params, x: scene.sdf(x)  # noqa: E731
+    bdf = None if getattr(scene, "bdf", None) is None else (lambda params, x: scene.bdf(x))
+    medial = None
+    if getattr(scene, "medial", None) is not None:
+        medial = _autodiff_medial(sdf, lambda params, x: scene.medial(x))
+    return Field(name=f"scene:{scene.name}", sdf=sdf, medial=medial, bdf=bdf)
+
+
+def field_from_functions(name: str, sdf: Callable, bdf: Callable | None = None,
+                         medial: Callable | None = None) -> Field:
+    """A field from plain functions of x (params unused). `medial(x)` returns M only; the centre
+    direction comes from ∇Φ by autodiff."""
+    sdf_p = lambda params, x: sdf(x)  # noqa: E731
+    bdf_p = None if bdf is None else (lambda params, x: bdf(x))
+    med_p = None if medial is None else _autodiff_medial(sdf_p, lambda params, x: medial(x))
+    return Field(name=name, sdf=sdf_p, medial=med_p, bdf=bdf_p)
+
+
+def _network_sdf(params, x):
+    return network.apply(params, x).sdf
+
+
+def _network_medial(params, x):
+    out = network.apply(params, x)
+    # One network evaluation gives Φ, the gradient head and both medial heads: the medial step costs one
+    # iteration, like a sphere-tracing step.
+    return out.sdf, out.grad, network.signed_medial(out)
+
+
+NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial)
+
+
+def field_from_network() -> Field:
+    """A trained `dmf.model.network` model; params are the network params. Coordinates are normalised (the
+    largest extent of the shape is 1, centred at the median vertex)."""
+    return NETWORK_FIELD

@@ -1,0 +1,351 @@
+"""Discrete SDF and BDF grids: sampling from a mesh, trilinear lookup in JAX, and the BDF correction.
+
+A grid is a `Grid` of arrays (a NamedTuple, hence a pytree), so it is traced and jitted as data:
+
+    Grid(sdf=(n, n, n) float32, lo=(3,), hi=(3,), bdf=(n, n, n) float32 or None, bdf_sdf=(n, n, n, 2) or None)
+
+Values are samples at the n³ cell corners x_ijk = lo + (i, j, k)·h with h = (hi − lo)/(n − 1).
+
+The conservative BDF correction (`correct_bdf`)
+-----------------------------------------------
+The true BDF b is discontinuous across face planes, so trilinear interpolation of exact corner samples
+can exceed b inside a cell and let a step skip the surface. A trilinear interpolant is a convex
+combination of its 8 corners, so it is ≤ m_C inside cell C whenever every corner value is ≤ m_C. We
+therefore give each corner the minimum of m_C over its incident cells, with m_C a *provable* lower bound
+of b over C:
+
+    S_C = {faces T : some p ∈ C is on T's inner side},  i.e.  n_T·(c − q_T) ≤ (h/2)·‖n_T‖₁
+    m_C = min_{T ∈ S_C} dist(c, T) − r_C            (c the cell centre, r_C = ‖h‖/2 the half diagonal)
+
+Proof: for p ∈ C outside the solid, every face backfacing from p is in S_C, and dist(p, T) ≥ dist(c, T)
+− ‖p − c‖ ≥ dist(c, T) − r_C. This is applied to cells provably outside the solid by at least
+τ = 3·r_C (exact Φ(c) ≥ τ, Φ being 1-Lipschitz).
+
+The other cells (the band near the surface and the interior) keep the discrete SDF values, because
+inside the solid b = Φ and because the silhouette and normals must be those of the discrete SDF: any cell
+whose SDF corners change sign contains the true surface, so its corners have |Φ| ≤ 2·r_C and every cell
+incident to them has Φ(c) < 3·r_C, i.e. lies in the band. Such corners therefore keep exactly their SDF
+value, and the zero set of the corrected BDF interpolant equals that of the discrete SDF interpolant.
+Corners shared by a band cell and an outside cell take min(SDF, m_C) ≥ τ − r_C > 0, which keeps
+their sign. `tests/test_grids.py` checks both halves on a posed mesh against the brute-force BDF.
+"""
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from dmf.chunking import map_chunked, power_of_two_chunk
+from dmf.errors import DmfInputError
+from dmf.geometry.exact import backface_min, point_triangle_sqdist
+from dmf.fields.field import Field
+
+RELAXED_SEARCH_CHUNK = 1 << 14  # cell centres per call of `backface_min`
+
+
+class Grid(NamedTuple):
+    """Corner samples of one grid; the params of `field_from_grid`.
+
+    A field reads sdf, lo, hi and, for kind 'bdf', bdf_sdf (or bdf and sdf when not stacked). bdf_raw and
+    bdf_raw_band are read by no field: they are the uncorrected variants that measure what the correction
+    costs, and `with_bdf` makes a field's params of either."""
+
+    sdf: jax.Array  # (n, n, n) float32 Φ
+    lo: jax.Array  # (3,) float32, the corner x_000
+    hi: jax.Array  # (3,) float32, the corner x_(n-1)(n-1)(n-1)
+    bdf: Optional[jax.Array] = None  # (n, n, n) float32 b, corrected or raw
+    bdf_sdf: Optional[jax.Array] = None  # (n, n, n, 2) float32 [b, Φ], see `with_stacked_bdf`
+    bdf_raw: Optional[jax.Array] = None  # (n, n, n) float32 exact samples of b
+    bdf_raw_band: Optional[jax.Array] = None  # bdf_raw outside the correction's band, the SDF in it
+
+
+# ---- lookup -----------------------------------------------------------------------------------------
+
+def trilinear(values: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> jax.Array:
+    """Trilinear interpolation of corner samples `values` (n, n, n[, C]) at x (..., 3), clamped to the box.
+
+    With a trailing channel axis the result is (..., C): one index computation and one gather of C
+    contiguous floats per corner serve every channel."""
+    # Explicit broadcasting: this runs on a single point (3,) under vmap and on batches (..., 3).
+    n = jnp.broadcast_to(jnp.array(values.shape[:3], dtype=jnp.float32), x.shape)
+    lo, hi = jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape)
+    u = (x - lo) / (hi - lo) * (n - 1.0)
+    u = jnp.clip(u, 0.0, n - 1.0)
+    i0 = jnp.clip(jnp.floor(u), 0.0, n - 2.0)
+    f = u - i0
+    i = i0.astype(jnp.int32)
+    ix, iy, iz = i[..., 0], i[..., 1], i[..., 2]
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    if values.ndim == 4:
+        fx, fy, fz = fx[..., None], fy[..., None], fz[..., None]
+
+    def corner(dx, dy, dz):
+        return values[ix + dx, iy + dy, iz + dz]
+
+    c00 = corner(0, 0, 0) * (1 - fx) + corner(1, 0, 0) * fx
+    c10 = corner(0, 1, 0) * (1 - fx) + corner(1, 1, 0) * fx
+    c01 = corner(0, 0, 1) * (1 - fx) + corner(1, 0, 1) * fx
+    c11 = corner(0, 1, 1) * (1 - fx) + corner(1, 1, 1) * fx
+    c0 = c00 * (1 - fy) + c10 * fy
+    c1 = c01 * (1 - fy) + c11 * fy
+    return c0 * (1 - fz) + c1 * fz
+
+
+def _outside_box_bound(values, lo, hi, x):
+    """Inside the box: trilinear. Outside: sqrt(d² + v(c)²), c the closest box point, d = ‖x − c‖.
+
+    For a solid inside the (convex) box, (x − c)·(q − c) ≤ 0 for every solid point q, hence
+    ‖x − q‖² ≥ d² + ‖c − q‖² and the bound never oversteps (given a conservative v(c) ≥ 0)."""
+    c = jnp.clip(x, jnp.broadcast_to(lo, x.shape), jnp.broadcast_to(hi, x.shape))
+    v = trilinear(values, lo, hi, c)
+    return _lift_outside(x, c, v, v)
+
+
+def _lift_outside(x, c, v, inside_value):
+    """inside_value where x is in the box (x = c), else the bound sqrt(‖x − c‖² + v²) of `_outside_box_bound`."""
+    d2 = jnp.sum((x - c) ** 2, axis=-1)
+    outside = d2 > 0
+    r = jnp.sqrt(jnp.where(outside, d2 + v * v, 1.0))
+    return jnp.where(outside, r, inside_value)
+
+
+def grid_sdf(params: Grid, x: jax.Array) -> jax.Array:
+    return _outside_box_bound(params.sdf, params.lo, params.hi, x)
+
+
+def stacked_bdf_sdf(grid: Grid) -> jax.Array:
+    """The (n, n, n, 2) array [b, Φ] that `grid_bdf` reads (stored by `with_stacked_bdf`)."""
+    return grid.bdf_sdf if grid.bdf_sdf is not None else jnp.stack([grid.bdf, grid.sdf], axis=-1)
+
+
+def with_stacked_bdf(grid: Grid) -> Grid:
+    """The grid plus its stacked [b, Φ] corners, so that the BDF lookup is one gather per corner."""
+    return grid._replace(bdf_sdf=stacked_bdf_sdf(grid))
+
+
+def with_bdf(grid: Grid, bdf: jax.Array) -> Grid:
+    """The params of a BDF field with `bdf` (e.g. grid.bdf_raw) as its b: only the arrays the field reads."""
+    return with_stacked_bdf(Grid(sdf=grid.sdf, lo=grid.lo, hi=grid.hi, bdf=bdf))
+
+
+def grid_bdf(params: Grid, x: jax.Array) -> jax.Array:
+    # Outside the box b ≥ Φ, so the SDF bound is safe there and the BDF grid is only read inside. Both
+    # are needed at the same clamped point c, so one trilinear lookup of the stacked [b, Φ] serves both
+    # (two separate lookups made every BDF step cost about two SDF steps).
+    lo, hi = jnp.broadcast_to(params.lo, x.shape), jnp.broadcast_to(params.hi, x.shape)
+    c = jnp.clip(x, lo, hi)
+    both = trilinear(stacked_bdf_sdf(params), params.lo, params.hi, c)
+    return _lift_outside(x, c, both[..., 1], both[..., 0])
+
+
+@functools.lru_cache(maxsize=None)
+def field_from_grid(kind: str = "sdf") -> Field:
+    """A discrete field; params are a `Grid`, so a grid is traced and jitted as data.
+    kind='sdf' provides only Φ; kind='bdf' adds b from the (corrected or raw) BDF grid stored in params.
+    Cached, so that equal calls give the same static field."""
+    if kind not in ("sdf", "bdf"):
+        raise DmfInputError(f"grid kind must be 'sdf' or 'bdf', got {kind!r}")
+    return Field(name=f"grid:{kind}", sdf=grid_sdf, bdf=grid_bdf if kind == "bdf" else None)
+
+
+# ---- sampling from a mesh ----------------------------------------------------------------------------
+
+def cubic_bounds(mesh, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """A cube around the mesh with `pad` of its largest extent on every side (cubic cells)."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    lo, hi = v.min(0), v.max(0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2 * (1 + 2 * pad)
+    return centre - half, centre + half
+
+
+def grid_points(n: int, lo, hi) -> np.ndarray:
+    axes = [np.linspace(lo[k], hi[k], n) for k in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: bool = True) -> tuple[Grid, dict]:
+    """SDF (and raw BDF, as grid.bdf) samples at the n³ corners from a `dmf.geometry.exact.ExactMesh`; returns
+    (grid, timings)."""
+    if n < 4:
+        raise DmfInputError(f"grid resolution must be at least 4, got {n}")
+    lo, hi = cubic_bounds(exact.mesh, pad) if bounds is None else (np.asarray(bounds[0]), np.asarray(bounds[1]))
+    pts = grid_points(n, lo, hi).reshape(-1, 3)
+    t0 = time.perf_counter()
+    sdf = exact.signed_distance(pts)[0]
+    timings = {"sdf_s": time.perf_counter() - t0}
+    grid = Grid(sdf=jnp.asarray(sdf.reshape(n, n, n), jnp.float32),
+                lo=jnp.asarray(lo, jnp.float32), hi=jnp.asarray(hi, jnp.float32))
+    if raw_bdf:
+        t0 = time.perf_counter()
+        bdf = exact.backface_distance(pts)
+        timings["raw_bdf_s"] = time.perf_counter() - t0
+        grid = grid._replace(bdf=jnp.asarray(bdf.reshape(n, n, n), jnp.float32))
+    return grid, timings
+
+
+# ---- the conservative correction ---------------------------------------------------------------------
+
+def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress: bool = False) -> np.ndarray:
+    """min_{T ∈ S_C} dist(c, T) for axis-aligned cells with centres (P, 3) and half edge lengths (3,).
+
+    S_C = faces with n̂·(c − a) ≤ (h/2)·‖n̂‖₁ (some point of the cell is on the inner side). The face search
+    runs in float32 in the unit frame of `dmf.geometry.exact.ExactMesh`, with a slack margin of 1e-5 of the size so
+    rounding can only add faces; the winning face is then re-measured in float64."""
+    table = exact.backface_table()
+    n = np.asarray(table[:, 9:12], np.float64)  # unnormalised normals in the unit frame
+    hs = np.asarray(half_size, np.float64) * exact.frame_scale
+    slack = np.abs(n) @ hs + 1e-5 * np.linalg.norm(n, axis=1)
+    slack_j = jnp.asarray(slack, jnp.float32)
+    P = np.asarray(centres, np.float64)
+    Q = ((P - exact.frame_center) * exact.frame_scale).astype(np.float32)
+    bar = (lambda starts: tqdm(starts, desc="bdf correction", unit="chunk", leave=False)) if progress else None
+    chunk = power_of_two_chunk(len(Q), RELAXED_SEARCH_CHUNK)
+    best = map_chunked(lambda q: backface_min(q, table, slack_j)[1], Q, chunk, pad="zero", progress=bar).astype(np.int64)
+    out = np.full(len(P), np.inf)
+    found = best >= 0
+    if found.any():
+        tri = exact.V[exact.F[best[found]]]
+        out[found] = np.sqrt(point_triangle_sqdist(P[found], tri))
+    return out
+
+
+def _scatter_to_corners(per_offset, reduce, fill):
+    """Corner array n³ from per-cell arrays (n−1)³, one per corner offset (dx, dy, dz) ∈ {0,1}³ (a dict), each
+    combined into the corners it touches with `reduce` (np.minimum or np.maximum)."""
+    m = next(iter(per_offset.values())).shape[0] + 1
+    out = np.full((m, m, m), fill)
+    for (dx, dy, dz), cell_values in per_offset.items():
+        view = out[dx:dx + m - 1, dy:dy + m - 1, dz:dz + m - 1]
+        reduce(view, cell_values, out=view)
+    return out
+
+
+def _gather_corners(values):
+    """The 8 corner values of every cell: {(dx, dy, dz): (n−1)³}."""
+    m = values.shape[0] - 1
+    return {(dx, dy, dz): values[dx:dx + m, dy:dy + m, dz:dz + m]
+            for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)}
+
+
+OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
+    """Replace grid.bdf by the conservative corrected BDF (and, given grid.bdf_raw, set grid.bdf_raw_band);
+    returns (grid, info). A stacked bdf_sdf of the input is dropped with the BDF it stacked.
+
+    Each outside cell C is split into k³ sub-cells S (k = `subdivisions`), each with a proven lower bound
+    m_S = min_{T ∈ S_S} dist(c_S, T) − r_S of b over S (module docstring). The trilinear interpolant is
+    multilinear, so on each sub-box it is at most its value at one of the sub-box's corners: the interpolant
+    stays ≤ b on C iff at each of the (k+1)³ sub-lattice points q of C, interp(q) ≤ μ_q = min of m_S over the
+    sub-cells S ∋ q. The corners start at the constraint of the lattice points they coincide with (the
+    sub-cells touching them), then each cell whose interpolant still exceeds some μ_q by δ lowers its 8
+    corners by δ (a convex combination drops by exactly δ); lowering never breaks another cell's
+    constraints, so one pass satisfies all of them. k = 1 is the plain rule: every corner ≤ min over its
+    cells of the whole-cell bound."""
+    t0 = time.perf_counter()
+    k = int(subdivisions)
+    if k < 1:
+        raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
+    sdf = np.asarray(grid.sdf, np.float64)
+    n = sdf.shape[0]
+    m = n - 1
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    h = (hi - lo) / (n - 1)
+    r_cell = 0.5 * float(np.linalg.norm(h))
+    centres = grid_points(m, lo + h / 2, hi - h / 2).reshape(-1, 3)
+    phi_c = exact.signed_distance(centres)[0]
+    tau = 3.0 * r_cell * (1 + 1e-3)
+    outside = phi_c >= tau
+    t1 = time.perf_counter()
+    # m_S for every sub-cell of every outside cell: (cells, k, k, k); relaxed ≥ |Φ| already, so no max with Φ.
+    sub_h = h / k
+    r_sub = 0.5 * float(np.linalg.norm(sub_h))
+    grid_k = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    offsets = (grid_k + 0.5) * sub_h - h / 2
+    out_idx = np.nonzero(outside)[0]
+    m_sub = np.full((len(out_idx), k, k, k), np.inf)
+    if len(out_idx):
+        sub = (centres[out_idx][:, None, :] + offsets[None]).reshape(-1, 3)
+        relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress)
+        # 1e-5 of the size covers float32 face selection among near-ties (the winner is re-measured in float64).
+        m_sub = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(out_idx), k, k, k)
+    t2 = time.perf_counter()
+    # μ_q at the (k+1)³ sub-lattice points: min over the (up to 8) sub-cells containing q.
+    padded = np.full((len(out_idx), k + 2, k + 2, k + 2), np.inf)
+    padded[:, 1:-1, 1:-1, 1:-1] = m_sub
+    mu = np.full((len(out_idx), k + 1, k + 1, k + 1), np.inf)
+    for dx, dy, dz in OFFSETS:
+        np.minimum(mu, padded[:, dx:dx + k + 1, dy:dy + k + 1, dz:dz + k + 1], out=mu)
+
+    def cell_field(values_outside, fill):
+        full = np.full(m ** 3, fill)
+        full[out_idx] = values_outside
+        return full.reshape(m, m, m)
+
+    # Start: each corner at the constraint of the lattice point it is, over its incident outside cells.
+    start = _scatter_to_corners({o: cell_field(mu[:, o[0] * k, o[1] * k, o[2] * k], np.inf) for o in OFFSETS},
+                                np.minimum, np.inf)
+    band_cell = cell_field(np.ones(len(out_idx)), 0.0)  # 1 on outside cells, 0 on band/interior cells
+    touches_band = _scatter_to_corners({o: band_cell for o in OFFSETS}, np.minimum, 1.0) == 0.0
+    values = np.where(touches_band, np.minimum(sdf, start), start)
+    # One lowering pass: δ_C = max_q (interp(q) − μ_q) over C's lattice, and each corner drops by its cells' max δ.
+    corners = {o: v.reshape(-1)[out_idx] for o, v in _gather_corners(values).items()}
+    delta = np.zeros(len(out_idx))
+    frac = np.arange(k + 1) / k
+    for a in range(k + 1):
+        for b in range(k + 1):
+            for c in range(k + 1):
+                w = {o: (frac[a] if o[0] else 1 - frac[a]) * (frac[b] if o[1] else 1 - frac[b])
+                     * (frac[c] if o[2] else 1 - frac[c]) for o in OFFSETS}
+                interp = sum(w[o] * corners[o] for o in OFFSETS if w[o] > 0)
+                np.maximum(delta, interp - mu[:, a, b, c], out=delta)
+    lowering = _scatter_to_corners({o: cell_field(delta, 0.0) for o in OFFSETS}, np.maximum, 0.0)
+    corrected = values - lowering
+    # Keep the sign of outside corners: where lowering reached 0, fall back to the whole-cell rule for the
+    # cells around those corners (corner ≤ min over its cells of m_C = min_S m_S > 0), which is safe by the
+    # convex-combination argument and only lowers the other corners of those cells.
+    m_cell = cell_field(m_sub.reshape(len(out_idx), -1).min(axis=1), np.inf)
+    whole_cell = _scatter_to_corners({o: m_cell for o in OFFSETS}, np.minimum, np.inf)
+    flagged = (sdf > 0) & (corrected <= 0)
+    n_flagged = int(flagged.sum())
+    if n_flagged:
+        flag_cell = np.zeros((m, m, m), bool)
+        for dx, dy, dz in OFFSETS:
+            flag_cell |= flagged[dx:dx + m, dy:dy + m, dz:dz + m]
+        flag_cell &= np.isfinite(m_cell)
+        cap = _scatter_to_corners({o: np.where(flag_cell, m_cell, np.inf) for o in OFFSETS}, np.minimum, np.inf)
+        corrected = np.where(flagged, whole_cell, np.minimum(corrected, cap))
+    out = grid._replace(bdf=jnp.asarray(corrected, jnp.float32), bdf_sdf=None)
+    if grid.bdf_raw is not None:
+        # For measuring what the correction costs: exact samples outside the band, the SDF in it (same surface,
+        # but not conservative).
+        raw_band = np.where(touches_band, sdf, np.asarray(grid.bdf_raw, np.float64))
+        out = out._replace(bdf_raw_band=jnp.asarray(raw_band, jnp.float32))
+    info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
+            "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
+            "cell_radius": r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),
+            "sign_fixups": n_flagged}
+    return out, info
+
+
+def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
+               subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
+    """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band)."""
+    t0 = time.perf_counter()
+    grid, info = sample_mesh_grids(exact, n, pad=pad, raw_bdf=raw_bdf)
+    if raw_bdf:
+        grid = grid._replace(bdf_raw=grid.bdf)
+    if correct:
+        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress)
+        info.update(cinfo)
+    if grid.bdf is not None:
+        grid = with_stacked_bdf(grid)
+    info["total_s"] = time.perf_counter() - t0
+    return grid, info
+

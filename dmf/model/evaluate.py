@@ -1,0 +1,146 @@
+"""Metrics of a trained medial field against the exact ground truth (all lengths in normalised units).
+
+- sdf_mae_near: mean |Φ − Φ*| over points within 0.05 of the surface (surface + noise, filtered by Φ*);
+  sdf_mae_uniform: the same over uniform points in the box padded by 0.1.
+- medial_mae_inner: mean |M − M*| over those points inside (Φ* < 0); medial_median_outer: the median
+  |M − M*| outside, where M* is finite and below the network's exterior cap. M is the network's own
+  where(Φ < 0, M⁻, M⁺).
+- maximality_violation: the fraction of points with M < |Φ| − 1e-3 (network's Φ and M).
+- orthogonality_rms: RMS of the cosine between ∇M and ∇Φ (0 when M is constant along the spokes).
+- chamfer: between the scikit-image marching-cubes mesh of Φ (contours in 2D) and the input surface:
+  the mean of the two one-sided mean closest-point distances.
+"""
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+from skimage import measure
+
+from dmf.model import network
+from dmf.chunking import map_chunked
+
+NEAR_BAND = 0.05
+VIOLATION_TOLERANCE = 1e-3
+
+
+def field_values(params, x: np.ndarray) -> dict[str, np.ndarray]:
+    """Φ, ∇Φ, M, ∇M and the heads at points (numpy in, numpy out)."""
+    @jax.jit
+    def fn(p):
+        phi, grad = network.sdf_and_gradient(params, p)
+        m, grad_m = network.medial_gradient(params, p)
+        out = network.apply(params, p)
+        return {"sdf": phi, "grad_sdf": grad, "medial": m, "grad_medial": grad_m,
+                "medial_inner": out.medial_inner, "medial_outer": out.medial_outer, "grad_head": out.grad}
+    return map_chunked(fn, x, 16384)
+
+
+def _sdf_grid(params, lo, hi, resolution: int):
+    dim = lo.shape[0]
+    axes = [np.linspace(lo[k], hi[k], resolution) for k in range(dim)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    fn = jax.jit(lambda p: network.apply(params, p).sdf)
+    values = map_chunked(fn, grid, 65536).reshape((resolution,) * dim)
+    spacing = (hi - lo) / (resolution - 1)
+    return values, spacing
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    da = cKDTree(b).query(a)[0]
+    db = cKDTree(a).query(b)[0]
+    return float(0.5 * (da.mean() + db.mean()))
+
+
+def reconstruction_chamfer(params, geometry, resolution: int, n: int, seed: int) -> float:
+    """Chamfer distance between the zero set of Φ (marching cubes / contours) and the input surface."""
+    lo, hi = geometry.bounds(0.05)
+    values, spacing = _sdf_grid(params, np.asarray(lo), np.asarray(hi), resolution)
+    if not (values.min() < 0 < values.max()):
+        return float("inf")
+    target, _ = geometry.sample_surface(n, seed)
+    if geometry.dim == 3:
+        verts, faces, _, _ = measure.marching_cubes(values, 0.0, spacing=tuple(spacing))
+        verts = verts + np.asarray(lo)
+        recon = trimesh.Trimesh(verts, faces, process=False)
+        pts = trimesh.sample.sample_surface(recon, n, seed=seed)[0]
+    else:
+        contours = measure.find_contours(values, 0.0)
+        pts = np.concatenate(contours) * spacing + np.asarray(lo)
+    return _chamfer(np.asarray(pts), np.asarray(target))
+
+
+def ground_truth(geometry, n_points: int = 20000, seed: int = 1) -> dict:
+    """The evaluation points (near-surface, then uniform in the box padded by 0.1) and their exact Φ and M."""
+    rng = np.random.default_rng(seed)
+    dim = geometry.dim
+    surface, _ = geometry.sample_surface(n_points, seed)
+    near = surface + rng.uniform(-1.0, 1.0, (n_points, 1)) * NEAR_BAND * rng.standard_normal((n_points, dim)) / np.sqrt(dim)
+    near_sdf = geometry.signed_distance(near)
+    keep = np.abs(near_sdf) < NEAR_BAND
+    near, near_sdf = near[keep], near_sdf[keep]
+    lo, hi = geometry.bounds(0.1)
+    uniform = rng.uniform(lo, hi, (n_points, dim))
+    uniform_sdf = geometry.signed_distance(uniform)
+    points = np.concatenate([near, uniform])
+    t_gt = time.perf_counter()
+    m_true, _ = geometry.medial_field(points, cap=np.inf)
+    return {"points": points, "sdf": np.concatenate([near_sdf, uniform_sdf]), "medial": m_true,
+            "n_near": np.asarray(near.shape[0]), "medial_s": np.asarray(time.perf_counter() - t_gt)}
+
+
+def field_metrics(params, truth: dict) -> dict:
+    """The metrics of the module docstring but the chamfer, against `ground_truth`'s arrays."""
+    cap = float(params["constants"]["exterior_cap"])
+    points, sdf_true, m_true = truth["points"], truth["sdf"], truth["medial"]
+    n_near = int(truth["n_near"])
+    t_net = time.perf_counter()
+    f = field_values(params, points)
+    t_net = time.perf_counter() - t_net
+    err_sdf = np.abs(f["sdf"] - sdf_true)
+    inside = sdf_true < 0
+    finite = np.isfinite(m_true) & (m_true < cap)
+    err_m = np.abs(f["medial"] - np.where(finite, m_true, 0.0))
+    inner = inside & finite
+    outer = ~inside & finite
+    cos = np.sum(f["grad_medial"] * f["grad_sdf"], axis=-1) / np.maximum(
+        np.linalg.norm(f["grad_medial"], axis=-1) * np.linalg.norm(f["grad_sdf"], axis=-1), 1e-12)
+    off_surface = np.abs(sdf_true) > 1e-3
+    return {
+        "sdf_mae_near": float(err_sdf[:n_near].mean()),
+        "sdf_mae_uniform": float(err_sdf[n_near:].mean()),
+        "medial_mae_inner": float(err_m[inner].mean()) if inner.any() else float("nan"),
+        "medial_median_outer": float(np.median(err_m[outer])) if outer.any() else float("nan"),
+        "maximality_violation": float(np.mean(f["medial"] < np.abs(f["sdf"]) - VIOLATION_TOLERANCE)),
+        "orthogonality_rms": float(np.sqrt(np.mean(cos[off_surface] ** 2))),
+        "eikonal_mae": float(np.mean(np.abs(np.linalg.norm(f["grad_sdf"], axis=-1) - 1.0))),
+        "counts": {"near": n_near, "uniform": int(points.shape[0] - n_near), "inner": int(inner.sum()),
+                   "outer_finite": int(outer.sum()), "outer_unbounded": int((~inside & ~finite).sum())},
+        "exterior_cap": cap,
+        "network_eval_s": t_net,
+        "network_points_per_s": points.shape[0] / max(t_net, 1e-9),
+    }
+
+
+def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution: int | None = None) -> dict:
+    """Every metric of the module docstring, with timings."""
+    t0 = time.perf_counter()
+    truth = ground_truth(geometry, n_points, seed)
+    metrics = field_metrics(params, truth)
+    t_net = metrics.pop("network_eval_s")
+    rate = metrics.pop("network_points_per_s")
+    t_ch = time.perf_counter()
+    metrics["chamfer"] = reconstruction_chamfer(
+        params, geometry, resolution or (128 if geometry.dim == 3 else 512), n=min(n_points, 50000), seed=seed)
+    t_ch = time.perf_counter() - t_ch
+    metrics["timings"] = {
+        "ground_truth_medial_s": round(float(truth["medial_s"]), 3),
+        "network_eval_s": round(t_net, 3),
+        "network_points_per_s": round(rate, 1),
+        "chamfer_s": round(t_ch, 3),
+        "total_s": round(time.perf_counter() - t0, 3),
+    }
+    return metrics

@@ -1,0 +1,117 @@
+"""Training configuration: TrainConfig and the named presets."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from dmf.errors import DmfInputError, reject_unknown_keys
+from dmf.model.losses import LossWeights
+from dmf.model.network import NetworkConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    network: NetworkConfig
+    weights: LossWeights
+    steps: int = 1000  # main-phase steps
+    lbfgs_steps: int = 0  # final jaxopt.LBFGS iterations on one fixed batch
+    solver: str = "armijo"  # armijo | polyak | gd
+    learning_rate: float = 1e-2  # max_stepsize (armijo, polyak) or stepsize (gd)
+    momentum: float = 0.9
+    surface_batch: int = 2048
+    volume_batch: int = 2048
+    medial_batch: int = 1024
+    curvature_batch: int = 0  # 0: the curvature term is skipped
+    lbfgs_batch_scale: int = 4  # the LBFGS batch is this many times the step batch
+    lbfgs_rotate: int = 100  # LBFGS iterations per fixed batch; then a new batch and a fresh LBFGS state
+    pool_surface: int = 200_000
+    pool_volume: int = 200_000
+    pool_medial: int = 50_000
+    noise_sigmas: tuple[float, ...] = (0.5,)  # volume samples: surface + N(0, σ²), σ cycling over these
+    uniform_fraction: float = 0.0  # share of the volume pool drawn uniformly in the padded box
+    medial_sigmas: tuple[float, ...] = (0.02, 0.1)
+    medial_uniform_fraction: float = 0.2
+    box_pad: float = 0.1
+    # Exterior M targets above this are trained as this value (None: the network's exterior cap). The
+    # unbounded spokes sit at the cap, and a smaller jump between finite and capped targets costs the
+    # network less smoothing error on the finite side (bunny_20k measurements in BUILD_NOTES).
+    outer_target_clip: float | None = None
+    checkpoint_every: int = 200
+    log_every: int = 10
+    time_budget_s: float | None = None  # wall seconds for the loop (pools and compile included); None: no limit
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["network"] = self.network.as_dict()
+        d["weights"] = self.weights.as_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        """The inverse of as_dict (JSON lists back to tuples); missing keys take their defaults, unknown keys
+        (here or in the network and weights) are a DmfInputError."""
+        reject_unknown_keys("train config", d, [f.name for f in dataclasses.fields(cls)])
+        d = dict(d)
+        d["network"] = NetworkConfig.from_dict(d["network"])
+        d["weights"] = LossWeights.from_dict(d["weights"])
+        for k in ("noise_sigmas", "medial_sigmas"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def preset(name: str, dim: int = 3) -> TrainConfig:
+    """The named preset for a d-dimensional source.
+
+    quick: a tiny net for tests and demos (a few thousand params).
+    default: the CPU quality preset — exact volume-SDF supervision and direct M supervision from the exact
+      medial field, pools precomputed once, ArmijoSGD with momentum then LBFGS.
+    paper: the release's architecture and loss weights (self-supervised medial terms, no M supervision).
+    """
+    if name == "quick":
+        return TrainConfig(
+            network=NetworkConfig(dim=dim, fourier_features=8, fourier_sigma=2.0, fourier_amplitude=1.0,
+                                  width=32, depth=2, head_width=16, head_depth=1),
+            weights=LossWeights(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0,
+                                inscription=50.0, curvature=0.0),
+            # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
+            # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
+            solver="armijo", learning_rate=1e-2,
+            steps=100, surface_batch=256, volume_batch=256, medial_batch=128,
+            pool_surface=4096, pool_volume=4096, pool_medial=1024,
+            noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=25,
+        )
+    if name == "default":
+        # Exact-geometry supervision (volume SDF from the exact SDF, M from the exact medial field), pools
+        # precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50 iterations: per
+        # iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k (BUILD_NOTES).
+        # M⁺ is supervised in log space with its targets clipped at 1, and the SDF batches are half the
+        # medial one: of the variants measured on bunny_20k in 240 s (BUILD_NOTES), this gave the lowest
+        # SDF and exterior errors. The wall-time budget keeps the command under 10 minutes; lbfgs_steps
+        # is only a ceiling.
+        return TrainConfig(
+            network=NetworkConfig(dim=dim, fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0,
+                                  width=128, depth=4, head_width=64, head_depth=1),
+            weights=LossWeights(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0,
+                                eikonal=1.0, gradient_head=1.0, surface_regulariser=0.0, curvature=0.0,
+                                maximality=100.0, inscription=0.0, orthogonality=0.0,
+                                medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+            steps=0, lbfgs_steps=8000, lbfgs_batch_scale=2, lbfgs_rotate=50,
+            surface_batch=1024, volume_batch=1024, medial_batch=2048,
+            pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
+            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
+            checkpoint_every=100, time_budget_s=560.0,
+        )
+    if name == "paper":
+        return TrainConfig(
+            network=NetworkConfig(dim=dim),
+            weights=LossWeights(),
+            steps=2000, solver="armijo", learning_rate=1e-2, momentum=0.9,
+            surface_batch=8192, volume_batch=8192, medial_batch=8192, curvature_batch=2048,
+            pool_surface=1_000_000, pool_volume=1, pool_medial=1,
+            noise_sigmas=(0.5,), uniform_fraction=0.0, checkpoint_every=250,
+        )
+    raise DmfInputError(f"unknown preset {name!r} (expected quick, default or paper)")
+
+
+PRESETS = ("quick", "default", "paper")

@@ -1,0 +1,197 @@
+"""The training loop: jitted solver steps over the pools, the training log, checkpoints and resumption.
+
+A run is a pure function of (geometry, config, seed) unless a time budget stops it: the data key of step
+s is fold_in(key, s), and a killed run resumed from its checkpoint continues bitwise where it stopped.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import pathlib
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from dmf import atomic
+from dmf.model import losses, network
+from dmf.model.training.checkpoints import checkpoint_phase, load_checkpoint, save_checkpoint
+from dmf.model.training.config import TrainConfig
+from dmf.model.training.pools import Pools, build_pools
+from dmf.model.training.solvers import make_lbfgs, make_objective, make_solver, split_constants
+
+LOG = "train_log.csv"
+LOG_COLUMNS = ("step", "loss") + losses.TERMS + ("seconds",)
+
+
+class TrainResult(NamedTuple):
+    params: dict
+    log: list[dict]  # one row per logged step: step, loss, the unweighted terms, seconds of loop time
+    seconds: float  # wall time of the call, pools included
+    pool_seconds: float
+    steps_done: int = 0  # steps run by this call (less than the total when resumed or stopped early)
+
+
+def _state_terms(state) -> dict:
+    aux = getattr(state, "aux", None)
+    return aux if isinstance(aux, dict) else {}
+
+
+def _log_row(step: int, state, seconds: float) -> dict:
+    terms = {k: float(v) for k, v in _state_terms(state).items()}
+    return {"step": step, "loss": float(getattr(state, "value", np.nan)), **terms, "seconds": round(seconds, 3)}
+
+
+def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict]) -> None:
+    """The log beside the checkpoint, then the checkpoint, so that a resumed run continues both. In this
+    order a run killed between the two writes has logged past its checkpoint, which a resumed run trims;
+    the other order would lose the rows since the previous checkpoint."""
+    write_log(pathlib.Path(checkpoint_path).parent / LOG, log)
+    save_checkpoint(checkpoint_path, params, state, step, np.asarray(key_data), phase)
+
+
+def train(
+    geometry,
+    config: TrainConfig,
+    seed: int = 0,
+    checkpoint_path=None,
+    resume: bool = True,
+    show_progress: bool = True,
+    pools: Pools | None = None,
+    stop_after: int | None = None,
+    log: list[dict] | None = None,
+    time_budget_s: float | None = None,
+) -> TrainResult:
+    """Train a medial field on the geometry. Resumes from ``checkpoint_path`` if it exists and ``resume``.
+
+    ``stop_after`` ends the run early after that global step (a checkpoint is written there).
+    ``time_budget_s`` (default: the config's) ends the run once this call has run that long; the result
+    is then not a function of the seed alone, so the resume test uses a preset without one."""
+    t0 = time.perf_counter()
+    if pools is None:
+        pools = build_pools(geometry, config, seed)
+    pool_seconds = time.perf_counter() - t0
+    jpools = Pools(*map(jnp.asarray, pools))
+
+    key = jax.random.PRNGKey(seed)
+    k_init, k_data = jax.random.split(key)
+    params0 = network.init(k_init, dataclasses.replace(config.network, dim=geometry.dim))
+    trainable, constants = split_constants(params0)
+    total_steps = config.steps + config.lbfgs_steps
+
+    fun = make_objective(config, jpools, constants)
+    solver = make_solver(config, fun)
+    lbfgs_key = jax.random.fold_in(k_data, 2**30)
+
+    def lbfgs_batch_key(step):
+        # One fixed batch per block of lbfgs_rotate iterations: LBFGS needs a deterministic objective.
+        return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
+    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale)) if config.lbfgs_steps else None
+
+    def progress_of(step):
+        return jnp.asarray(step, jnp.float32) / jnp.float32(max(total_steps, 1))
+
+    @jax.jit
+    def sgd_update(trainable, state, step):
+        return solver.update(trainable, state, jax.random.fold_in(k_data, step), progress_of(step))
+
+    @jax.jit
+    def lbfgs_update(trainable, state, batch_key):
+        return lbfgs.update(trainable, state, batch_key, jnp.float32(1.0))
+
+    lbfgs_init = jax.jit(lambda trainable, batch_key: lbfgs.init_state(trainable, batch_key, jnp.float32(1.0))) if lbfgs else None
+
+    def init_state(phase, trainable, step=0):
+        if phase == "sgd":
+            return solver.init_state(trainable, jax.random.fold_in(k_data, 0), progress_of(0))
+        return lbfgs_init(trainable, lbfgs_batch_key(step))
+
+    def params_of(trainable):
+        return {**trainable, "constants": constants}
+
+    step = 0
+    phase = "sgd" if config.steps > 0 else "lbfgs"
+    state = init_state(phase, trainable)
+    log = [] if log is None else log
+    if checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists():
+        template = init_state(checkpoint_phase(checkpoint_path), trainable, config.steps)
+        loaded, state, step, _, phase = load_checkpoint(checkpoint_path, template)
+        trainable, _ = split_constants({**loaded, "constants": constants})
+    log[:] = [row for row in log if row["step"] <= step]  # rows logged after the checkpoint are redone
+
+    end = total_steps if stop_after is None else min(total_steps, stop_after)
+    bar = tqdm(total=total_steps, initial=step, disable=not show_progress, desc="train", unit="step",
+               dynamic_ncols=True, file=None)
+    t_loop = time.perf_counter()
+    steps_done = 0
+    last_saved = step
+    budget = config.time_budget_s if time_budget_s is None else time_budget_s
+    elapsed_before = log[-1]["seconds"] if log else 0.0
+
+    def loop_seconds():
+        return elapsed_before + time.perf_counter() - t_loop
+
+    try:
+        while step < end:
+            if budget is not None and time.perf_counter() - t0 > budget:
+                end = step
+                break  # out of time (the last state is checkpointed below)
+            if phase == "sgd" and step >= config.steps:
+                phase = "lbfgs"
+                state = init_state(phase, trainable, step)
+            elif phase == "lbfgs" and step > config.steps and (step - config.steps) % max(config.lbfgs_rotate, 1) == 0:
+                state = init_state(phase, trainable, step)
+            if phase == "sgd":
+                trainable, state = sgd_update(trainable, state, jnp.asarray(step, jnp.int32))
+            else:
+                trainable, state = lbfgs_update(trainable, state, lbfgs_batch_key(step))
+            step += 1
+            steps_done += 1
+            bar.update(1)
+            if step % config.log_every == 0 or step == end:
+                row = _log_row(step, state, loop_seconds())
+                log.append(row)
+                terms = {k: v for k, v in row.items() if k not in ("step", "loss", "seconds")}
+                bar.set_postfix({k: f"{v:.2e}" for k, v in list(terms.items())[:4]}, refresh=False)
+                if not np.isfinite(row["loss"]):
+                    raise FloatingPointError(f"loss became {row['loss']} at step {step}")
+            if checkpoint_path is not None and (step % config.checkpoint_every == 0 or step == end):
+                _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log)
+                last_saved = step
+        # A run stopped by its budget ends between log and checkpoint steps: record where it stopped.
+        if steps_done and (not log or log[-1]["step"] != step):
+            log.append(_log_row(step, state, loop_seconds()))
+        if steps_done and checkpoint_path is not None and last_saved != step:
+            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log)
+    finally:
+        bar.close()
+    return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
+
+
+def write_log(path, log: list[dict]) -> None:
+    """The log as CSV, with the columns of LOG_COLUMNS that any row has."""
+    cols = [c for c in LOG_COLUMNS if any(c in row for row in log)] if log else ["step", "loss", "seconds"]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    writer.writeheader()
+    for row in log:
+        writer.writerow(row)
+    atomic.save_text(path, buf.getvalue())
+
+
+def read_log(path) -> list[dict]:
+    p = pathlib.Path(path)
+    if not p.exists():
+        return []
+    with open(p, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        row = {k: float(v) for k, v in r.items() if v not in ("", None)}
+        row["step"] = int(row["step"])
+        out.append(row)
+    return out

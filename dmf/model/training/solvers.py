@@ -1,0 +1,51 @@
+"""The objective and the jaxopt solvers that minimise it.
+
+The main phase uses a stochastic jaxopt solver (ArmijoSGD by default); an optional final phase runs
+jaxopt.LBFGS on fixed large batches.
+"""
+from __future__ import annotations
+
+import warnings
+
+from dmf.model import losses
+from dmf.errors import DmfInputError
+from dmf.model.training.config import TrainConfig
+from dmf.model.training.pools import Pools, sample_batch
+
+# jaxopt warns on import that it is unmaintained; it is the solver library this project is built on, so
+# the warning says nothing to a user. Filtered here, where dmf imports it first, whatever the entry point.
+with warnings.catch_warnings():
+    warnings.filterwarnings("ignore", message=".*JAXopt is no longer maintained.*", category=DeprecationWarning)
+    import jaxopt
+
+
+def split_constants(params):
+    """(trainable, constants): the solvers optimise the first; the constants are closed over."""
+    trainable = {k: v for k, v in params.items() if k != "constants"}
+    return trainable, params["constants"]
+
+
+def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1):
+    """fun(trainable, key, progress) -> (total, terms): the objective a jaxopt solver minimises."""
+    def fun(trainable, key, progress):
+        params = {**trainable, "constants": constants}
+        batch = sample_batch(pools, key, config, scale)
+        return losses.total_loss(params, batch, config.weights, progress)
+    return fun
+
+
+def make_solver(config: TrainConfig, fun):
+    if config.solver == "armijo":
+        return jaxopt.ArmijoSGD(fun=fun, has_aux=True, momentum=config.momentum,
+                                max_stepsize=config.learning_rate, maxls=30)
+    if config.solver == "polyak":
+        return jaxopt.PolyakSGD(fun=fun, has_aux=True, momentum=config.momentum,
+                                max_stepsize=config.learning_rate)
+    if config.solver == "gd":
+        return jaxopt.GradientDescent(fun=fun, has_aux=True, stepsize=config.learning_rate,
+                                      acceleration=False)
+    raise DmfInputError(f"unknown solver {config.solver!r} (expected armijo, polyak or gd)")
+
+
+def make_lbfgs(fun):
+    return jaxopt.LBFGS(fun=fun, has_aux=True, history_size=20, linesearch="zoom", maxls=20)
