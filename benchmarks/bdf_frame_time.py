@@ -13,10 +13,10 @@ import time
 import jax
 import numpy as np
 
-from dmf.geometry import scenes
-from dmf.render.camera import framing_distance, orbit
 from dmf.fields import field_from_scene
+from dmf.geometry import scenes
 from dmf.render import render
+from dmf.render.camera import framing_distance, orbit
 from dmf.render.tracers import Tracer
 
 

@@ -17,8 +17,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from dmf.atomic import save_json, save_text
-from dmf.geometry.exact import ExactMesh
 from dmf.geometry import shared_mesh
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import Mesh, load_normalized_mesh
 
 

@@ -22,8 +22,8 @@ import trimesh
 
 from dmf.apps import proxies
 from dmf.atomic import atomic_path, save_json
-from dmf.geometry.exact import ExactMesh
 from dmf.geometry import shared_mesh
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import load_mesh, mesh_from_trimesh, normalization_of, normalize_mesh
 from dmf.model.model_io import load_model, load_normalization
 

@@ -31,17 +31,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf.fields import grids
-from dmf.model import network, training
 from dmf.atomic import save_text
-from dmf.render.camera import camera_rays, orbit
-from dmf.geometry.exact import ExactMesh
-from dmf.fields import field_from_network
-from dmf.geometry import shared_mesh
+from dmf.fields import field_from_network, grids
 from dmf.fields.grids import field_from_grid
+from dmf.geometry import shared_mesh
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import load_normalized_mesh
+from dmf.model import network, training
 from dmf.model.model_io import load_model
 from dmf.render import render, render_rays
+from dmf.render.camera import camera_rays, orbit
 from dmf.render.tracers import Tracer, march_queue
 
 

@@ -18,12 +18,12 @@ import pathlib
 
 import numpy as np
 
-from dmf.render.camera import camera_rays
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry, shared_mesh
-from dmf.render.tracers import Tracer
-from dmf.render.metrics import view_metrics
 from dmf.model.training import trained_model
+from dmf.render.camera import camera_rays
+from dmf.render.metrics import view_metrics
+from dmf.render.tracers import Tracer
 from dmf.render.views import bounding_sphere_start, framed_views, render_rays_np
 
 DEFAULT_VARIANTS = ['{}', '{"understep": 1.0}', '{"medial_scale": 0.8}', '{"medial_check": 1.0, "medial_retry": 0.0}',

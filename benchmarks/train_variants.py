@@ -22,8 +22,8 @@ import sys
 import time
 
 from dmf import atomic
-from dmf.model import evaluate, training
 from dmf.geometry import load_geometry, shared_mesh
+from dmf.model import evaluate, training
 
 
 def _weights(**kw):

@@ -26,17 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmf import atomic
-from dmf.fields import grids
-from dmf.geometry import scenes
-from dmf.render.camera import camera_rays
-from dmf.geometry.exact import ExactMesh
-from dmf.render.exr import write_preview_png, write_render_exr
-from dmf.fields import field_from_scene
+from dmf.fields import field_from_scene, grids
 from dmf.fields.grids import field_from_grid
+from dmf.geometry import scenes
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import load_normalized_mesh
 from dmf.render import default_light, render_rays
-from dmf.render.tracers import Tracer
+from dmf.render.camera import camera_rays
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.metrics import depth_agreement
+from dmf.render.tracers import Tracer
 from dmf.render.views import framed_views, images_of, numpy_outputs
 from experiments import common
 

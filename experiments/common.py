@@ -30,6 +30,7 @@ from dmf.atomic import atomic_path, save_json, save_text
 from dmf.errors import DmfInputError
 from dmf.geometry import shared_dir
 from dmf.geometry.shape2d import write_disk_png
+
 # The trained-model cache lives in the library so that the benchmarks share it; re-exported for the experiments.
 from dmf.model.training.cache import TrainedModel, config_hash, file_sha256, model_key, trained_model  # noqa: F401
 

@@ -23,9 +23,9 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dmf.geometry import load_geometry
 from dmf.model import evaluate
 from dmf.render import exr
-from dmf.geometry import load_geometry
 from experiments import common
 
 NAME = "medial_2d"

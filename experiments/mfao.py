@@ -20,9 +20,9 @@ import numpy as np
 
 from dmf.apps import ambient_occlusion as ao
 from dmf.apps.ao_views import ao_images, field_medial_numpy
-from dmf.render.exr import write_exr
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
+from dmf.render.exr import write_exr
 from dmf.render.views import framed_views
 from experiments import common
 

@@ -25,11 +25,11 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from dmf.apps import proxies
-from dmf.render.camera import camera_rays
-from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.fields import field_from_functions
 from dmf.geometry import load_geometry
 from dmf.render import default_light
+from dmf.render.camera import camera_rays
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.tracers import Tracer
 from dmf.render.views import framed_views, images_of, render_rays_np
 from experiments import common

@@ -28,12 +28,12 @@ import time
 
 import numpy as np
 
-from dmf.render.camera import camera_rays
-from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
-from dmf.render.tracers import Tracer
+from dmf.render.camera import camera_rays
+from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.metrics import view_metrics
+from dmf.render.tracers import Tracer
 from dmf.render.views import bounding_sphere_start, framed_views, images_of, render_rays_np
 from experiments import common
 

@@ -7,11 +7,11 @@ import pytest
 import trimesh
 
 from dmf.apps import ambient_occlusion as ao
-from dmf.geometry import scenes
-from dmf.render.camera import camera_rays, look_at
-from dmf.geometry.exact import ExactMesh
 from dmf.fields import field_from_scene
+from dmf.geometry import scenes
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import mesh_from_trimesh
+from dmf.render.camera import camera_rays, look_at
 
 
 def test_mfao_is_the_formula_and_monotone_in_m(key):

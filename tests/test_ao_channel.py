@@ -1,7 +1,7 @@
 """The MFAO `ao` channel of `dmf render` and the `ao` array of `dmf trace --ao mfao`."""
 import numpy as np
 
-from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS, mfao
+from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS
 from dmf.atomic import load_npz
 from dmf.cli import main
 from dmf.render.exr import read_exr

@@ -7,11 +7,11 @@ import numpy as np
 import trimesh
 
 from dmf.apps import ao_views
-from dmf.model import model_io, network, training
-from dmf.geometry import scenes
 from dmf.cli import main
-from dmf.render.exr import read_exr
 from dmf.fields import Field, field_from_scene
+from dmf.geometry import scenes
+from dmf.model import model_io, network, training
+from dmf.render.exr import read_exr
 
 
 def test_field_medial_numpy_is_the_field_in_chunks():

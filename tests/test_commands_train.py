@@ -6,9 +6,9 @@ import sys
 
 import jax.numpy as jnp
 
-from dmf.model import model_io, network, training
-from dmf.geometry import shape2d
 from dmf.cli import main as cli_main
+from dmf.geometry import shape2d
+from dmf.model import model_io, network, training
 
 
 def test_cli_user_errors(tmp_path, capsys):

@@ -1,15 +1,14 @@
 """Exact mesh geometry (dmf.geometry.exact) against closed forms on posed, scaled shapes and against brute force."""
-import warnings
 
 import numpy as np
 import pytest
 import trimesh
+from conftest import shared_mesh
 from scipy.spatial.transform import Rotation
 
-from conftest import shared_mesh
 from dmf.geometry import exact as exact_mod
 from dmf.geometry.exact import ExactMesh, backface_distance_bruteforce
-from dmf.geometry.mesh import Mesh, MeshWarning, load_normalized_mesh, mesh_from_trimesh
+from dmf.geometry.mesh import Mesh, MeshWarning, load_normalized_mesh
 
 
 class Pose:

@@ -12,11 +12,10 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import shared_mesh  # noqa: F401  (skips with a reason when ../shared is absent)
 
-from dmf.render.exr import read_exr
 from dmf.geometry import MeshGeometry
+from dmf.render.exr import read_exr
 from experiments import bdf_table, common, medial_2d, mfao, physics_proxies, tracing_iterations
 
 

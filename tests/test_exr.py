@@ -29,9 +29,9 @@ def test_round_trip_by_channel_name(tmp_path, key):
 
 
 def test_render_channels_from_images(tmp_path):
-    from dmf.render.camera import look_at
     from dmf.fields import field_from_functions
     from dmf.render import render
+    from dmf.render.camera import look_at
 
     field = field_from_functions("sphere", lambda x: jnp.linalg.norm(x, axis=-1) - 0.5)
     im = render(field, None, look_at((0.0, 0.0, 2.0), width=8), "sphere")

@@ -1,6 +1,5 @@
 """`dmf fields` end to end: a mesh file and an analytic scene, in the source's own units."""
 import numpy as np
-import pytest
 import trimesh
 
 from dmf.atomic import load_npz
@@ -71,8 +70,8 @@ def test_fields_model_dir_in_mesh_units(tmp_path):
     """`dmf fields MODEL_DIR`: the learned field at mesh points equals the network at the normalised points."""
     import jax
 
-    from dmf.model import network
     from dmf.geometry.mesh import Normalization
+    from dmf.model import network
     from dmf.model.model_io import save_model
     from dmf.model.training import preset
 

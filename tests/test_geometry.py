@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from dmf.geometry import scenes
 from dmf.errors import DmfInputError
-from dmf.geometry import Geometry, MeshGeometry, Reframed, SceneGeometry, load_geometry, shared_dir
+from dmf.geometry import Geometry, MeshGeometry, Reframed, SceneGeometry, load_geometry, scenes, shared_dir
 from dmf.geometry.mesh import Normalization
 from dmf.geometry.shape2d import Silhouette, write_disk_png
 

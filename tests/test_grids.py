@@ -119,8 +119,8 @@ def test_corrected_bdf_equals_the_discrete_sdf_where_the_surface_is(posed_grids)
 
 
 def test_corrected_bdf_traces_the_discrete_sdf_silhouette_and_normals(posed_grids):
-    from dmf.render.camera import orbit
     from dmf.render import render
+    from dmf.render.camera import orbit
     from dmf.render.tracers import Tracer
 
     grid, _ = posed_grids

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.model import losses, network
 from dmf.errors import DmfInputError
+from dmf.model import losses, network
 
 R_SPHERE = 0.4
 R_MAJOR, R_TUBE = 0.35, 0.1

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from dmf import atomic
-from dmf.model import model_io, network, training
 from dmf.errors import DmfInputError
+from dmf.model import model_io, network, training
 
 
 def test_model_roundtrip_and_fields_in_mesh_units(tmp_path, key):

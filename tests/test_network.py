@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.model import network
 from dmf.errors import DmfInputError
+from dmf.model import network
 from dmf.model.network import NetworkConfig
 
 SMALL = NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16, depth=2,

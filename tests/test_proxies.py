@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from dmf.model import model_io, network, training
 from dmf.apps import proxies
-from dmf.geometry import scenes
 from dmf.cli import main
-from dmf.geometry.exact import ExactMesh
 from dmf.fields import field_from_scene
+from dmf.geometry import scenes
+from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import load_mesh
+from dmf.model import model_io, network, training
 
 
 def _brute_force_eq12(c, r, k, eps, valid=None):

@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.render.camera import camera_rays, look_at, orbit, orbit_views, pixel_rays
 from dmf.fields import Field, field_from_functions
 from dmf.render import iteration_stats, render
+from dmf.render.camera import camera_rays, look_at, orbit, orbit_views, pixel_rays
 from dmf.render.tracers import Tracer
 
 

@@ -11,7 +11,6 @@ from scenes_testing import brute_bdf_outside, f32, outward, points_around
 from dmf.geometry import scenes
 from dmf.geometry.scenes.bdf_scenes import octave_bounds
 
-
 # ----------------------------------------------------------------------------------------------------------------
 # gears and mountain
 

@@ -2,8 +2,8 @@
 import jax.numpy as jnp
 import pytest
 
-from dmf.geometry import scenes
 from dmf.errors import DmfInputError
+from dmf.geometry import scenes
 
 
 def test_points_of_the_wrong_shape_raise_input_error():

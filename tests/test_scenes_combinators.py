@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scenes_testing import f32, points_around
 
-from dmf.geometry import scenes
 from dmf.errors import DmfInputError
+from dmf.geometry import scenes
 
 
 @pytest.mark.parametrize(

@@ -8,9 +8,8 @@ import pytest
 import trimesh
 from scenes_testing import brute_bdf_outside, f32, outward, points_around
 
-from dmf.geometry import scenes
 from dmf.errors import DmfInputError
-
+from dmf.geometry import scenes
 
 # ----------------------------------------------------------------------------------------------------------------
 # helpers

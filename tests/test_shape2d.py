@@ -3,8 +3,8 @@ and the bisection medial field against skimage's medial_axis radii."""
 import numpy as np
 import pytest
 
-from dmf.geometry import shape2d
 from dmf.errors import DmfInputError
+from dmf.geometry import shape2d
 
 SIZE = 200
 

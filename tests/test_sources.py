@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from dmf import source_options
-from dmf.errors import DmfInputError
 from dmf.apps.ambient_occlusion import medial_field_ao
-from dmf.render import Images, OVERHEAD_LIGHT, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
 from dmf.apps.sources import FieldSource, framed_orbit, load_field_source, render_metadata, render_source
+from dmf.errors import DmfInputError
+from dmf.render import OVERHEAD_LIGHT, Images, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
 from dmf.render.tracers import TRACERS, Tracer
 
 

@@ -5,11 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
-from dmf.geometry import scenes
 from dmf.fields import Field, field_from_functions, field_from_scene
+from dmf.geometry import scenes
 from dmf.render.tracers import TRACERS, Tracer, medial_step, trace
 
 # ---- exact intersections in float64 ------------------------------------------------------------------
@@ -162,8 +161,8 @@ def test_inside_origin_finds_exit_point():
 
 
 def test_backface_takes_fewer_iterations_than_sphere_on_spheres(key):
-    from dmf.render.camera import orbit
     from dmf.render import render
+    from dmf.render.camera import orbit
 
     field = field_from_scene(scenes.get_scene("spheres"))
     cam = orbit(25.0, 20.0, 5.5, width=48)
@@ -435,8 +434,8 @@ def tiny_sphere_network():
 
 
 def test_medial_tracing_matches_sphere_tracing_on_a_network(tiny_sphere_network):
-    from dmf.render.camera import orbit, camera_rays
     from dmf.fields import field_from_network
+    from dmf.render.camera import camera_rays, orbit
 
     field = field_from_network()
     cam = orbit(30.0, 15.0, 1.6, width=24)

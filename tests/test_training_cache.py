@@ -3,11 +3,11 @@ import json
 
 import numpy as np
 import pytest
+from training_testing import icosphere_ply
 
-from dmf.model import model_io, training
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
-from training_testing import icosphere_ply
+from dmf.model import model_io, training
 
 
 def test_trained_once_then_loaded(tmp_path):

@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dmf.model import network, training
 from dmf.errors import DmfInputError
+from dmf.model import network, training
 
 
 def test_checkpoint_roundtrip(tmp_path, key):

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from dmf.model import training
 from dmf.errors import DmfInputError
+from dmf.model import training
 
 
 @pytest.mark.parametrize("name", training.PRESETS)

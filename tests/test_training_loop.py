@@ -7,13 +7,13 @@ import time
 
 import numpy as np
 import pytest
+from training_testing import dmf_command, icosphere_ply
 
 from dmf import atomic
-from dmf.model import training
 from dmf.cli import main as cli_main
 from dmf.geometry import load_geometry
+from dmf.model import training
 from dmf.model.model_io import flatten_params
-from training_testing import dmf_command, icosphere_ply
 
 
 @pytest.fixture(scope="module")

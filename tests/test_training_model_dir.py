@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from dmf.model import model_io, network, training
 from dmf.errors import DmfInputError
 from dmf.geometry.mesh import Normalization
+from dmf.model import model_io, network, training
 
 
 class _Geometry:

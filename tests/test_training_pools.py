@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from dmf.model import losses, training
-from dmf.geometry import load_geometry
 from training_testing import RADIUS, icosphere_ply
+
+from dmf.geometry import load_geometry
+from dmf.model import losses, training
 
 
 @pytest.fixture(scope="module")

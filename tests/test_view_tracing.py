@@ -2,10 +2,10 @@
 import jax.numpy as jnp
 import numpy as np
 
-from dmf.geometry import scenes
-from dmf.render.camera import camera_rays
 from dmf.fields import field_from_scene
+from dmf.geometry import scenes
 from dmf.render import ALBEDO, render_rays
+from dmf.render.camera import camera_rays
 from dmf.render.tracers import Tracer
 from dmf.render.views import bounding_sphere_start, framed_views, images_of, render_rays_np
 

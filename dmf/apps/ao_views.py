@@ -15,12 +15,12 @@ import numpy as np
 
 from dmf import fields
 from dmf.apps.ambient_occlusion import AOConstants, mfao, mfao_at, reference_ao, ssao
-from dmf.render.camera import camera_rays
 from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
 from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import Normalization, load_mesh, normalize_mesh
 from dmf.model.model_io import load_model, load_normalization
+from dmf.render.camera import camera_rays
 from dmf.render.tracers import Tracer, trace_chunked
 
 

@@ -26,10 +26,10 @@ import numpy as np
 import trimesh
 from jax import lax
 
-from dmf.model import network
 from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
 from dmf.fields import field_from_network, unit
+from dmf.model import network
 from dmf.model.samplers import emcee_inside_uniform
 
 # ε of eq. 12, in normalised units (largest extent 1). A tiny ε only keeps the separation finite, and

@@ -19,17 +19,15 @@ from typing import Any, NamedTuple, Optional
 import numpy as np
 
 import dmf
-from dmf.fields import grids
-from dmf.geometry import scenes
 from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS, AOConstants, load_constants, medial_field_ao
-from dmf.render.camera import Camera, camera_rays, framing_distance, orbit
 from dmf.errors import DmfInputError
-from dmf.fields import Field, field_from_network, field_from_scene
-from dmf.geometry import MeshGeometry
+from dmf.fields import Field, field_from_network, field_from_scene, grids
 from dmf.fields.grids import field_from_grid
+from dmf.geometry import MeshGeometry, scenes
 from dmf.geometry.mesh import Normalization
 from dmf.model.model_io import load_model
 from dmf.render import Images, default_light, images_from_rays, iteration_stats, trace_in_chunks
+from dmf.render.camera import Camera, camera_rays, framing_distance, orbit
 from dmf.source_options import DEFAULT_GRID, GRID_RANGE, GRID_SUBDIVISIONS
 
 # A trained model lives in the normalised frame (largest extent 1), so this box frames any of them.

@@ -24,8 +24,8 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 
-from dmf.model import network
 from dmf.errors import DmfInputError
+from dmf.model import network
 
 Params = Any
 

@@ -42,8 +42,8 @@ from tqdm import tqdm
 
 from dmf.chunking import map_chunked, power_of_two_chunk
 from dmf.errors import DmfInputError
-from dmf.geometry.exact import backface_min, point_triangle_sqdist
 from dmf.fields.field import Field
+from dmf.geometry.exact import backface_min, point_triangle_sqdist
 
 RELAXED_SEARCH_CHUNK = 1 << 14  # cell centres per call of `backface_min`
 

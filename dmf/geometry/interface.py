@@ -27,8 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import dmf
-from dmf.geometry import scenes
 from dmf.errors import DmfInputError
+from dmf.geometry import scenes
 from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import Mesh, Normalization, load_mesh, normalize_mesh
 from dmf.geometry.shape2d import Silhouette

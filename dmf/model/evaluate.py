@@ -20,8 +20,8 @@ import trimesh
 from scipy.spatial import cKDTree
 from skimage import measure
 
-from dmf.model import network
 from dmf.chunking import map_chunked
+from dmf.model import network
 
 NEAR_BAND = 0.05
 VIOLATION_TOLERANCE = 1e-3

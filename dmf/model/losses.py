@@ -13,8 +13,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dmf.model import network
 from dmf.errors import reject_unknown_keys
+from dmf.model import network
 
 
 def _sq_norm(v: jax.Array) -> jax.Array:

@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmf import atomic
-from dmf.model import network
 from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
 from dmf.geometry.mesh import Normalization
+from dmf.model import network
 
 PARAMS = "params.npz"
 CONFIG = "config.json"

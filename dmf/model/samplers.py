@@ -19,7 +19,6 @@ import numpy as np
 
 from dmf.errors import DmfInputError
 
-
 # ---- JAX pool samplers -----------------------------------------------------------------------------
 
 def pool_indices(key: jax.Array, pool_size: int, n: int) -> jax.Array:

@@ -6,8 +6,20 @@
 
 Layer 4 of the pipeline: it imports the base modules and the layers below (geometry, model, fields)."""
 from dmf.render.camera import Camera, camera_rays, framing_distance, look_at, orbit, orbit_views
-from dmf.render.renderer import (ALBEDO, AMBIENT, OVERHEAD_LIGHT, Images, RayOutputs, default_light,
-                                 images_from_rays, iteration_stats, render, render_rays, shade, trace_in_chunks)
+from dmf.render.renderer import (
+                                 ALBEDO,
+                                 AMBIENT,
+                                 OVERHEAD_LIGHT,
+                                 Images,
+                                 RayOutputs,
+                                 default_light,
+                                 images_from_rays,
+                                 iteration_stats,
+                                 render,
+                                 render_rays,
+                                 shade,
+                                 trace_in_chunks,
+)
 from dmf.render.tracers import TRACERS, Tracer, trace
 
 __all__ = ["render", "render_rays", "trace_in_chunks", "images_from_rays", "iteration_stats", "shade",

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from dmf.render.camera import Camera, camera_rays
 from dmf.fields import Field, unit
+from dmf.render.camera import Camera, camera_rays
 from dmf.render.tracers import Tracer, as_tracer, trace_chunked
 
 AMBIENT = 0.2

@@ -58,8 +58,7 @@ def _check(args):
 
 
 def run_calibrate(args, model_dir) -> int:
-    from dmf.apps import ambient_occlusion as ao
-    from dmf.apps import ao_views
+    from dmf.apps import ambient_occlusion as ao, ao_views
 
     _check(args)
     if args.points < 64:
@@ -110,8 +109,7 @@ def run_render(args, model_dir) -> int:
     from tqdm import tqdm
 
     from dmf import __version__
-    from dmf.apps import ambient_occlusion as ao
-    from dmf.apps import ao_views
+    from dmf.apps import ambient_occlusion as ao, ao_views
     from dmf.atomic import save_json
     from dmf.render.camera import framing_distance, orbit
     from dmf.render.exr import write_exr
@@ -149,7 +147,6 @@ def run_render(args, model_dir) -> int:
     metrics["view_consistency"] = {}
     for k in methods + ["reference"]:
         pos_key = "reference_position" if k in ("reference", "mfao_exact") else "position"
-        hit_key = "mesh_hit" if k in ("reference", "mfao_exact") else "hit"
         metrics["view_consistency"][k] = ao.view_consistency(
             views[0][k], views[0][pos_key], views[0]["mask"], views[1][k], views[1][pos_key], views[1]["mask"],
             cameras[1], tol)

@@ -113,8 +113,8 @@ def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, 
     """What `dmf train MESH --preset quick --steps S --lbfgs-steps L --out MODEL --no-resume` does."""
     import dataclasses
 
-    from dmf.model import network, training
     from dmf.geometry import load_geometry
+    from dmf.model import network, training
 
     geometry = load_geometry(mesh_path)
     config = dataclasses.replace(training.preset("quick", geometry.dim), steps=steps, lbfgs_steps=lbfgs_steps)
@@ -138,8 +138,8 @@ def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, st
                  preview: pathlib.Path) -> None:
     """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P` does."""
     from dmf import source_options as defaults
-    from dmf.render.exr import write_preview_png, write_render_exr
     from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
+    from dmf.render.exr import write_preview_png, write_render_exr
     from dmf.render.tracers import Tracer
 
     source = load_field_source(model=str(model))

@@ -21,8 +21,8 @@ def register(subparsers) -> None:
 def run(args) -> int:
     # The library (jax) is imported here, not at the top, so that `dmf --help` stays instant.
     from dmf import atomic
-    from dmf.model import evaluate, model_io
     from dmf.geometry import load_geometry
+    from dmf.model import evaluate, model_io
 
     if args.points < 100:
         raise DmfInputError("--points must be >= 100")

@@ -90,8 +90,8 @@ def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndar
 def run(args) -> int:
     # The library (JAX, libigl) is imported here and in the helpers above, not at the top, so that
     # `dmf --help` and argument errors stay instant.
-    from dmf.inputs import load_points
     from dmf.geometry.mesh import MESH_SUFFIXES
+    from dmf.inputs import load_points
 
     if pathlib.Path(args.out).is_dir():
         raise DmfInputError(f"--out must be an .npz file, got the directory {args.out}")

@@ -33,9 +33,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
+    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
     from dmf.atomic import save_json
     from dmf.render.exr import write_preview_png, write_render_exr
-    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
     from dmf.render.tracers import Tracer
 
     if not str(args.out).lower().endswith(".exr"):

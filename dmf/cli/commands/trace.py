@@ -28,11 +28,11 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
+    from dmf.apps.ambient_occlusion import medial_field_ao
+    from dmf.apps.sources import load_field_source
     from dmf.atomic import save_npz
     from dmf.inputs import load_rays
-    from dmf.apps.ambient_occlusion import medial_field_ao
     from dmf.render import trace_in_chunks
-    from dmf.apps.sources import load_field_source
     from dmf.render.tracers import Tracer
 
     if not str(args.out).lower().endswith(".npz"):

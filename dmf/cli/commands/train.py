@@ -35,8 +35,8 @@ def _remaining(budget, t0):
 
 def run(args) -> int:
     # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
-    from dmf.model import network, training
     from dmf.geometry import load_geometry
+    from dmf.model import network, training
 
     if args.steps is not None and args.steps < 0:
         raise DmfInputError("--steps must be >= 0")

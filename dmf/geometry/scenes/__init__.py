@@ -5,8 +5,12 @@ algebra behind the conservative backface distances in `dmf.geometry.scenes.bound
 `dmf.geometry.scenes.bdf_scenes`, unions and transforms in `dmf.geometry.scenes.combinators`, and the named scenes in
 `dmf.geometry.scenes.registry`. `get_scene(name)` returns the same object every time, so jit caches hit.
 """
-from dmf.geometry.scenes.bdf_scenes import gears, mountain, spheres_lattice
-from dmf.geometry.scenes.bdf_scenes import mountain_height as mountain_height  # public, though never in __all__
+from dmf.geometry.scenes.bdf_scenes import (
+    gears,
+    mountain,
+    mountain_height as mountain_height,  # public, though never in __all__
+    spheres_lattice,
+)
 from dmf.geometry.scenes.combinators import sdf_and_grad, transform, union
 from dmf.geometry.scenes.primitives import Scene, box, capsule, sphere, torus
 from dmf.geometry.scenes.registry import SCENE_NAMES, SCENES, get_scene

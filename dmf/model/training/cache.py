@@ -14,8 +14,8 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from dmf.model import model_io, network
 from dmf.errors import DmfInputError
+from dmf.model import model_io, network
 from dmf.model.training.config import TrainConfig, preset as preset_config
 from dmf.model.training.loop import train
 from dmf.model.training.model_dir import METRICS, load_train_config, model_config, save_trained_model

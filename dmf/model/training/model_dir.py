@@ -5,8 +5,8 @@ from __future__ import annotations
 import pathlib
 
 from dmf import atomic
-from dmf.model import model_io, network
 from dmf.errors import DmfInputError
+from dmf.model import model_io, network
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.loop import LOG, write_log
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import warnings
 
-from dmf.model import losses
 from dmf.errors import DmfInputError
+from dmf.model import losses
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.pools import Pools, sample_batch
 
