@@ -18,12 +18,14 @@ from hypothesis import settings  # noqa: E402
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+from dmf.geometry import shared_dir  # noqa: E402  (after the strict modes: dmf's import-time arrays obey them too)
+
 # CI must not be flaky: there hypothesis draws the same examples every run (locally it keeps exploring).
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
 settings.register_profile("dev", deadline=None)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
-SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+SHARED = shared_dir()  # ../shared beside the checkout, or $DMF_SHARED
 MESHES = SHARED / "meshes"
 
 

@@ -90,3 +90,24 @@ def test_png_roundtrip_and_errors(tmp_path):
         shape2d.Silhouette.from_png(blank)
     with pytest.raises(DmfInputError):
         shape2d.load_mask(tmp_path / "missing.png")
+
+
+def test_skeleton_is_the_same_on_every_call():
+    """skimage's medial_axis breaks distance ties at random; the skeleton every 2D figure uses must not."""
+    from skimage.draw import ellipse, polygon
+    from skimage.morphology import medial_axis
+
+    n = 64
+    mask = np.zeros((n, n), bool)
+    rr, cc = ellipse(n / 2, n / 2, n / 2.6, n / 3.7, rotation=0.5)
+    mask[rr, cc] = True
+    rr, cc = polygon([5, n // 2, n - 5], [5, n - 10, n // 3])
+    mask[rr, cc] = True
+    # The precondition: on this shape, skimage's tie-breaking does change the skeleton.
+    assert len({medial_axis(mask, rng=i).tobytes() for i in range(5)}) > 1
+    sil = shape2d.Silhouette(mask)
+    first = sil.skeleton()
+    for _ in range(5):
+        again = sil.skeleton()
+        np.testing.assert_array_equal(again[0], first[0])
+        np.testing.assert_array_equal(again[1], first[1])

@@ -173,7 +173,9 @@ class Silhouette:
 
     def skeleton(self) -> tuple[np.ndarray, np.ndarray]:
         """skimage's interior medial axis: skeleton pixel centres and radii, in normalised units."""
-        skel, dist = medial_axis(self.mask, return_distance=True)
+        # medial_axis breaks ties between equal distances at random (fresh OS entropy by default): a fixed
+        # generator makes the skeleton, and every figure measured against it, the same on every run.
+        skel, dist = medial_axis(self.mask, return_distance=True, rng=0)
         rows, cols = np.nonzero(skel)
         q = self._to_frame(np.stack([rows, cols], axis=1).astype(np.float64))
         return self.normalization.to_normalized(q), dist[rows, cols] * self.pixel

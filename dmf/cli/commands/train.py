@@ -13,7 +13,7 @@ from dmf.source_options import PRESET_NAMES
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a deep medial field on a mesh or a PNG silhouette",
                               description=__doc__)
-    p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl) or PNG silhouette (dark = inside)")
+    p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl), PNG silhouette (dark = inside) or analytic scene name")
     p.add_argument("--out", default=None, help="model directory (default runs/<source>_<preset>)")
     p.add_argument("--preset", default="default", choices=PRESET_NAMES, metavar="PRESET",
                    help="one of: %(choices)s (default %(default)s)")
