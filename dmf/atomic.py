@@ -1,4 +1,5 @@
-"""Atomic file output: write to a temporary file in the same folder, fsync, then rename.
+"""Atomic file output: write to a temporary file in the same folder, fsync, then rename; and the checks that
+an output path can be written, made before the work that produces it.
 
 A crash or SIGKILL at any moment leaves either the old file or the new one, never a torn one.
 """
@@ -9,9 +10,33 @@ import json
 import os
 import pathlib
 import tempfile
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
+
+from dmf import inputs
+from dmf.errors import DmfInputError
+
+
+def _process_umask() -> int:
+    """The umask, read without a window in which it is changed where the kernel reports it (Linux ≥ 4.7),
+    else by setting it and putting it back at once."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    # os.umask can only read the mask by replacing it, and the mask is process-global: a file another thread
+    # created in between would get the temporary mask. Done once, at import (before dmf starts any threads
+    # that write), and with 0o077, so that such a file would only be more private, never world-writable.
+    old = os.umask(0o077)
+    os.umask(old)
+    return old
+
+
+# mkstemp creates its temporary file 0600, and the rename keeps that mode, so every atomic output would be
+# private to its owner. atomic_path gives the file the mode a plain open() would, 0666 & ~umask. The umask is
+# read once, here, rather than per file: reading it may mean setting it (see _process_umask).
+NEW_FILE_MODE = 0o666 & ~_process_umask()
 
 
 @contextlib.contextmanager
@@ -29,12 +54,62 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     try:
         yield tmp_path
         with open(tmp_path, "rb+") as f:
+            # On the open descriptor, before the rename: the file never appears under `path` with mkstemp's 0600.
+            os.fchmod(f.fileno(), NEW_FILE_MODE)
             os.fsync(f.fileno())
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+def check_output_file(path: str | os.PathLike, argument: str,
+                      suffixes: Iterable[str] | None = None) -> pathlib.Path:
+    """Check, before any work, that the file output `argument` = `path` can be written (atomically, so what
+    matters is its folder): not an existing directory, a suffix among `suffixes` (any case) if given, and a
+    parent that exists and is a writable directory. Raises a one-line DmfInputError naming `argument`."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        raise DmfInputError(f"{argument} must be a file, got the directory {path}")
+    if suffixes is not None:
+        suffixes = tuple(s.lower() for s in suffixes)
+        if path.suffix.lower() not in suffixes:
+            raise DmfInputError(f"{argument} must end in {' or '.join(suffixes)}, got {path}")
+    _check_writable_folder(path.parent, argument, path)
+    return path
+
+
+def check_output_dir(path: str | os.PathLike, argument: str) -> pathlib.Path:
+    """Check, before any work, that the output directory `argument` = `path` can be written: an existing
+    directory that is writable, or a new one whose parent exists and is writable. Raises a one-line
+    DmfInputError naming `argument`."""
+    path = pathlib.Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise DmfInputError(f"{argument} must be a directory, got the file {path}")
+        _check_writable_folder(path, argument, path)
+    else:
+        _check_writable_folder(path.parent, argument, path)
+    return path
+
+
+def _check_writable_folder(folder: pathlib.Path, argument: str, path: pathlib.Path) -> None:
+    if not folder.exists():
+        raise DmfInputError(f"{argument} {path}: the folder {folder} does not exist")
+    if not folder.is_dir():
+        raise DmfInputError(f"{argument} {path}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise DmfInputError(f"{argument} {path}: the folder {folder} is not writable")
+    # os.access answers from the permission bits, which root passes, and it does not see every reason a write
+    # fails (an ACL or security-module rule, an exhausted inode table): creating a real file is the reliable test.
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".dmf-write-check.", dir=folder)
+    except OSError as e:
+        raise DmfInputError(f"{argument} {path}: cannot write in the folder {folder} ({e.strerror})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
 
 
 def save_npz(path: str | os.PathLike, arrays: Mapping[str, Any]) -> None:
@@ -44,8 +119,8 @@ def save_npz(path: str | os.PathLike, arrays: Mapping[str, Any]) -> None:
 
 
 def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+    """Every array of an .npz, CRC- and size-checked, without pickles; DmfInputError naming the file otherwise."""
+    return inputs.load_npz(path)
 
 
 def save_json(path: str | os.PathLike, obj: Any) -> None:

@@ -7,6 +7,7 @@ therefore `LibraryNames`, read from their module when argparse first checks or l
 from __future__ import annotations
 
 import importlib
+import math
 
 from dmf.errors import DmfInputError
 
@@ -21,6 +22,7 @@ EPSILON = 1e-4
 MAX_ITERATIONS = 100
 UNDERSTEP = 0.95
 CHUNK = 65536
+INT32_MAX = 2**31 - 1
 
 
 class LibraryNames:
@@ -75,14 +77,19 @@ def add_source_arguments(p) -> None:
 
 
 def check_tracer_arguments(args) -> None:
-    """The tracer options' user errors (one line each, exit 2)."""
-    if args.max_iterations < 1:
-        raise DmfInputError(f"--max-iterations must be at least 1, got {args.max_iterations}")
-    if not args.epsilon > 0:
-        raise DmfInputError(f"--epsilon must be positive, got {args.epsilon}")
-    if args.chunk < 1:
-        raise DmfInputError(f"--chunk must be positive, got {args.chunk}")
+    """The tracer options' user errors (one line each, exit 2). Cheap, so commands call it before loading
+    anything."""
+    # The tracers count iterations in int32 (JAX's default integer): a larger cap overflows when it is traced.
+    if not 1 <= args.max_iterations <= INT32_MAX:
+        raise DmfInputError(f"--max-iterations must be between 1 and {INT32_MAX}, got {args.max_iterations}")
+    # inf would make every pixel a hit at its first step; nan no pixel.
+    if not (math.isfinite(args.epsilon) and args.epsilon > 0):
+        raise DmfInputError(f"--epsilon must be finite and positive, got {args.epsilon}")
+    if not (math.isfinite(args.understep) and args.understep > 0):
+        raise DmfInputError(f"--understep must be finite and positive, got {args.understep}")
+    if not 1 <= args.chunk <= INT32_MAX:
+        raise DmfInputError(f"--chunk must be between 1 and {INT32_MAX}, got {args.chunk}")
 
 
-__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "LibraryNames", "TRACER_NAMES", "SCENE_NAMES",
+__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "INT32_MAX", "LibraryNames", "TRACER_NAMES", "SCENE_NAMES",
            "PRESET_NAMES", "add_source_arguments", "check_tracer_arguments"]

@@ -1,12 +1,21 @@
-"""`dmf train` and `dmf eval`: user errors, 2D training, the files a model directory holds, and no jaxopt
-warning on the way."""
+"""`dmf train` and `dmf eval`: user errors, 2D training, the files a model directory holds, no jaxopt
+warning on the way, and one run per model directory (resume the same run only; --overwrite)."""
+import dataclasses
 import json
+import os
+import pathlib
+import shutil
 import subprocess
 import sys
 
 import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
 
+from dmf import atomic
 from dmf.cli import main as cli_main
+from dmf.cli.commands.train import default_out
 from dmf.geometry import shape2d
 from dmf.model import model_io, network, training
 
@@ -32,7 +41,8 @@ def test_train_2d_silhouette(tmp_path):
     assert config["dim"] == 2 and config["kind"] == "silhouette" and "normalization" in config
     assert network.apply(params, jnp.zeros((3, 2), jnp.float32)).grad.shape == (3, 2)
     assert (out / "train_log.csv").exists() and (out / "metrics.json").exists()
-    assert list(config) == ["network", "preset", "source", "kind", "dim", "normalization", "seed", "train"]
+    assert list(config) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "seed",
+                            "train"]
     assert training.load_train_config(out).steps == 30
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics) == ["steps", "steps_done", "param_count", "wall_s", "pool_s", "final"]
@@ -44,3 +54,204 @@ def test_importing_training_prints_no_jaxopt_warning():
     run = subprocess.run([sys.executable, "-W", "default", "-c", "import dmf.model.training"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "JAXopt" not in run.stderr
+
+
+# ---- one run per model directory (issue 12): resume the same run only, refuse another, --overwrite ----
+
+TINY = ["--preset", "quick", "--steps", "4", "--checkpoint-every", "2", "--seed", "1", "--quiet"]
+
+
+def _files(directory):
+    return {p.name: p.read_bytes() for p in sorted(pathlib.Path(directory).iterdir())}
+
+
+def _one_error_line(capsys):
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith("dmf: error: "), err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    """Two different meshes with the same file name in two folders (x/mesh.ply, y/mesh.ply)."""
+    root = tmp_path_factory.mktemp("meshes")
+    a, b = root / "x" / "mesh.ply", root / "y" / "mesh.ply"
+    a.parent.mkdir()
+    b.parent.mkdir()
+    trimesh.creation.icosphere(subdivisions=2, radius=1.0).export(a)
+    trimesh.creation.box(extents=(1.0, 0.8, 0.6)).export(b)
+    return a, b
+
+
+@pytest.fixture(scope="module")
+def model_a(meshes, tmp_path_factory):
+    """A finished tiny model of mesh A (trained once for the module; tests copy it)."""
+    out = tmp_path_factory.mktemp("runs") / "a"
+    assert cli_main(["train", str(meshes[0]), "--out", str(out), *TINY]) == 0
+    return out
+
+
+@pytest.fixture
+def model_dir(model_a, tmp_path):
+    out = tmp_path / "d"
+    shutil.copytree(model_a, out)
+    return out
+
+
+def test_training_mesh_b_into_mesh_as_model_is_refused_and_changes_nothing(meshes, model_dir, capsys):
+    # The issue's reproduction: before, this "resumed" A's finished run, ran 0 steps and exited 0 with A's
+    # weights under B's config.json.
+    before = _files(model_dir)
+    capsys.readouterr()
+    assert cli_main(["train", str(meshes[1]), "--out", str(model_dir), *TINY]) == 2
+    line = _one_error_line(capsys)
+    assert "another run" in line and "source (sha256" in line and "--overwrite" in line
+    assert _files(model_dir) == before
+    # Nor may B continue A's checkpoint when the model files are gone.
+    for name in (model_io.PARAMS, model_io.CONFIG):
+        (model_dir / name).unlink()
+    before = _files(model_dir)
+    assert cli_main(["train", str(meshes[1]), "--out", str(model_dir), *TINY]) == 2
+    assert "holds a checkpoint of another run" in _one_error_line(capsys)
+    assert _files(model_dir) == before
+
+
+@pytest.mark.parametrize("change, named", [
+    (["--seed", "2"], "seed (1, this run 2)"),
+    (["--steps", "5"], "steps 4, this run 5"),
+    (["--checkpoint-every", "3"], "checkpoint_every 2, this run 3"),
+    (["--preset", "default", "--lbfgs-steps", "3", "--steps", "4"], "config ("),
+])
+def test_another_seed_or_config_is_refused(meshes, model_dir, capsys, change, named):
+    before = _files(model_dir)
+    capsys.readouterr()
+    args = TINY + change  # argparse: the last value of an option wins
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *args]) == 2
+    line = _one_error_line(capsys)
+    assert named in line and "source" not in line.split("differing in")[1], line
+    assert _files(model_dir) == before
+
+
+def test_the_same_finished_run_is_complete_and_not_retrained(meshes, model_dir, capsys):
+    before = _files(model_dir)
+    capsys.readouterr()
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 0
+    assert "already holds the finished model of this run" in capsys.readouterr().err
+    assert _files(model_dir) == before
+
+
+def test_the_same_run_resumes_its_checkpoint_and_says_so(meshes, model_dir, capsys):
+    params = atomic.load_npz(model_dir / model_io.PARAMS)
+    for name in (model_io.PARAMS, model_io.CONFIG, training.METRICS):
+        (model_dir / name).unlink()
+    capsys.readouterr()
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 0
+    err = capsys.readouterr().err
+    assert f"dmf train: resuming step 4 of 4 from {model_dir / training.CHECKPOINT}\n" in err
+    resumed = atomic.load_npz(model_dir / model_io.PARAMS)
+    assert set(resumed) == set(params)
+    for name in params:
+        np.testing.assert_array_equal(resumed[name], params[name], err_msg=name)
+
+
+def test_old_format_and_corrupt_checkpoints_are_refused_with_the_way_out(meshes, model_dir, capsys):
+    for name in (model_io.PARAMS, model_io.CONFIG, training.METRICS):
+        (model_dir / name).unlink()
+    checkpoint = model_dir / training.CHECKPOINT
+    arrays = atomic.load_npz(checkpoint)
+    del arrays["run"]
+    atomic.save_npz(checkpoint, arrays)
+    capsys.readouterr()
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
+    line = _one_error_line(capsys)
+    assert "no run record" in line and "--overwrite" in line
+    checkpoint.write_bytes(b"PK\x03\x04 not a zip")
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
+    line = _one_error_line(capsys)
+    assert "not a readable checkpoint" in line and "--overwrite" in line
+    assert checkpoint.read_bytes() == b"PK\x03\x04 not a zip"
+
+
+def test_overwrite_trains_the_new_run(meshes, model_dir, capsys):
+    (model_dir / training.EVAL).write_text("{}")  # an eval of A must not survive under B's model
+    assert cli_main(["train", str(meshes[1]), "--out", str(model_dir), *TINY, "--overwrite"]) == 0
+    config = model_io.load_config(model_dir)
+    assert config["source_sha256"] == training.file_sha256(meshes[1])
+    assert training.model_run(config) == training.run_record(meshes[1], training.load_train_config(model_dir), 1)
+    assert not (model_dir / training.EVAL).exists()
+    step, run = training.checkpoint_info(model_dir / training.CHECKPOINT)
+    assert step == 4 and run["source"] == {"sha256": training.file_sha256(meshes[1])}
+
+
+def test_default_out_tells_meshes_with_one_name_apart(meshes):
+    config = training.preset("quick")
+    outs = [default_out(m, "quick", training.run_record(m, config, 0)) for m in meshes]
+    assert outs[0] != outs[1] and all(o.parent == pathlib.Path("runs") for o in outs)
+    assert outs[0].name == f"mesh-{training.file_sha256(meshes[0])[:8]}_quick"
+    assert default_out("torus", "quick", training.run_record("torus", config, 0)) == pathlib.Path("runs/torus_quick")
+
+
+def test_config_json_round_trips_the_config_that_trained(model_a):
+    config = model_io.load_config(model_a)
+    used = dataclasses.replace(training.preset("quick", 3), steps=4, checkpoint_every=2)
+    assert training.TrainConfig.from_dict(config["train"]) == used
+    # config.json's network was the params' shapes with NetworkConfig's default σ: 16.0 for a 2.0 run.
+    assert config["network"] == used.network.as_dict() and config["network"]["fourier_sigma"] == 2.0
+    assert network.NetworkConfig.from_dict(config["network"]) == used.network
+    assert config["seed"] == 1
+    assert training.model_run(config) == training.run_record(config["source"], used, 1)
+
+
+def _existing_file(tmp_path):
+    (tmp_path / "f").write_text("x")
+    return tmp_path / "f"
+
+
+BAD_ARGUMENTS = [
+    (["--steps", "-1"], "--steps"),
+    (["--steps", "0"], "--steps"),  # the quick preset has no LBFGS: 0 + 0 steps
+    (["--lbfgs-steps", "-3"], "--lbfgs-steps"),
+    (["--time-budget", "-1"], "--time-budget"),
+    (["--time-budget", "0"], "--time-budget"),
+    (["--time-budget", "nan"], "--time-budget"),
+    (["--time-budget", "inf"], "--time-budget"),
+    (["--checkpoint-every", "0"], "--checkpoint-every"),
+    (["--seed", "-1"], "--seed"),
+    (["--seed", str(2**32)], "--seed"),
+]
+
+
+@pytest.mark.parametrize("bad, named", BAD_ARGUMENTS, ids=[" ".join(b) for b, _ in BAD_ARGUMENTS])
+def test_bad_train_arguments_are_one_line_and_write_nothing(tmp_path, capsys, bad, named):
+    out = tmp_path / "o"
+    assert cli_main(["train", "sphere", "--out", str(out), "--preset", "quick", "--quiet", *bad]) == 2
+    assert named in _one_error_line(capsys)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("where", ["a file", "inside a file", "read-only folder"])
+def test_an_out_that_cannot_be_written_is_refused_before_training(tmp_path, capsys, where):
+    if where == "read-only folder" and os.geteuid() == 0:
+        pytest.skip("root writes into a read-only folder: the inside-a-file case covers a failing folder")
+    target = _existing_file(tmp_path)
+    if where == "a file":
+        out = target
+    elif where == "inside a file":
+        out = target / "sub" / "model"
+    else:
+        folder = tmp_path / "ro"
+        folder.mkdir(mode=0o500)
+        out = folder / "model"
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert cli_main(["train", "sphere", "--out", str(out), "--preset", "quick", "--quiet"]) == 2
+    assert "--out" in _one_error_line(capsys)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before and target.read_text() == "x"
+
+
+def test_a_time_budget_spent_before_the_first_step_writes_no_model(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert cli_main(["train", "sphere", "--out", str(out), "--preset", "quick", "--quiet", "--time-budget", "1e-9"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert [line.startswith("dmf: error: ") for line in err] == [False] * (len(err) - 1) + [True]  # progress, then it
+    assert "--time-budget" in err[-1] and "before the first step" in err[-1]
+    assert not out.exists()

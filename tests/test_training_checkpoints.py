@@ -1,4 +1,7 @@
-"""dmf.model.training.checkpoints: a checkpoint round trip, and a checkpoint that does not fit the solver state."""
+"""dmf.model.training.checkpoints: a checkpoint round trip, a checkpoint that does not fit the solver state,
+run records and what a damaged checkpoint raises."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,3 +32,39 @@ def test_checkpoint_of_another_solver_state_is_an_input_error(tmp_path, key):
     training.save_checkpoint(path, params, (jnp.arange(3.0),), 1, np.asarray(key), "lbfgs")
     with pytest.raises(DmfInputError, match="does not match"):
         training.load_checkpoint(path, (jnp.arange(3.0), jnp.arange(2.0)))
+
+
+def test_checkpoint_records_its_run_and_old_ones_record_none(tmp_path, key):
+    params = network.init(key, training.preset("quick").network)
+    run = training.run_record("torus", training.preset("quick"), 5)
+    training.save_checkpoint(tmp_path / "new.npz", params, (), 3, np.asarray(key), "sgd", run)
+    assert training.checkpoint_info(tmp_path / "new.npz") == (3, run)
+    training.save_checkpoint(tmp_path / "old.npz", params, (), 3, np.asarray(key), "sgd")
+    assert training.checkpoint_info(tmp_path / "old.npz") == (3, None)
+
+
+def test_run_differences_name_source_config_keys_and_seed(tmp_path):
+    mesh = tmp_path / "m.ply"
+    mesh.write_bytes(b"mesh bytes")
+    quick = training.preset("quick")
+    run = training.run_record(mesh, quick, 0)
+    assert run["source"] == {"sha256": training.file_sha256(mesh)}
+    assert run["train"]["noise_sigmas"] == [0.01, 0.05]  # the JSON form, as read back from a file
+    assert training.run_differences(run, run) == []
+    other = training.run_record("sphere", dataclasses.replace(quick, steps=7), 2)
+    diff = training.run_differences(run, other)
+    assert diff == [f"source (sha256 {run['source']['sha256'][:12]}, this run scene 'sphere')",
+                    "config (steps 100, this run 7)", "seed (0, this run 2)"]
+    sigma = dataclasses.replace(quick, network=dataclasses.replace(quick.network, fourier_sigma=3.0))
+    assert training.run_differences(run, training.run_record(mesh, sigma, 0)) == [
+        "config (network.fourier_sigma 2.0, this run 3.0)"]
+    assert training.run_differences(None, run) == [training.NO_RUN_RECORD]
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage", b"PK\x03\x04truncated zip"])
+def test_a_damaged_checkpoint_is_an_input_error(tmp_path, content):
+    path = tmp_path / "ck.npz"
+    path.write_bytes(content)
+    for read in (training.checkpoint_info, training.checkpoint_phase, lambda p: training.load_checkpoint(p, ())):
+        with pytest.raises(DmfInputError, match="not a readable checkpoint"):
+            read(path)

@@ -11,6 +11,7 @@ from training_testing import dmf_command, icosphere_ply
 
 from dmf import atomic
 from dmf.cli import main as cli_main
+from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import training
 from dmf.model.model_io import flatten_params
@@ -39,6 +40,7 @@ def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
     assert 0 < killed_at < 200
     resumed = subprocess.run(cmd_b, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     assert resumed.returncode == 0, resumed.stderr.decode()[-2000:]
+    assert f"dmf train: resuming step {killed_at} of 200 from {checkpoint}\n" in resumed.stderr.decode()
     assert ref.wait() == 0, ref.stderr.read().decode()[-2000:]
     a = atomic.load_npz(tmp_path / "a" / "params.npz")
     b = atomic.load_npz(tmp_path / "b" / "params.npz")
@@ -74,7 +76,7 @@ def test_stop_after_then_resume_in_process(sphere_path, tmp_path):
     assert [r["step"] for r in whole.log] == [10, 20, 30]
     checkpoint = tmp_path / "checkpoint.npz"
     first = training.train(geometry, config, seed=0, checkpoint_path=checkpoint, show_progress=False, pools=pools,
-                           stop_after=13)
+                           stop_after=13, run=training.run_record(sphere_path, config, 0))
     # the stop step is logged and checkpointed, and the log is written beside the checkpoint
     assert first.steps_done == 13 and [r["step"] for r in first.log] == [10, 13]
     assert int(atomic.load_npz(checkpoint)["step"]) == 13
@@ -82,8 +84,13 @@ def test_stop_after_then_resume_in_process(sphere_path, tmp_path):
     # A run killed between writing the log and the checkpoint has logged past the checkpoint: the resumed
     # run drops those rows and logs them again.
     logged_past = training.read_log(tmp_path / training.LOG) + [{"step": 20, "loss": -1.0, "seconds": 9.0}]
+    # A checkpoint continues only its own run.
+    run = training.run_record(sphere_path, config, 0)
+    with pytest.raises(DmfInputError, match="another run: seed"):
+        training.train(geometry, config, seed=1, checkpoint_path=checkpoint, show_progress=False, pools=pools,
+                       run={**run, "seed": 1})
     rest = training.train(geometry, config, seed=0, checkpoint_path=checkpoint, show_progress=False, pools=pools,
-                          log=logged_past)
+                          log=logged_past, run=run)
     assert rest.steps_done == 17 and [r["step"] for r in rest.log] == [10, 13, 20, 30]
     assert rest.log[2]["loss"] == whole.log[1]["loss"]
     assert rest.log[-1]["loss"] == whole.log[-1]["loss"]

@@ -1,5 +1,6 @@
-"""dmf.model.training.model_dir: what a trained model directory holds, in which order it is written, and its
-train config read back."""
+"""dmf.model.training.model_dir: what a trained model directory holds, in which order it is written, its
+train config read back, and the run a directory already holds."""
+import dataclasses
 import json
 
 import numpy as np
@@ -18,17 +19,59 @@ class _Geometry:
 def _model(tmp_path, key, **kw):
     config = training.preset("quick")
     params = network.init(key, config.network)
-    config_dict = training.model_config(params, config, preset="quick", source=tmp_path / "src.ply",
+    source = tmp_path / "src.ply"
+    source.write_bytes(b"a mesh file stands in here: model_config reads its bytes, not its mesh")
+    config_dict = training.model_config(params, config, preset="quick", source=source,
                                         geometry=_Geometry(), seed=3, **kw)
     return params, config, config_dict
 
 
 def test_model_config_records_provenance_in_order(tmp_path, key):
     _, config, d = _model(tmp_path, key)
-    assert list(d) == ["network", "preset", "source", "kind", "dim", "normalization", "seed", "train"]
+    assert list(d) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "seed", "train"]
     assert d["kind"] == "mesh" and d["seed"] == 3 and d["train"] == config.as_dict()
+    assert d["source_sha256"] == training.file_sha256(tmp_path / "src.ply")
     _, _, d = _model(tmp_path, key, source_sha256="ab" * 32)
-    assert list(d)[:4] == ["network", "preset", "source", "source_sha256"]
+    assert list(d)[:4] == ["network", "preset", "source", "source_sha256"] and d["source_sha256"] == "ab" * 32
+    # A scene is named, not hashed, and its name is not made a path.
+    params = network.init(key, config.network)
+    d = training.model_config(params, config, preset="quick", source="torus", geometry=_Geometry(), seed=0)
+    assert d["source"] == "torus" and d["scene"] == "torus" and "source_sha256" not in d
+
+
+def test_model_config_records_the_network_that_trained_not_the_shapes_default(tmp_path, key):
+    # The params' shapes cannot tell fourier_sigma: config.json recorded NetworkConfig's 16.0 for a 2.0 run.
+    config = training.preset("quick")
+    assert config.network.fourier_sigma == 2.0
+    _, _, d = _model(tmp_path, key)
+    assert d["network"] == config.network.as_dict()
+    other = dataclasses.replace(config, network=dataclasses.replace(config.network, width=8))
+    with pytest.raises(ValueError, match="not those of the train config's network"):
+        training.model_config(network.init(key, config.network), other, preset="quick", source="torus",
+                              geometry=_Geometry(), seed=0)
+
+
+def test_existing_run_compares_the_model_or_the_checkpoint_with_the_run(tmp_path, key):
+    params, config, config_dict = _model(tmp_path, key)
+    run = training.run_record(tmp_path / "src.ply", config, 3)
+    d = tmp_path / "m"
+    assert training.existing_run(d, run) == training.ExistingRun("nothing", 0, ())
+    d.mkdir()
+    training.save_checkpoint(d / training.CHECKPOINT, params, (), 7, np.zeros(2, np.uint32), "sgd", run)
+    assert training.existing_run(d, run) == training.ExistingRun("a checkpoint", 7, ())
+    assert training.existing_run(d, {**run, "seed": 4}).differences == ("seed (3, this run 4)",)
+    training.save_trained_model(d, params, config_dict, [], {})
+    assert training.model_run(model_io.load_config(d)) == run
+    assert training.existing_run(d, run) == training.ExistingRun("a finished model", 7, ())
+    scene_run = training.run_record("torus", config, 3)
+    assert training.existing_run(d, scene_run).differences[0].startswith("source (sha256 ")
+    old = {k: v for k, v in config_dict.items() if k != "source_sha256"}
+    model_io.save_model(d, params, old)
+    assert training.existing_run(d, run).differences == (training.NO_RUN_RECORD,)
+    (d / training.EVAL).write_text("{}")
+    training.discard_model(d)
+    assert sorted(p.name for p in d.iterdir()) == [training.CHECKPOINT, training.LOG]
+    training.discard_model(d)  # idempotent: --overwrite calls it after every checkpoint
 
 
 def test_save_trained_model_writes_the_model_last(tmp_path, key, monkeypatch):

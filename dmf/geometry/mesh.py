@@ -19,6 +19,9 @@ from dmf.errors import MeshError
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off")
 # A face is degenerate when its area is below this fraction of the squared bounding-box extent.
 DEGENERATE_AREA_FRACTION = 1e-14
+# trimesh merges vertices on coordinates rounded to 1e-8 and cast to int64, which overflows beyond ~9e10: the
+# topology checks of a mesh with larger coordinates would be garbage (and numpy warns on every cast).
+MAX_COORDINATE = 1e10
 
 
 class MeshWarning(UserWarning):
@@ -79,7 +82,9 @@ class Normalization:
 
 def _read_trimesh(path: pathlib.Path):
     try:
-        loaded = trimesh.load(str(path), process=False, force=None)
+        # NaN or huge coordinates make trimesh's own casts warn; load_mesh reports them as one MeshError.
+        with np.errstate(all="ignore"):
+            loaded = trimesh.load(str(path), process=False, force=None)
     except Exception as e:  # trimesh raises many types on malformed files; all mean "cannot parse"
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise MeshError(f"cannot read mesh {path}: {reason[:200]}") from None
@@ -119,11 +124,17 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         if vertices.size == 0:
             raise MeshError(f"mesh {path} is empty (no vertices)")
         raise MeshError(f"mesh {path} is not made of triangles (no faces)")
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise MeshError(f"mesh {path} does not have 3-D vertices (vertex array of shape {vertices.shape})")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise MeshError(f"mesh {path} is not made of triangles (faces have {faces.shape[-1]} corners)")
     if not np.all(np.isfinite(vertices)):
         bad = int(np.sum(~np.all(np.isfinite(vertices), axis=1)))
         raise MeshError(f"mesh {path} has non-finite coordinates ({bad} vertices with NaN or inf)")
+    largest = float(np.max(np.abs(vertices)))
+    if largest > MAX_COORDINATE:
+        raise MeshError(f"mesh {path} has coordinates up to {largest:.3g}, beyond ±{MAX_COORDINATE:.0e}; "
+                        f"rescale it (dmf normalises every mesh to unit size anyway)")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"mesh {path} has face indices outside its {len(vertices)} vertices")
     return clean_mesh(vertices, faces, name=str(path))

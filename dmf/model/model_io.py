@@ -6,7 +6,10 @@ DIR/config.json (network config, preset, source, normalisation and anything else
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
+import math
 import pathlib
 
 import jax
@@ -21,6 +24,12 @@ from dmf.model import network
 
 PARAMS = "params.npz"
 CONFIG = "config.json"
+# Bounds on a config.json's network beyond which it is corrupt, not a model: checking the params builds the
+# network's shapes, and a flipped digit must not make that check trace a million layers.
+MAX_LAYERS = 64
+MAX_WIDTH = 1 << 16
+# The network divides by these (softplus β, the smooth max's k) or takes a logit against the cap.
+POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness")
 
 
 def flatten_params(tree, prefix: str = "") -> dict[str, np.ndarray]:
@@ -62,24 +71,124 @@ def save_model(directory, params, config_dict: dict) -> None:
 
 
 def load_config(directory) -> dict:
-    """DIR/config.json; raises DmfInputError if DIR is not a model directory."""
+    """DIR/config.json as a dict; raises DmfInputError if DIR is not a model directory or the file is not a
+    JSON object."""
     d = pathlib.Path(directory)
     if not is_model_directory(d):
         raise DmfInputError(f"{directory}: not a model directory (needs {PARAMS} and {CONFIG})")
     try:
-        return json.loads((d / CONFIG).read_text())
-    except (OSError, ValueError) as e:
-        raise DmfInputError(f"{directory}: cannot read the model ({e})") from None
+        config = json.loads((d / CONFIG).read_text())
+    except (OSError, ValueError, RecursionError) as e:
+        raise DmfInputError(f"{directory}: cannot read the model ({d / CONFIG}: {str(e)[:200]})") from None
+    if not isinstance(config, dict):
+        raise DmfInputError(f"{directory}: cannot read the model ({d / CONFIG} is not a JSON object)")
+    return config
 
 
 def load_model(directory):
-    """(params, config_dict); raises DmfInputError if DIR is not a model directory."""
+    """(params, config_dict); raises DmfInputError naming the file if DIR is not a model directory, a file is
+    corrupt, or params.npz does not hold the network config.json describes (its names, shapes, float dtypes,
+    constants), or holds NaN or inf."""
     config = load_config(directory)
+    path = pathlib.Path(directory) / PARAMS
     try:
-        flat = atomic.load_npz(pathlib.Path(directory) / PARAMS)
-    except (OSError, ValueError) as e:
+        flat = atomic.load_npz(path)
+    except DmfInputError as e:
         raise DmfInputError(f"{directory}: cannot read the model ({e})") from None
+    except (OSError, ValueError) as e:
+        raise DmfInputError(f"{directory}: cannot read the model ({path}: {str(e)[:200]})") from None
+    net = _network_config(config, flat, pathlib.Path(directory))
+    flat = checked_params(flat, net, path)
+    if "normalization" in config:
+        _check_normalization(config["normalization"], net.dim, pathlib.Path(directory) / CONFIG)
     return unflatten_params(flat), config
+
+
+def checked_params(flat: dict, net: network.NetworkConfig, path) -> dict[str, np.ndarray]:
+    """The flat params as the network of `net` expects them (float32, finite); DmfInputError naming `path`
+    and the first thing that differs otherwise."""
+    try:
+        expected = _expected_params(net)
+    except (ValueError, TypeError, ArithmeticError) as e:  # init's own checks (e.g. the cap's logit) refuse it
+        raise DmfInputError(f"{path}: the network of {CONFIG} cannot be built ({str(e)[:100]})") from None
+    missing, extra = sorted(set(expected) - set(flat)), sorted(set(flat) - set(expected))
+    if missing or extra:
+        parts = ([f"missing {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"] if missing else []) + \
+                ([f"unexpected {', '.join(extra[:3])}{' ...' if len(extra) > 3 else ''}"] if extra else [])
+        raise DmfInputError(f"{path} does not match the network of {CONFIG}: {'; '.join(parts)}")
+    out = {}
+    for name, (shape, dtype) in expected.items():
+        value = flat[name]
+        if value.shape != shape:
+            raise DmfInputError(f"{path}: {name} has shape {value.shape}, the network of {CONFIG} needs {shape}")
+        if not np.issubdtype(value.dtype, np.floating):
+            raise DmfInputError(f"{path}: {name} has dtype {value.dtype}, expected {dtype}")
+        value = value.astype(dtype)
+        if not np.all(np.isfinite(value)):
+            raise DmfInputError(f"{path}: {name} holds NaN or inf")
+        out[name] = value
+    # The constants are what the network computes with; a config.json that disagrees describes another model.
+    for field in ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness"):
+        stored, described = float(out[f"constants/{field}"]), float(np.float32(getattr(net, field)))
+        if not math.isclose(stored, described, rel_tol=1e-6, abs_tol=0.0):
+            raise DmfInputError(f"{path}: constants/{field} is {stored:g} but {CONFIG} says {described:g}")
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _expected_params(net: network.NetworkConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Name -> (shape, dtype) of the params of `net`, from init traced abstractly (no arrays are made)."""
+    out = {}
+
+    def walk(tree, prefix):
+        for k, v in tree.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}/")
+            else:
+                out[f"{prefix}{k}"] = (tuple(v.shape), np.dtype(v.dtype))
+
+    walk(jax.eval_shape(lambda: network.init(jax.random.PRNGKey(0), net)), "")
+    return out
+
+
+def _network_config(config: dict, flat: dict, directory: pathlib.Path) -> network.NetworkConfig:
+    """The network config.json records, checked; a config without one (older model directories) takes the
+    architecture its params imply, so that the params are still checked for consistency."""
+    if "network" not in config:
+        try:
+            return network.config_from_params(unflatten_params(flat))
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise DmfInputError(f"{directory / PARAMS} does not hold a network's parameters "
+                                f"({type(e).__name__}: {str(e)[:100]})") from None
+    where = f"{directory / CONFIG}: network"
+    d = config["network"]
+    if not isinstance(d, dict):
+        raise DmfInputError(f"{where} must be a JSON object")
+    net = network.NetworkConfig.from_dict(d)
+    for field in dataclasses.fields(net):
+        value = getattr(net, field.name)
+        if field.type in ("int", int):
+            lowest = 0 if field.name == "fourier_features" else 1
+            highest = MAX_LAYERS if field.name in ("depth", "head_depth") else MAX_WIDTH
+            if type(value) is not int or not lowest <= value <= highest:
+                raise DmfInputError(f"{where}.{field.name} must be an integer in [{lowest}, {highest}], got {value!r}")
+        elif type(value) not in (int, float) or not math.isfinite(value):
+            raise DmfInputError(f"{where}.{field.name} must be a finite number, got {value!r}")
+        elif field.name in POSITIVE and value <= 0:
+            raise DmfInputError(f"{where}.{field.name} must be > 0, got {value!r}")
+    if net.dim not in (2, 3):
+        raise DmfInputError(f"{where}.dim must be 2 or 3, got {net.dim}")
+    return net
+
+
+def _check_normalization(d, dim: int, path: pathlib.Path) -> None:
+    center = d.get("center") if isinstance(d, dict) else None
+    scale = d.get("scale") if isinstance(d, dict) else None
+    if not (isinstance(center, list) and len(center) == dim
+            and all(type(c) in (int, float) and math.isfinite(c) for c in center)
+            and type(scale) in (int, float) and math.isfinite(scale) and scale > 0):
+        raise DmfInputError(f"{path}: normalization must be {{\"center\": {dim} finite numbers, "
+                            f"\"scale\": a finite number > 0}}")
 
 
 def load_normalization(config_dict: dict) -> Normalization:

@@ -49,16 +49,7 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, Any], metadata: Ma
         spec.attribute(METADATA_PREFIX + key, text)
     spec.attribute(METADATA_PREFIX + "version", __version__)
     with atomic_path(path, suffix=".exr") as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None:
-            raise DmfInputError(f"cannot create EXR writer for {path}: {oiio.geterror()}")
-        try:
-            if not out.open(str(tmp), spec):
-                raise DmfInputError(f"cannot open {path} for writing: {out.geterror()}")
-            if not out.write_image(pixels):
-                raise DmfInputError(f"cannot write {path}: {out.geterror()}")
-        finally:
-            out.close()
+        _write_image(path, tmp, spec, pixels, "EXR")
 
 
 def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -127,13 +118,37 @@ def write_preview_png(path, rgb: Any, alpha: Any | None = None, exposure: float 
     h, w, c = img8.shape
     spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
     with atomic_path(path, suffix=".png") as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None or not out.open(str(tmp), spec):
-            raise DmfInputError(f"cannot write preview {path}: {oiio.geterror()}")
-        try:
-            out.write_image(img8)
-        finally:
-            out.close()
+        _write_image(path, tmp, spec, img8, "preview")
+
+
+def _write_image(path, tmp, spec, pixels, what: str) -> None:
+    """Write `pixels` to the temporary file `tmp` of atomic output `path`, so that a failure raises (and
+    atomic_path discards the file) rather than leaving a short or empty image under `path`.
+
+    Each step's result is checked, and so is the writer's error state after it: OpenImageIO's PNG writer
+    reports a failed write (a full disk) only there, returning True from write_image and close."""
+    out = oiio.ImageOutput.create(str(tmp))
+    if out is None:
+        raise DmfInputError(f"cannot create the {what} writer for {path}: {_first_line(oiio.geterror())}")
+    try:
+        if not out.open(str(tmp), spec) or out.has_error:
+            raise DmfInputError(f"cannot open {what} {path} for writing: {_writer_error(out)}")
+        if not out.write_image(pixels) or out.has_error:
+            raise DmfInputError(f"cannot write {what} {path}: {_writer_error(out)}")
+    except BaseException:
+        out.close()
+        raise
+    if not out.close() or out.has_error:
+        raise DmfInputError(f"cannot finish {what} {path}: {_writer_error(out)}")
+
+
+def _writer_error(out) -> str:
+    # One line for the CLI: OpenImageIO collects one message per failed block.
+    return _first_line(out.geterror()) or _first_line(oiio.geterror()) or "unknown OpenImageIO error"
+
+
+def _first_line(text: str) -> str:
+    return next((line.strip() for line in (text or "").splitlines() if line.strip()), "")
 
 
 def _json_default(o):

@@ -19,6 +19,9 @@ import numpy as np
 
 from dmf.errors import DmfInputError
 
+# What `dmf ao` writes into --out DIR: the two views, the figure, the metrics.
+RENDER_FILES = ("view0.exr", "view1.exr", "ao.png", "metrics.json")
+
 
 def register(sub) -> None:
     p = sub.add_parser("ao", help="medial-field ambient occlusion vs SSAO vs ray-traced AO; 'ao calibrate' fits its constants",
@@ -59,11 +62,14 @@ def _check(args):
 
 def run_calibrate(args, model_dir) -> int:
     from dmf.apps import ambient_occlusion as ao, ao_views
+    from dmf.atomic import check_output_file
 
     _check(args)
     if args.points < 64:
         raise DmfInputError(f"--points must be at least 64, got {args.points}")
     field, params, exact, _ = ao_views.load_model_and_mesh(model_dir, args.mesh)
+    # After loading, so that a missing model directory is reported as that; before the reference AO.
+    check_output_file(pathlib.Path(model_dir) / ao.AO_FILE, "MODEL_DIR")
     medial_at, normal_at = ao_views.field_medial_numpy(field, params)
     print(f"dmf ao calibrate: reference AO at {args.points} surface points ({args.samples} rays each)", file=sys.stderr)
     points, faces = ao.calibration_points(exact, args.points, args.seed)
@@ -110,16 +116,17 @@ def run_render(args, model_dir) -> int:
 
     from dmf import __version__
     from dmf.apps import ambient_occlusion as ao, ao_views
-    from dmf.atomic import save_json
+    from dmf.atomic import check_output_dir, check_output_file, save_json
     from dmf.render.camera import framing_distance, orbit
     from dmf.render.exr import write_exr
 
     _check(args)
     if not args.out:
         raise DmfInputError("--out DIR is required")
-    out = pathlib.Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise DmfInputError(f"--out must be a directory, got the file {out}")
+    out = check_output_dir(args.out, "--out")
+    if out.is_dir():
+        for name in RENDER_FILES:
+            check_output_file(out / name, "--out")
     field, params, exact, norm = ao_views.load_model_and_mesh(model_dir, args.mesh)
     if args.constants == "release":
         constants, which = ao.RELEASE_CONSTANTS, "release"
@@ -163,10 +170,10 @@ def run_render(args, model_dir) -> int:
         for axis, name in enumerate("XYZ"):
             ch[f"P.{name}"] = np.where(v["hit"], norm.to_mesh(v["position"].reshape(-1, 3))[:, axis].reshape(v["hit"].shape), 0.0).astype(np.float32)
             ch[f"N.{name}"] = v["normal"][..., axis].astype(np.float32)
-        write_exr(out / f"view{i}.exr", ch, {"camera": cameras[i].as_dict(), "constants": metrics["constants"],
+        write_exr(out / RENDER_FILES[i], ch, {"camera": cameras[i].as_dict(), "constants": metrics["constants"],
                                             "units": "P in mesh units"})
-    _figure(out / "ao.png", views, metrics)
-    save_json(out / "metrics.json", metrics)
+    _figure(out / RENDER_FILES[2], views, metrics)
+    save_json(out / RENDER_FILES[3], metrics)
     m = metrics["mean"]
     print(f"dmf ao: {out}: MFAO ({which}) Pearson {m['mfao']['pearson']:.3f} MAE {m['mfao']['mae']:.3f}; "
           f"SSAO Pearson {m['ssao']['pearson']:.3f} MAE {m['ssao']['mae']:.3f}; view consistency MFAO "

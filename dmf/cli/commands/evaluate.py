@@ -26,7 +26,13 @@ def run(args) -> int:
 
     if args.points < 100:
         raise DmfInputError("--points must be >= 100")
+    # Marching cubes needs a few cells across the shape; below that the Chamfer distance is inf, and it
+    # would overwrite a good eval.json.
+    if args.resolution is not None and args.resolution < 8:
+        raise DmfInputError(f"--resolution must be at least 8, got {args.resolution}")
     params, config = model_io.load_model(args.model_dir)
+    # After load_model, so that a missing model directory is reported as that; before the evaluation.
+    out = atomic.check_output_file(pathlib.Path(args.model_dir) / "eval.json", "MODEL_DIR")
     source = args.source or config.get("source")
     if not source:
         raise DmfInputError(f"{args.model_dir}: config.json records no source; pass --source")
@@ -34,7 +40,6 @@ def run(args) -> int:
     metrics = evaluate.evaluate(params, geometry, n_points=args.points, seed=args.seed, resolution=args.resolution)
     metrics["source"] = str(source)
     metrics["preset"] = config.get("preset")
-    out = pathlib.Path(args.model_dir) / "eval.json"
     atomic.save_json(out, metrics)
     summary = {k: metrics[k] for k in ("sdf_mae_near", "medial_mae_inner", "medial_median_outer",
                                        "maximality_violation", "chamfer")}

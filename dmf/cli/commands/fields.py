@@ -9,7 +9,7 @@ import pathlib
 
 import numpy as np
 
-from dmf.atomic import save_npz
+from dmf.atomic import check_output_file, save_npz
 from dmf.errors import DmfInputError
 
 
@@ -93,11 +93,11 @@ def run(args) -> int:
     from dmf.geometry.mesh import MESH_SUFFIXES
     from dmf.inputs import load_points
 
-    if pathlib.Path(args.out).is_dir():
-        raise DmfInputError(f"--out must be an .npz file, got the directory {args.out}")
-    points = load_points(args.points)
-    if args.cap <= 0:
+    check_output_file(args.out, "--out", (".npz",))
+    # Written so that nan fails too: it would become the medial value wherever a spoke never meets the axis.
+    if not args.cap > 0:
         raise DmfInputError(f"--cap must be positive, got {args.cap}")
+    points = load_points(args.points)
     src = pathlib.Path(args.source)
     if src.is_dir():
         out = model_fields(src, points)

@@ -11,6 +11,7 @@ diagonal) and the volume IoU are added.
 """
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
 
@@ -44,18 +45,17 @@ def run(args) -> int:
 
     from dmf import __version__
     from dmf.apps import proxies
-    from dmf.atomic import save_json
+    from dmf.atomic import check_output_file, save_json
     from dmf.geometry import load_geometry
     from dmf.model.model_io import load_model, load_normalization
 
-    if not str(args.out).lower().endswith(".json"):
-        raise DmfInputError(f"--out must be a .json file, got {args.out}")
+    check_output_file(args.out, "--out", (".json",))
     if args.spheres < 1:
         raise DmfInputError(f"--spheres must be at least 1, got {args.spheres}")
     if args.points < max(2 * args.spheres, 128):
         raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
-    if args.epsilon is not None and not args.epsilon >= 0:
-        raise DmfInputError(f"--epsilon must be non-negative, got {args.epsilon}")
+    if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon >= 0):
+        raise DmfInputError(f"--epsilon must be finite and non-negative, got {args.epsilon}")
     if args.eval_points < 1000:
         raise DmfInputError(f"--eval-points must be at least 1000, got {args.eval_points}")
     inside = args.inside or ("exact" if args.mesh else "learned")

@@ -8,6 +8,7 @@ and a progress bar shows the work; compile and run times are measured separately
 """
 from __future__ import annotations
 
+import math
 import sys
 
 import numpy as np
@@ -34,12 +35,17 @@ def register(sub) -> None:
 def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
-    from dmf.atomic import save_json
+    from dmf.atomic import check_output_file, save_json
     from dmf.render.exr import write_preview_png, write_render_exr
     from dmf.render.tracers import Tracer
 
-    if not str(args.out).lower().endswith(".exr"):
-        raise DmfInputError(f"--out must be an .exr file, got {args.out}")
+    # Every output is checked before the render, so that an unwritable one fails at once, and never after the
+    # EXR is already on disk without its stats or preview.
+    check_output_file(args.out, "--out", (".exr",))
+    if args.stats:
+        check_output_file(args.stats, "--stats", (".json",))
+    if args.preview:
+        check_output_file(args.preview, "--preview", (".png",))
     if len(args.res) not in (1, 2) or min(args.res) < 1 or max(args.res) > 16384:
         raise DmfInputError("--res takes W [H], each between 1 and 16384")
     width = args.res[0]
@@ -47,6 +53,11 @@ def run(args) -> int:
     view = args.view if args.view is not None else [30.0, 20.0]
     if len(view) not in (2, 3):
         raise DmfInputError("--view takes AZIMUTH ELEVATION [DISTANCE]")
+    if not all(math.isfinite(v) for v in view) or (len(view) == 3 and not view[2] > 0):
+        raise DmfInputError(f"--view takes finite angles and a positive distance, got {' '.join(map(str, view))}")
+    if not 0 < args.fov < 180:
+        raise DmfInputError(f"--fov must be between 0 and 180 degrees (exclusive), got {args.fov}")
+    check_tracer_arguments(args)
     source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
                                need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
                                subdivisions=args.grid_subdivisions)
@@ -54,7 +65,6 @@ def run(args) -> int:
         source.field.require("medial")
     camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
                                  width, height)
-    check_tracer_arguments(args)
     tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
                     max_iterations=int(args.max_iterations), understep=float(args.understep))
     rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",

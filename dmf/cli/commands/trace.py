@@ -8,6 +8,7 @@ is scaled back by 1/scale). O holds t (inf on a miss), hit, position (the point 
 """
 from __future__ import annotations
 
+import math
 import sys
 
 import numpy as np
@@ -30,13 +31,15 @@ def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     from dmf.apps.ambient_occlusion import medial_field_ao
     from dmf.apps.sources import load_field_source
-    from dmf.atomic import save_npz
+    from dmf.atomic import check_output_file, save_npz
     from dmf.inputs import load_rays
     from dmf.render import trace_in_chunks
     from dmf.render.tracers import Tracer
 
-    if not str(args.out).lower().endswith(".npz"):
-        raise DmfInputError(f"--out must be an .npz file, got {args.out}")
+    check_output_file(args.out, "--out", (".npz",))
+    check_tracer_arguments(args)
+    if args.t_max is not None and not (math.isfinite(args.t_max) and args.t_max > 0):
+        raise DmfInputError(f"--t-max must be finite and positive, got {args.t_max}")
     origins, directions = load_rays(args.rays)
     source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
                                need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
@@ -46,14 +49,11 @@ def run(args) -> int:
     o = source.to_field(origins)
     scale = float(source.normalization.length_to_normalized(1.0))
     if args.t_max is not None:
-        if not args.t_max > 0:
-            raise DmfInputError(f"--t-max must be positive, got {args.t_max}")
         t_max = args.t_max * scale
     else:
         lo, hi = (np.asarray(b, np.float64) for b in source.bounds)
         centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
         t_max = float(np.max(np.linalg.norm(o - centre, axis=1))) + 2 * radius
-    check_tracer_arguments(args)
     tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
                     max_iterations=int(args.max_iterations), understep=float(args.understep))
     out, timings = trace_in_chunks(source.field, source.params, tracer, o, directions, args.chunk,

@@ -1,7 +1,13 @@
-"""`dmf train SOURCE`: fit a deep medial field to a mesh (3D) or a PNG silhouette (2D)."""
+"""`dmf train SOURCE`: fit a deep medial field to a mesh (3D) or a PNG silhouette (2D).
+
+A model directory holds one run: the source (a file's sha256, a scene's name), the train config and the seed.
+Rerunning the same command resumes its checkpoint, or says the model is finished; a directory of another run
+is refused unless --overwrite is given.
+"""
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
 import sys
 import time
@@ -9,19 +15,25 @@ import time
 from dmf.errors import DmfInputError
 from dmf.source_options import PRESET_NAMES
 
+SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 2**32 would be one run
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a deep medial field on a mesh or a PNG silhouette",
                               description=__doc__)
     p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl), PNG silhouette (dark = inside) or analytic scene name")
-    p.add_argument("--out", default=None, help="model directory (default runs/<source>_<preset>)")
+    p.add_argument("--out", default=None,
+                   help="model directory (default runs/<stem>-<first 8 hex of the file's sha256>_<preset>, "
+                        "runs/<scene>_<preset> for a scene)")
     p.add_argument("--preset", default="default", choices=PRESET_NAMES, metavar="PRESET",
                    help="one of: %(choices)s (default %(default)s)")
     p.add_argument("--steps", type=int, default=None, help="main-phase steps (default: the preset's)")
     p.add_argument("--lbfgs-steps", type=int, default=None, help="final LBFGS iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints")
-    p.add_argument("--no-resume", action="store_true", help="ignore an existing DIR/checkpoint.npz")
+    p.add_argument("--overwrite", "--no-resume", dest="overwrite", action="store_true",
+                   help="start over in an --out that holds another run (or this one); its old model files are "
+                        "removed once the new run has written its first checkpoint")
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds of wall time for the main phase (pools included); then LBFGS, if any")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -33,15 +45,36 @@ def _remaining(budget, t0):
     return None if budget is None else budget - (time.perf_counter() - t0)
 
 
+def check_arguments(args) -> None:
+    """The arguments' user errors that need nothing loaded (one line each, exit 2)."""
+    if args.steps is not None and args.steps < 0:
+        raise DmfInputError(f"--steps must be >= 0, got {args.steps}")
+    if args.lbfgs_steps is not None and args.lbfgs_steps < 0:
+        raise DmfInputError(f"--lbfgs-steps must be >= 0, got {args.lbfgs_steps}")
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise DmfInputError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
+        raise DmfInputError(f"--time-budget must be a positive number of seconds, got {args.time_budget}")
+    if not 0 <= args.seed < SEED_LIMIT:
+        raise DmfInputError(f"--seed must be in [0, 2**32), got {args.seed}")
+    if args.out is not None and pathlib.Path(args.out).exists() and not pathlib.Path(args.out).is_dir():
+        raise DmfInputError(f"--out must be a directory, got the file {args.out}")
+
+
+def default_out(source, preset: str, run: dict) -> pathlib.Path:
+    """runs/<stem>-<sha8>_<preset>: the content hash keeps x/mesh.ply and y/mesh.ply apart."""
+    if "sha256" in run["source"]:
+        return pathlib.Path("runs") / f"{pathlib.Path(source).stem}-{run['source']['sha256'][:8]}_{preset}"
+    return pathlib.Path("runs") / f"{source}_{preset}"
+
+
 def run(args) -> int:
+    check_arguments(args)
     # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
+    from dmf import atomic
     from dmf.geometry import load_geometry
     from dmf.model import network, training
 
-    if args.steps is not None and args.steps < 0:
-        raise DmfInputError("--steps must be >= 0")
-    if args.checkpoint_every is not None and args.checkpoint_every < 1:
-        raise DmfInputError("--checkpoint-every must be >= 1")
     geometry = load_geometry(args.source)
     config = training.preset(args.preset, geometry.dim)
     changes = {}
@@ -51,21 +84,67 @@ def run(args) -> int:
         changes["lbfgs_steps"] = args.lbfgs_steps
     if args.checkpoint_every is not None:
         changes["checkpoint_every"] = args.checkpoint_every
+    if args.time_budget is not None:
+        # In the config, so that config.json and the run record say which budget trained the params.
+        changes["time_budget_s"] = args.time_budget
     config = dataclasses.replace(config, **changes)
-    out = pathlib.Path(args.out or f"runs/{pathlib.Path(args.source).stem}_{args.preset}")
+    total = config.steps + config.lbfgs_steps
+    if total < 1:
+        raise DmfInputError(f"--steps {config.steps} and --lbfgs-steps {config.lbfgs_steps} train nothing "
+                            f"(the {args.preset} preset runs {training.preset(args.preset).steps} + "
+                            f"{training.preset(args.preset).lbfgs_steps}): give one of them >= 1")
+    run_record = training.run_record(args.source, config, args.seed)
+    out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
+    # --out may be new and nested (it is made with its parents): what must be writable is the folder that
+    # its first missing part goes into. Checked before the pools, so a long run cannot die at its first checkpoint.
+    first_missing = out
+    while not first_missing.exists() and not first_missing.parent.exists():
+        first_missing = first_missing.parent
+    atomic.check_output_dir(first_missing, "--out")
+    checkpoint = out / training.CHECKPOINT
+
+    resume = False
+    if not args.overwrite:
+        try:
+            existing = training.existing_run(out, run_record)
+        except DmfInputError as e:
+            raise DmfInputError(f"--out {out}: {e}; --overwrite starts over") from None
+        if existing.differences == (training.NO_RUN_RECORD,):
+            raise DmfInputError(f"--out {out} holds {existing.holds} with {training.NO_RUN_RECORD}; "
+                                f"--overwrite starts over there (or give another --out)")
+        if existing.differences:
+            raise DmfInputError(f"--out {out} holds {existing.holds} of another run, differing in "
+                                f"{', '.join(existing.differences)}; --overwrite starts over there (or give another --out)")
+        if existing.holds == "a finished model":
+            print(f"dmf train: {out} already holds the finished model of this run (same source, config and seed); "
+                  f"nothing to do (--overwrite trains it again)", file=sys.stderr)
+            return 0
+        if existing.holds == "a checkpoint":
+            resume = True
+            print(f"dmf train: resuming step {existing.step} of {total} from {checkpoint}", file=sys.stderr)
+
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    checkpoint = out / "checkpoint.npz"
-    log = [] if args.no_resume else training.read_log(out / training.LOG)
+    log = training.read_log(out / training.LOG) if resume else []
     t0 = time.perf_counter()
     print(f"dmf train: building sample pools for {args.source}", file=sys.stderr)
     pools = training.build_pools(geometry, config, args.seed)
+    # Overwriting: the old model stays until the new run's first checkpoint is on disk, so a run killed
+    # before then loses nothing; after it, the directory must not show the old model under the new run.
+    on_checkpoint = (lambda step: training.discard_model(out)) if args.overwrite else None
     result = training.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
-                            resume=not args.no_resume, show_progress=not args.quiet, pools=pools, log=log,
-                            time_budget_s=_remaining(args.time_budget if args.time_budget is not None else config.time_budget_s, t0))
+                            resume=resume, show_progress=not args.quiet, pools=pools, log=log,
+                            time_budget_s=_remaining(config.time_budget_s, t0), run=run_record,
+                            on_checkpoint=on_checkpoint)
+    if not result.log:
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise DmfInputError(f"--time-budget {config.time_budget_s:g} s ran out before the first step "
+                            f"(the sample pools took {time.perf_counter() - t0:.1f} s); nothing written")
     config_dict = training.model_config(result.params, config, preset=args.preset, source=args.source,
                                         geometry=geometry, seed=args.seed)
     metrics = {
-        "steps": config.steps + config.lbfgs_steps,
+        "steps": total,
         "steps_done": result.steps_done,
         "param_count": network.param_count(result.params),
         "wall_s": round(time.perf_counter() - t0, 3),

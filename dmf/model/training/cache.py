@@ -16,18 +16,11 @@ from typing import Any, NamedTuple
 
 from dmf.errors import DmfInputError
 from dmf.model import model_io, network
+from dmf.model.training.checkpoints import file_sha256, run_record
 from dmf.model.training.config import TrainConfig, preset as preset_config
 from dmf.model.training.loop import train
 from dmf.model.training.model_dir import METRICS, load_train_config, model_config, save_trained_model
 from dmf.model.training.pools import build_pools
-
-
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def config_hash(config_dict: dict) -> str:
@@ -75,7 +68,7 @@ def trained_model(geometry, source, preset: str, models, seed: int = 0,
     t0 = time.perf_counter()
     pools = build_pools(geometry, config, seed)
     result = train(geometry, config, seed=seed, checkpoint_path=directory / "checkpoint.npz",
-                   show_progress=show_progress, pools=pools)
+                   show_progress=show_progress, pools=pools, run=run_record(source, config, seed))
     config_dict = model_config(result.params, config, preset=preset, source=source, geometry=geometry,
                                seed=seed, source_sha256=file_sha256(source))
     wall = time.perf_counter() - t0

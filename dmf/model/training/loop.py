@@ -10,7 +10,7 @@ import dataclasses
 import io
 import pathlib
 import time
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +18,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dmf import atomic
+from dmf.errors import DmfInputError
 from dmf.model import losses, network
-from dmf.model.training.checkpoints import checkpoint_phase, load_checkpoint, save_checkpoint
+from dmf.model.training.checkpoints import (checkpoint_info, checkpoint_phase, load_checkpoint, run_differences,
+                                            save_checkpoint)
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.pools import Pools, build_pools
 from dmf.model.training.solvers import make_lbfgs, make_objective, make_solver, split_constants
@@ -46,12 +48,13 @@ def _log_row(step: int, state, seconds: float) -> dict:
     return {"step": step, "loss": float(getattr(state, "value", np.nan)), **terms, "seconds": round(seconds, 3)}
 
 
-def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict]) -> None:
+def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict],
+                   run: dict | None) -> None:
     """The log beside the checkpoint, then the checkpoint, so that a resumed run continues both. In this
     order a run killed between the two writes has logged past its checkpoint, which a resumed run trims;
     the other order would lose the rows since the previous checkpoint."""
     write_log(pathlib.Path(checkpoint_path).parent / LOG, log)
-    save_checkpoint(checkpoint_path, params, state, step, np.asarray(key_data), phase)
+    save_checkpoint(checkpoint_path, params, state, step, np.asarray(key_data), phase, run)
 
 
 def train(
@@ -65,12 +68,17 @@ def train(
     stop_after: int | None = None,
     log: list[dict] | None = None,
     time_budget_s: float | None = None,
+    run: dict | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> TrainResult:
     """Train a medial field on the geometry. Resumes from ``checkpoint_path`` if it exists and ``resume``.
 
     ``stop_after`` ends the run early after that global step (a checkpoint is written there).
     ``time_budget_s`` (default: the config's) ends the run once this call has run that long; the result
-    is then not a function of the seed alone, so the resume test uses a preset without one."""
+    is then not a function of the seed alone, so the resume test uses a preset without one.
+    ``run`` (checkpoints.run_record) is written into each checkpoint, and a checkpoint is resumed only if it
+    records the same run (DmfInputError otherwise). ``on_checkpoint(step)`` is called after each checkpoint
+    is on disk (`dmf train --overwrite` removes the previous model there, not before)."""
     t0 = time.perf_counter()
     if pools is None:
         pools = build_pools(geometry, config, seed)
@@ -118,6 +126,10 @@ def train(
     state = init_state(phase, trainable)
     log = [] if log is None else log
     if checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists():
+        if run is not None:
+            differences = run_differences(checkpoint_info(checkpoint_path)[1], run)
+            if differences:
+                raise DmfInputError(f"{checkpoint_path}: a checkpoint of another run: {'; '.join(differences)}")
         template = init_state(checkpoint_phase(checkpoint_path), trainable, config.steps)
         loaded, state, step, _, phase = load_checkpoint(checkpoint_path, template)
         trainable, _ = split_constants({**loaded, "constants": constants})
@@ -160,13 +172,17 @@ def train(
                 if not np.isfinite(row["loss"]):
                     raise FloatingPointError(f"loss became {row['loss']} at step {step}")
             if checkpoint_path is not None and (step % config.checkpoint_every == 0 or step == end):
-                _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log)
+                _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
                 last_saved = step
+                if on_checkpoint is not None:
+                    on_checkpoint(step)
         # A run stopped by its budget ends between log and checkpoint steps: record where it stopped.
         if steps_done and (not log or log[-1]["step"] != step):
             log.append(_log_row(step, state, loop_seconds()))
         if steps_done and checkpoint_path is not None and last_saved != step:
-            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log)
+            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
+            if on_checkpoint is not None:
+                on_checkpoint(step)
     finally:
         bar.close()
     return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
