@@ -9,6 +9,7 @@ import io
 import math
 import os
 import pathlib
+import warnings
 import zipfile
 
 import numpy as np
@@ -36,11 +37,17 @@ def read_npy_header(fp, size: int, name: str) -> tuple[tuple[int, ...], bool, np
             raise ValueError(f"unknown .npy format version {version[0]}.{version[1]}")
         # Versions 2.0 and 3.0 share the header layout (3.0 only allows utf-8 field names).
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, fortran_order, dtype = read_header(fp)
+        with warnings.catch_warnings():
+            # A corrupt header makes numpy's parser warn (ast.literal_eval on a bad escape, "created on Python 2"
+            # on a stray 'L'); what it returns is checked below, so its warnings would only be noise.
+            warnings.simplefilter("ignore")
+            shape, fortran_order, dtype = read_header(fp)
     except Exception as e:  # numpy's header parser raises ValueError, TypeError, SyntaxError, ... on corrupt bytes
         raise DmfInputError(f"cannot read {name}: not a valid .npy array ({_first_line(e)})") from None
     if dtype.hasobject:
         raise DmfInputError(f"cannot read {name}: it holds Python objects (dtype {dtype}); only plain arrays are read")
+    if any(n < 0 for n in shape):
+        raise DmfInputError(f"cannot read {name}: its header has the negative shape {shape}")
     if dtype.itemsize == 0:
         raise DmfInputError(f"cannot read {name}: it has the empty dtype {dtype}")
     expected = math.prod(shape) * dtype.itemsize

@@ -172,9 +172,21 @@ def test_old_format_and_corrupt_checkpoints_are_refused_with_the_way_out(meshes,
     assert checkpoint.read_bytes() == b"PK\x03\x04 not a zip"
 
 
-def test_overwrite_trains_the_new_run(meshes, model_dir, capsys):
+def test_overwrite_trains_the_new_run(meshes, model_dir, monkeypatch):
     (model_dir / training.EVAL).write_text("{}")  # an eval of A must not survive under B's model
+    seen = []
+    discard = training.discard_model
+
+    def recording_discard(directory):
+        # What the directory holds when the old model goes: B's first checkpoint, and still A's model.
+        seen.append((training.checkpoint_info(directory / training.CHECKPOINT),
+                     model_io.is_model_directory(directory)))
+        discard(directory)
+
+    monkeypatch.setattr(training, "discard_model", recording_discard)
     assert cli_main(["train", str(meshes[1]), "--out", str(model_dir), *TINY, "--overwrite"]) == 0
+    (first_step, first_run), had_model = seen[0]
+    assert first_step == 2 and first_run["source"]["sha256"] == training.file_sha256(meshes[1]) and had_model
     config = model_io.load_config(model_dir)
     assert config["source_sha256"] == training.file_sha256(meshes[1])
     assert training.model_run(config) == training.run_record(meshes[1], training.load_train_config(model_dir), 1)

@@ -87,6 +87,10 @@ def _read_trimesh(path: pathlib.Path):
             loaded = trimesh.load(str(path), process=False, force=None)
     except Exception as e:  # trimesh raises many types on malformed files; all mean "cannot parse"
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if isinstance(e, ImportError):
+            # A binary STL whose triangle count does not fit its size falls back to the ASCII reader, which
+            # wants an optional text-encoding module: the module is not what is wrong with the file.
+            reason = f"not a valid {path.suffix.lower()[1:].upper()} file"
         raise MeshError(f"cannot read mesh {path}: {reason[:200]}") from None
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]

@@ -30,6 +30,7 @@ MAX_LAYERS = 64
 MAX_WIDTH = 1 << 16
 # The network divides by these (softplus β, the smooth max's k) or takes a logit against the cap.
 POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness")
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def flatten_params(tree, prefix: str = "") -> dict[str, np.ndarray]:
@@ -156,15 +157,23 @@ def _network_config(config: dict, flat: dict, directory: pathlib.Path) -> networ
     architecture its params imply, so that the params are still checked for consistency."""
     if "network" not in config:
         try:
-            return network.config_from_params(unflatten_params(flat))
+            net = network.config_from_params(unflatten_params(flat))
         except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
             raise DmfInputError(f"{directory / PARAMS} does not hold a network's parameters "
                                 f"({type(e).__name__}: {str(e)[:100]})") from None
+        return _checked_network(net, f"{directory / PARAMS}: the network of its shapes and constants")
     where = f"{directory / CONFIG}: network"
     d = config["network"]
     if not isinstance(d, dict):
         raise DmfInputError(f"{where} must be a JSON object")
-    net = network.NetworkConfig.from_dict(d)
+    try:
+        net = network.NetworkConfig.from_dict(d)
+    except DmfInputError as e:
+        raise DmfInputError(f"{directory / CONFIG}: {e}") from None
+    return _checked_network(net, where)
+
+
+def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkConfig:
     for field in dataclasses.fields(net):
         value = getattr(net, field.name)
         if field.type in ("int", int):
@@ -172,8 +181,9 @@ def _network_config(config: dict, flat: dict, directory: pathlib.Path) -> networ
             highest = MAX_LAYERS if field.name in ("depth", "head_depth") else MAX_WIDTH
             if type(value) is not int or not lowest <= value <= highest:
                 raise DmfInputError(f"{where}.{field.name} must be an integer in [{lowest}, {highest}], got {value!r}")
-        elif type(value) not in (int, float) or not math.isfinite(value):
-            raise DmfInputError(f"{where}.{field.name} must be a finite number, got {value!r}")
+        elif type(value) not in (int, float) or not abs(value) <= FLOAT32_MAX:
+            # The network computes in float32: a larger value would be inf there.
+            raise DmfInputError(f"{where}.{field.name} must be a finite float32 number, got {value!r}")
         elif field.name in POSITIVE and value <= 0:
             raise DmfInputError(f"{where}.{field.name} must be > 0, got {value!r}")
     if net.dim not in (2, 3):

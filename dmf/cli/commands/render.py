@@ -27,8 +27,8 @@ def register(sub) -> None:
     p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
     p.add_argument("--shadows", action="store_true", help="trace hard shadow rays towards the light")
     p.add_argument("--out", required=True, help="output .exr")
-    p.add_argument("--stats", default=None, help="write iteration statistics and timings to this JSON")
-    p.add_argument("--preview", default=None, help="also write a tone-mapped PNG preview")
+    p.add_argument("--stats", default=None, help="write iteration statistics and timings to this .json")
+    p.add_argument("--preview", default=None, help="also write a tone-mapped preview to this .png")
     p.set_defaults(func=run)
 
 

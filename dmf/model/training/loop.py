@@ -79,6 +79,11 @@ def train(
     ``run`` (checkpoints.run_record) is written into each checkpoint, and a checkpoint is resumed only if it
     records the same run (DmfInputError otherwise). ``on_checkpoint(step)`` is called after each checkpoint
     is on disk (`dmf train --overwrite` removes the previous model there, not before)."""
+    resuming = checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists()
+    if resuming and run is not None:
+        differences = run_differences(checkpoint_info(checkpoint_path)[1], run)
+        if differences:
+            raise DmfInputError(f"{checkpoint_path}: a checkpoint of another run: {'; '.join(differences)}")
     t0 = time.perf_counter()
     if pools is None:
         pools = build_pools(geometry, config, seed)
@@ -125,11 +130,7 @@ def train(
     phase = "sgd" if config.steps > 0 else "lbfgs"
     state = init_state(phase, trainable)
     log = [] if log is None else log
-    if checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists():
-        if run is not None:
-            differences = run_differences(checkpoint_info(checkpoint_path)[1], run)
-            if differences:
-                raise DmfInputError(f"{checkpoint_path}: a checkpoint of another run: {'; '.join(differences)}")
+    if resuming:
         template = init_state(checkpoint_phase(checkpoint_path), trainable, config.steps)
         loaded, state, step, _, phase = load_checkpoint(checkpoint_path, template)
         trainable, _ = split_constants({**loaded, "constants": constants})
