@@ -1,12 +1,16 @@
 """`dmf train` and `dmf eval`: user errors, 2D training, the files a model directory holds, no jaxopt
-warning on the way, and one run per model directory (resume the same run only; --overwrite)."""
+warning on the way, one run per model directory (resume the same run only; --overwrite) and one writer at a
+time (the lock in --out)."""
 import dataclasses
 import json
 import os
 import pathlib
 import shutil
+import signal
+import socket
 import subprocess
 import sys
+import time
 
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +19,8 @@ import trimesh
 
 from dmf import atomic
 from dmf.cli import main as cli_main
-from dmf.cli.commands.train import default_out
+from dmf.cli.commands.train import LOCK, Terminated, default_out, out_lock, sigterm_raises
+from dmf.errors import DmfInputError
 from dmf.geometry import shape2d
 from dmf.model import model_io, network, training
 
@@ -267,3 +272,55 @@ def test_a_time_budget_spent_before_the_first_step_writes_no_model(tmp_path, cap
     assert [line.startswith("dmf: error: ") for line in err] == [False] * (len(err) - 1) + [True]  # progress, then it
     assert "--time-budget" in err[-1] and "before the first step" in err[-1]
     assert not out.exists()
+
+
+# ---- one writer per --out (issue 12): a lock file naming the running pid; a dead owner's lock is taken over ----
+
+def _write_lock(out, pid, host=None):
+    out.mkdir(parents=True, exist_ok=True)
+    (out / LOCK).write_text(f"{pid} {host or socket.gethostname()}\n")
+
+
+def _dead_pid():
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    return int(proc.stdout)  # exited: no process has this pid unless the system reused it since
+
+
+@pytest.mark.parametrize("host, named", [(None, "in use by dmf train pid {pid} (lock"),
+                                         ("elsewhere", "in use by dmf train pid {pid} on host elsewhere")])
+def test_a_held_lock_refuses_a_second_run(model_dir, meshes, capsys, host, named):
+    # The test's own pid is alive; so is the run it stands for. The finished model would otherwise be
+    # reported complete: the lock is checked first.
+    before = _files(model_dir)
+    _write_lock(model_dir, os.getpid(), host)
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
+    assert named.format(pid=os.getpid()) in _one_error_line(capsys)
+    assert _files(model_dir) == {**before, LOCK: (model_dir / LOCK).read_bytes()}  # the lock is the owner's
+
+
+def test_a_stale_lock_is_taken_over_and_every_run_removes_its_lock(meshes, tmp_path, capsys):
+    out = tmp_path / "m"
+    pid = _dead_pid()
+    _write_lock(out, pid)
+    assert cli_main(["train", str(meshes[0]), "--out", str(out), *TINY]) == 0
+    err = capsys.readouterr().err
+    assert f"dmf train: taking over the stale lock {out / LOCK} of pid {pid}, which is no longer running\n" in err
+    assert (out / "params.npz").exists() and not (out / LOCK).exists()
+    # refused (another run's seed) and complete runs leave no lock either
+    assert cli_main(["train", str(meshes[0]), "--out", str(out), *TINY, "--seed", "2"]) == 2
+    assert cli_main(["train", str(meshes[0]), "--out", str(out), *TINY]) == 0
+    assert not (out / LOCK).exists()
+
+
+def test_the_lock_and_the_sigterm_handler_are_put_back(tmp_path):
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(RuntimeError), out_lock(tmp_path), sigterm_raises():
+        assert (tmp_path / LOCK).read_text() == f"{os.getpid()} {socket.gethostname()}\n"
+        with pytest.raises(Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises at the next bytecode; this is never reached in full
+        raise RuntimeError("an error in the run")
+    assert signal.getsignal(signal.SIGTERM) is previous and not (tmp_path / LOCK).exists()
+    (tmp_path / LOCK).write_text("")  # a lock whose owner died before writing its pid is not guessed at
+    with pytest.raises(DmfInputError, match="names no pid"), out_lock(tmp_path):
+        pass

@@ -1,8 +1,12 @@
-"""dmf.model.training.loop: kill-and-resume equality through `dmf train`, in-process stop and resume, the log."""
+"""dmf.model.training.loop: kill-and-resume equality through `dmf train`, SIGINT/SIGTERM writing a final
+checkpoint, in-process stop and resume, the log."""
 import dataclasses
 import json
+import os
+import re
 import signal
 import subprocess
+import threading
 import time
 
 import numpy as np
@@ -11,6 +15,7 @@ from training_testing import dmf_command, icosphere_ply
 
 from dmf import atomic
 from dmf.cli import main as cli_main
+from dmf.cli.commands.train import LOCK
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import training
@@ -65,6 +70,76 @@ def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
     # 200 quick steps on a sphere: 0.118 at 24³ since the medial heads start at typical radii (below 0.1 before)
     assert metrics["chamfer"] < 0.15
     assert metrics["sdf_mae_near"] < 0.06
+
+
+def _collect(stream, chunks):
+    for chunk in iter(lambda: os.read(stream.fileno(), 65536), b""):
+        chunks.append(chunk)
+
+
+def test_sigint_and_sigterm_write_a_checkpoint_and_resume_bitwise(sphere_path, tmp_path):
+    # One periodic checkpoint, at 60 of 120; the signal goes once the progress bar shows a step past it, so
+    # the interrupt's checkpoint is a later one, whatever the machine's load.
+    common = ["--preset", "quick", "--steps", "120", "--checkpoint-every", "60", "--seed", "3"]
+    ref_cmd, env = dmf_command("train", sphere_path, "--out", tmp_path / "ref", *common, "--quiet")
+    ref = subprocess.Popen(ref_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    runs = {}
+    # Under a background job SIGINT is ignored, children inherit that, and Python then installs no
+    # KeyboardInterrupt handler: give the children SIGINT as an interactive shell would.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+            cmd, _ = dmf_command("train", sphere_path, "--out", tmp_path / sig.name, *common)
+            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            chunks = []
+            reader = threading.Thread(target=_collect, args=(proc.stderr, chunks), daemon=True)
+            reader.start()
+            runs[sig] = (cmd, code, proc, chunks, reader)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    deadline = time.monotonic() + 600
+    pending = dict(runs)
+    while pending and time.monotonic() < deadline:
+        for sig, (_, _, proc, chunks, _) in list(pending.items()):
+            shown = [int(n) for n in re.findall(rb"(\d+)/120", b"".join(chunks))]
+            if (shown and max(shown) > 60) or proc.poll() is not None:
+                proc.send_signal(sig)
+                del pending[sig]
+        time.sleep(0.01)
+    for sig, (cmd, code, proc, chunks, reader) in runs.items():
+        out = tmp_path / sig.name
+        proc.wait()
+        reader.join()
+        err = b"".join(chunks).decode()
+        assert proc.returncode == code, (sig.name, err[-2000:])
+        assert "Traceback" not in err
+        match = re.fullmatch(r"dmf train: interrupted at step (\d+) of 120; checkpoint written, rerun the same "
+                             r"command to resume", err.splitlines()[-1])
+        assert match, (sig.name, err[-2000:])
+        step = int(match.group(1))
+        assert 60 < step < 120 and int(atomic.load_npz(out / "checkpoint.npz")["step"]) == step
+        assert not (out / "params.npz").exists() and not (out / LOCK).exists()
+        # the log holds exactly the rows an uninterrupted run has logged by then
+        assert [r["step"] for r in training.read_log(out / training.LOG)] == list(range(10, step + 1, 10))
+    reruns = {sig: subprocess.Popen(cmd + ["--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    text=True)
+              for sig, (cmd, *_) in runs.items()}
+    assert ref.wait() == 0, ref.stderr.read().decode()[-2000:]
+    a = atomic.load_npz(tmp_path / "ref" / "params.npz")
+    log_a = training.read_log(tmp_path / "ref" / training.LOG)
+    for sig, proc in reruns.items():
+        out = tmp_path / sig.name
+        err = proc.communicate()[1]
+        assert proc.returncode == 0, (sig.name, err[-2000:])
+        assert "dmf train: resuming step " in err
+        b = atomic.load_npz(out / "params.npz")
+        assert set(a) == set(b)
+        for name in a:
+            assert np.array_equal(a[name], b[name]), (sig.name, name)
+        log_b = training.read_log(out / training.LOG)
+        assert [r["step"] for r in log_b] == [r["step"] for r in log_a]
+        assert [r["loss"] for r in log_b] == [r["loss"] for r in log_a]
+        assert not (out / LOCK).exists()
 
 
 def test_stop_after_then_resume_in_process(sphere_path, tmp_path):

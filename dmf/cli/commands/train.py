@@ -3,12 +3,20 @@
 A model directory holds one run: the source (a file's sha256, a scene's name), the train config and the seed.
 Rerunning the same command resumes its checkpoint, or says the model is finished; a directory of another run
 is refused unless --overwrite is given.
+
+One run at a time per directory: a lock file there names the running pid and host; a second run refuses, and
+the lock of a run that died without removing it is taken over. Ctrl-C or SIGTERM writes a checkpoint at the
+current step and exits 130 or 143; rerunning the same command resumes it.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
 import pathlib
+import signal
+import socket
 import sys
 import time
 
@@ -16,6 +24,13 @@ from dmf.errors import DmfInputError
 from dmf.source_options import PRESET_NAMES
 
 SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 2**32 would be one run
+LOCK = ".dmf-train.lock"
+EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal, as a shell reports it
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would raise KeyboardInterrupt, so that the loop saves its progress for
+    either the same way."""
 
 
 def register(subparsers) -> None:
@@ -68,12 +83,103 @@ def default_out(source, preset: str, run: dict) -> pathlib.Path:
     return pathlib.Path("runs") / f"{source}_{preset}"
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
+
+
+def _lock_owner(path: pathlib.Path) -> tuple[int, str] | None:
+    """(pid, host) from a lock file, or None when it cannot be read as one."""
+    try:
+        pid, host = path.read_text().split(maxsplit=1)
+        return int(pid), host.strip()
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def out_lock(out: pathlib.Path):
+    """Hold `out/LOCK` (created with O_EXCL, holding "pid host") for the block, removing it afterwards, also
+    on an error or an interrupt. A lock whose pid is gone on this host is reported and taken over."""
+    path = out / LOCK
+    host = socket.gethostname()
+    for _ in range(3):  # a stale lock is removed and creation retried; a racing run may win the retry
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _lock_owner(path)
+            if owner is None:
+                raise DmfInputError(f"--out {out} is locked by {path}, which names no pid (a run may be creating "
+                                    f"it); if no dmf train is using {out}, remove that file") from None
+            pid, owner_host = owner
+            if owner_host != host:
+                raise DmfInputError(f"--out {out} is in use by dmf train pid {pid} on host {owner_host} "
+                                    f"({path}); if that run is gone, remove the file") from None
+            if _pid_alive(pid):
+                raise DmfInputError(f"--out {out} is in use by dmf train pid {pid} (lock {path}); wait for it "
+                                    f"or give another --out") from None
+            print(f"dmf train: taking over the stale lock {path} of pid {pid}, which is no longer running",
+                  file=sys.stderr)
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            continue
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{os.getpid()} {host}\n")
+        except BaseException:
+            path.unlink()  # a lock that names no pid would refuse every later run
+            raise
+        break
+    else:
+        raise DmfInputError(f"--out {out}: could not take the lock {path}; another run keeps taking it")
+    try:
+        yield
+    finally:
+        if _lock_owner(path) == (os.getpid(), host):  # never remove a lock another run has taken over
+            path.unlink()
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """SIGTERM raises Terminated for the block, then the previous handler is back. Outside the main thread,
+    where signal.signal refuses, SIGTERM keeps its handler."""
+    def handler(signum, frame):
+        raise Terminated()
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupted_line(interrupt: KeyboardInterrupt, total: int) -> str:
+    """The one line of an interrupted run; the loop's TrainInterrupted says whether it wrote a checkpoint."""
+    step, saved = getattr(interrupt, "step", None), getattr(interrupt, "saved", False)
+    if saved:
+        return (f"dmf train: interrupted at step {step} of {total}; checkpoint written, rerun the same command "
+                f"to resume")
+    if step:
+        return (f"dmf train: interrupted at step {step} of {total}, where the checkpoint already is; rerun the "
+                f"same command to resume")
+    # Before a step completed (pools, compilation) or after the loop (the model files): nothing to add.
+    return "dmf train: interrupted; nothing to save since the last checkpoint, rerun the same command to go on"
+
+
 def run(args) -> int:
     check_arguments(args)
     # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
     from dmf import atomic
     from dmf.geometry import load_geometry
-    from dmf.model import network, training
+    from dmf.model import training
 
     geometry = load_geometry(args.source)
     config = training.preset(args.preset, geometry.dim)
@@ -101,8 +207,27 @@ def run(args) -> int:
     while not first_missing.exists() and not first_missing.parent.exists():
         first_missing = first_missing.parent
     atomic.check_output_dir(first_missing, "--out")
-    checkpoint = out / training.CHECKPOINT
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with out_lock(out), sigterm_raises():
+            return _train(args, geometry, config, total, run_record, out)
+    except KeyboardInterrupt as interrupt:
+        print(interrupted_line(interrupt, total), file=sys.stderr)
+        return EXIT_CODES[signal.SIGTERM if isinstance(interrupt.__cause__ or interrupt, Terminated)
+                          else signal.SIGINT]
+    finally:
+        # A run that wrote nothing (refused, or stopped before its first checkpoint) leaves no empty --out.
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
 
+
+def _train(args, geometry, config, total: int, run_record: dict, out: pathlib.Path) -> int:
+    """The run, once --out is locked: resume or refuse, train, write the model."""
+    # Deferred like run()'s imports (and already loaded by then).
+    from dmf.model import network, training
+
+    checkpoint = out / training.CHECKPOINT
     resume = False
     if not args.overwrite:
         try:
@@ -123,8 +248,6 @@ def run(args) -> int:
             resume = True
             print(f"dmf train: resuming step {existing.step} of {total} from {checkpoint}", file=sys.stderr)
 
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
     log = training.read_log(out / training.LOG) if resume else []
     t0 = time.perf_counter()
     print(f"dmf train: building sample pools for {args.source}", file=sys.stderr)
@@ -137,8 +260,6 @@ def run(args) -> int:
                             time_budget_s=_remaining(config.time_budget_s, t0), run=run_record,
                             on_checkpoint=on_checkpoint)
     if not result.log:
-        if created and not any(out.iterdir()):
-            out.rmdir()
         raise DmfInputError(f"--time-budget {config.time_budget_s:g} s ran out before the first step "
                             f"(the sample pools took {time.perf_counter() - t0:.1f} s); nothing written")
     config_dict = training.model_config(result.params, config, preset=args.preset, source=args.source,

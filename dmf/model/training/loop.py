@@ -2,6 +2,8 @@
 
 A run is a pure function of (geometry, config, seed) unless a time budget stops it: the data key of step
 s is fold_in(key, s), and a killed run resumed from its checkpoint continues bitwise where it stopped.
+A KeyboardInterrupt (Ctrl-C, or the SIGTERM handler of `dmf train`) writes a checkpoint at the last
+completed step and becomes a TrainInterrupted, so that it too resumes bitwise.
 """
 from __future__ import annotations
 
@@ -28,6 +30,16 @@ from dmf.model.training.solvers import make_lbfgs, make_objective, make_solver, 
 
 LOG = "train_log.csv"
 LOG_COLUMNS = ("step", "loss") + losses.TERMS + ("seconds",)
+
+
+class TrainInterrupted(KeyboardInterrupt):
+    """A KeyboardInterrupt that says where training stopped; a KeyboardInterrupt still, so that callers that
+    catch one (or let it end the program) behave as before. ``saved``: a checkpoint was written at ``step``
+    by the interrupt (False when nothing had run since the last one). The original interrupt is __cause__."""
+
+    def __init__(self, step: int, total_steps: int, saved: bool):
+        super().__init__(f"training interrupted at step {step} of {total_steps}")
+        self.step, self.total_steps, self.saved = step, total_steps, saved
 
 
 class TrainResult(NamedTuple):
@@ -78,7 +90,9 @@ def train(
     is then not a function of the seed alone, so the resume test uses a preset without one.
     ``run`` (checkpoints.run_record) is written into each checkpoint, and a checkpoint is resumed only if it
     records the same run (DmfInputError otherwise). ``on_checkpoint(step)`` is called after each checkpoint
-    is on disk (`dmf train --overwrite` removes the previous model there, not before)."""
+    is on disk (`dmf train --overwrite` removes the previous model there, not before). A KeyboardInterrupt
+    (and its subclasses, such as the SIGTERM of `dmf train`) checkpoints the last completed step, with the
+    log rows an uninterrupted run has by then, and is raised again as TrainInterrupted."""
     resuming = checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists()
     if resuming and run is not None:
         differences = run_differences(checkpoint_info(checkpoint_path)[1], run)
@@ -148,6 +162,10 @@ def train(
     def loop_seconds():
         return elapsed_before + time.perf_counter() - t_loop
 
+    # What an interrupt saves: one tuple, stored once per step after the step has completed, so that an
+    # interrupt landing anywhere (between the update and the step count, or between a phase switch and its
+    # state) cannot pair a step with the parameters or state of another.
+    done = (step, trainable, state, phase)
     try:
         while step < end:
             if budget is not None and time.perf_counter() - t0 > budget:
@@ -162,6 +180,7 @@ def train(
                 trainable, state = sgd_update(trainable, state, jnp.asarray(step, jnp.int32))
             else:
                 trainable, state = lbfgs_update(trainable, state, lbfgs_batch_key(step))
+            done = (step + 1, trainable, state, phase)
             step += 1
             steps_done += 1
             bar.update(1)
@@ -184,6 +203,22 @@ def train(
             _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
             if on_checkpoint is not None:
                 on_checkpoint(step)
+    except KeyboardInterrupt as interrupt:
+        if isinstance(interrupt, TrainInterrupted):
+            raise
+        step, trainable, state, phase = done
+        saved = checkpoint_path is not None and step != last_saved
+        if saved:
+            # Only the rows an uninterrupted run has: a log step whose row the interrupt pre-empted gets it
+            # (from the same state, so the same values), rows past the step are dropped; no off-grid row, so
+            # that the resumed run's log is the uninterrupted one's.
+            log[:] = [row for row in log if row["step"] <= step]
+            if (step % config.log_every == 0 or step == end) and (not log or log[-1]["step"] != step):
+                log.append(_log_row(step, state, loop_seconds()))
+            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
+            if on_checkpoint is not None:
+                on_checkpoint(step)
+        raise TrainInterrupted(step, total_steps, saved) from interrupt
     finally:
         bar.close()
     return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
