@@ -25,7 +25,7 @@ from dmf.geometry.scenes.bounds import (
     intersect_bound,
     norm,
     relu,
-    safe_sqrt,
+    tangent_bdf,
     union_bound,
 )
 from dmf.geometry.scenes.primitives import Scene, check_positive
@@ -60,7 +60,7 @@ def spheres_lattice(radius: float = 0.35, cells: int = 2, name: str = "spheres")
 
     def bdf(x):
         d = nearest(x)[2]
-        return jnp.where(d > R, safe_sqrt(d * d - R * R), d - R)
+        return tangent_bdf(d, R)
 
     def medial(x):
         c, w, d = nearest(x)

@@ -62,6 +62,13 @@ def inf_like(a: jax.Array) -> jax.Array:
     return jnp.full_like(a, INF)
 
 
+def tangent_bdf(d: jax.Array, radius) -> jax.Array:
+    """b of a solid swept by balls of one radius, from the distance d to the nearest centre: the tangent length
+    sqrt(d² − r²) outside (docs/derivations.md D7), and Φ = d − r inside. Shared by sphere, torus, capsule and
+    the sphere lattice."""
+    return jnp.where(d > radius, safe_sqrt(d * d - radius * radius), d - radius)
+
+
 def bdf_from(phi: jax.Array, ub: jax.Array) -> jax.Array:
     return jnp.where(phi < 0, phi, jnp.maximum(phi, ub))
 

@@ -22,7 +22,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmf.errors import DmfInputError
-from dmf.geometry.scenes.bounds import INF, as_points, bdf_from, box_bound, hypot, inf_like, norm, safe_sqrt
+from dmf.geometry.scenes.bounds import (
+    INF,
+    as_points,
+    bdf_from,
+    box_bound,
+    hypot,
+    inf_like,
+    norm,
+    safe_sqrt,
+    tangent_bdf,
+)
 
 Field = Callable[[jax.Array], jax.Array]
 Bounds3 = tuple[tuple[float, float, float], tuple[float, float, float]]
@@ -65,7 +75,7 @@ def sphere(radius: float = 1.0, name: str = "sphere") -> Scene:
 
     def bdf(x):
         d = norm(as_points(x))
-        return jnp.where(d > radius, safe_sqrt(d * d - radius * radius), d - radius)
+        return tangent_bdf(d, radius)
 
     def medial(x):
         phi = sdf(x)
@@ -123,7 +133,7 @@ def torus(major_radius: float = 1.0, minor_radius: float = 0.3, name: str = "tor
 
     def bdf(x):
         d = core(x)[2]
-        return jnp.where(d > r, safe_sqrt(d * d - r * r), d - r)
+        return tangent_bdf(d, r)
 
     def medial(x):
         w_rho, _, d = core(x)
@@ -158,7 +168,7 @@ def capsule(half_length: float = 0.5, radius: float = 0.3, name: str = "capsule"
 
     def bdf(x):
         d = seg_dist(x)
-        return jnp.where(d > r, safe_sqrt(d * d - r * r), d - r)
+        return tangent_bdf(d, r)
 
     def medial(x):
         phi = sdf(x)
