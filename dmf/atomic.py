@@ -44,12 +44,17 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     """Yield a temporary path beside `path`; on success it replaces `path`, on error it is removed.
 
     `suffix` keeps the extension for writers that infer the format from it (OpenImageIO, matplotlib).
+    A write that fails for the file system's reasons (a full disk, a quota, an I/O error: OSError from the
+    writer, fsync or the rename) is a one-line DmfInputError naming `path`; `path` keeps its old content.
     """
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = path.suffix if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        suffix = path.suffix if suffix is None else suffix
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
+        os.close(fd)
+    except OSError as e:
+        raise DmfInputError(f"cannot write {path}: {e.strerror or e}") from None
     tmp_path = pathlib.Path(tmp)
     try:
         yield tmp_path
@@ -58,8 +63,12 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             os.fchmod(f.fileno(), NEW_FILE_MODE)
             os.fsync(f.fileno())
         os.replace(tmp_path, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise DmfInputError(f"cannot write {path}: {e.strerror or e}") from None
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):
             tmp_path.unlink()
         raise
 
@@ -124,20 +133,12 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 def save_json(path: str | os.PathLike, obj: Any) -> None:
+    """Strict JSON that any reader accepts: NaN and ±inf are written as null (`dmf.inputs.json_safe`)."""
+    text = json.dumps(inputs.json_safe(obj), indent=2, sort_keys=False, allow_nan=False) + "\n"
     with atomic_path(path, suffix=".json") as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+        tmp.write_text(text)
 
 
 def save_text(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if hasattr(o, "__array__"):
-        return np.asarray(o).tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

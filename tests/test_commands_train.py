@@ -41,7 +41,7 @@ def test_train_2d_silhouette(tmp_path):
     png = tmp_path / "disk.png"
     shape2d.write_disk_png(png, size=96, radius_fraction=0.3)
     out = tmp_path / "disk_model"
-    assert cli_main(["train", str(png), "--preset", "quick", "--steps", "30", "--out", str(out), "--quiet"]) == 0
+    assert cli_main(["train", str(png), "--preset", "quick", "--steps", "30", "--lbfgs-steps", "0", "--out", str(out), "--quiet"]) == 0
     params, config = model_io.load_model(out)
     assert config["dim"] == 2 and config["kind"] == "silhouette" and "normalization" in config
     assert network.apply(params, jnp.zeros((3, 2), jnp.float32)).grad.shape == (3, 2)
@@ -63,7 +63,7 @@ def test_importing_training_prints_no_jaxopt_warning():
 
 # ---- one run per model directory (issue 12): resume the same run only, refuse another, --overwrite ----
 
-TINY = ["--preset", "quick", "--steps", "4", "--checkpoint-every", "2", "--seed", "1", "--quiet"]
+TINY = ["--preset", "quick", "--steps", "4", "--lbfgs-steps", "0", "--checkpoint-every", "2", "--seed", "1", "--quiet"]
 
 
 def _files(directory):
@@ -163,13 +163,21 @@ def test_old_format_and_corrupt_checkpoints_are_refused_with_the_way_out(meshes,
     for name in (model_io.PARAMS, model_io.CONFIG, training.METRICS):
         (model_dir / name).unlink()
     checkpoint = model_dir / training.CHECKPOINT
-    arrays = atomic.load_npz(checkpoint)
-    del arrays["run"]
-    atomic.save_npz(checkpoint, arrays)
+    original = atomic.load_npz(checkpoint)
+    # Written by an older dmf: no run record, no checksum.
+    atomic.save_npz(checkpoint, {k: v for k, v in original.items() if k != "run" and not k.startswith("__")})
     capsys.readouterr()
     assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
     line = _one_error_line(capsys)
-    assert "no run record" in line and "--overwrite" in line
+    assert "an older dmf wrote it" in line and "--overwrite" in line
+    # One weight changed after it was written, everything else intact: the checksum sees it.
+    edited = dict(original)
+    name = next(k for k in edited if k.startswith("params/"))
+    edited[name] = edited[name] + np.float32(1e-3)
+    atomic.save_npz(checkpoint, edited)
+    assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
+    line = _one_error_line(capsys)
+    assert "do not match their checksum" in line and "--overwrite" in line
     checkpoint.write_bytes(b"PK\x03\x04 not a zip")
     assert cli_main(["train", str(meshes[0]), "--out", str(model_dir), *TINY]) == 2
     line = _one_error_line(capsys)
@@ -210,7 +218,7 @@ def test_default_out_tells_meshes_with_one_name_apart(meshes):
 
 def test_config_json_round_trips_the_config_that_trained(model_a):
     config = model_io.load_config(model_a)
-    used = dataclasses.replace(training.preset("quick", 3), steps=4, checkpoint_every=2)
+    used = dataclasses.replace(training.preset("quick", 3), steps=4, lbfgs_steps=0, checkpoint_every=2)
     assert training.TrainConfig.from_dict(config["train"]) == used
     # config.json's network was the params' shapes with NetworkConfig's default σ: 16.0 for a 2.0 run.
     assert config["network"] == used.network.as_dict() and config["network"]["fourier_sigma"] == 2.0
@@ -226,7 +234,7 @@ def _existing_file(tmp_path):
 
 BAD_ARGUMENTS = [
     (["--steps", "-1"], "--steps"),
-    (["--steps", "0"], "--steps"),  # the quick preset has no LBFGS: 0 + 0 steps
+    (["--steps", "0", "--lbfgs-steps", "0"], "--steps"),  # 0 + 0 steps
     (["--lbfgs-steps", "-3"], "--lbfgs-steps"),
     (["--time-budget", "-1"], "--time-budget"),
     (["--time-budget", "0"], "--time-budget"),

@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from dmf.errors import DmfInputError, MeshError
 from dmf.geometry.mesh import Mesh, MeshWarning, load_mesh
+from dmf import inputs
 from dmf.inputs import load_points, load_rays
 from dmf.model import model_io, network
 from dmf.model.training import save_trained_model
@@ -272,7 +273,12 @@ def edited_params(draw, original: bytes):
     """A well-formed params.npz whose arrays were edited: one reshaped, retyped, poisoned, dropped or added."""
     with zipfile.ZipFile(io.BytesIO(original)) as zf:
         arrays = {n[:-4]: np.load(io.BytesIO(zf.read(n))) for n in zf.namelist()}
-    name = draw(st.sampled_from(sorted(arrays)))
+    if draw(st.booleans()):
+        # Without its integrity record (as an older dmf wrote it): the edit must then be caught by the checks
+        # of the arrays themselves, not by the checksum.
+        for member in (inputs.CHECKSUM_MEMBER, inputs.CONFIG_CHECKSUM_MEMBER):
+            arrays.pop(member)
+    name = draw(st.sampled_from(sorted(n for n in arrays if not n.startswith("__"))))
     edit = draw(st.sampled_from(["reshape", "float64", "int32", "complex", "nan", "inf", "drop", "add", "scalar",
                                  "string", "constant"]))
     a = arrays[name]
@@ -384,6 +390,8 @@ def test_found_by_fuzzing_files(work, name, data, message):
     (lambda p, c: c["network"].update(typo=1), "config.json: network config: unknown keys 'typo'"),
     (lambda p, c: c.update(network=False), "must be a JSON object"),
     (lambda p, c: c.update(normalization={"center": [0, 0], "scale": 1}), "normalization must be"),
+    (lambda p, c: c.update(bounds={"lo": [0, 0], "hi": [1, 1, 1]}), "bounds must be"),
+    (lambda p, c: c.update(bounds={"lo": [1, 0, 0], "hi": [0, 1, 1]}), "bounds must be"),
 ])
 def test_found_by_fuzzing_models(originals, work, edit, message):
     """A model directory whose params.npz does not hold config.json's network: one DmfInputError naming the file
@@ -393,12 +401,57 @@ def test_found_by_fuzzing_models(originals, work, edit, message):
     with zipfile.ZipFile(io.BytesIO(originals["params.npz"])) as zf:
         params = {n[:-4]: np.load(io.BytesIO(zf.read(n))) for n in zf.namelist()}
     config = json.loads(originals["config.json"])
+    # As a writer without the integrity record would leave them: these edits must be caught by what no longer
+    # fits, each with its own message (with the record, the checksum catches them all; see below).
+    params.pop(inputs.CHECKSUM_MEMBER), params.pop(inputs.CONFIG_CHECKSUM_MEMBER)
     edit(params, config)
     (model / model_io.PARAMS).write_bytes(npz_of(params))
     (model / model_io.CONFIG).write_text(json.dumps(config))
-    with hang_guard(), pytest.raises(DmfInputError, match=message) as raised:
+    with hang_guard(), warnings.catch_warnings(), pytest.raises(DmfInputError, match=message) as raised:
+        warnings.simplefilter("ignore", UserWarning)
         model_io.load_model(model)
     assert str(model) in str(raised.value)
+
+
+def _model_copy(originals, folder, params_edit=None, config_edit=None):
+    folder.mkdir(exist_ok=True)
+    with zipfile.ZipFile(io.BytesIO(originals["params.npz"])) as zf:
+        params = {n[:-4]: np.load(io.BytesIO(zf.read(n))) for n in zf.namelist()}
+    config = json.loads(originals["config.json"])
+    if params_edit:
+        params_edit(params)
+    if config_edit:
+        config_edit(config)
+    (folder / model_io.PARAMS).write_bytes(npz_of(params))
+    (folder / model_io.CONFIG).write_text(json.dumps(config))
+    return folder
+
+
+def test_params_checksum_catches_an_edit_that_still_fits(originals, work):
+    """A changed weight of the right shape and dtype passes every other check; the checksum does not."""
+    def nudge(p):
+        p["backbone/layer_0/b"] = p["backbone/layer_0/b"] + np.float32(1e-3)
+    model = _model_copy(originals, work / "model_nudged", params_edit=nudge)
+    with pytest.raises(DmfInputError, match="do not match their checksum"):
+        model_io.load_model(model)
+
+
+def test_params_belong_to_their_config_json(originals, work):
+    """A config.json of another model with the same network (another normalisation) is refused."""
+    model = _model_copy(originals, work / "model_swapped",
+                        config_edit=lambda c: c["normalization"].update(scale=2.0))
+    with pytest.raises(DmfInputError, match="was not saved with this config.json"):
+        model_io.load_model(model)
+    model_io.load_model(_model_copy(originals, work / "model_same"))
+
+
+def test_params_without_checksum_load_with_a_warning(originals, work):
+    def strip(p):
+        p.pop(inputs.CHECKSUM_MEMBER), p.pop(inputs.CONFIG_CHECKSUM_MEMBER)
+    model = _model_copy(originals, work / "model_old", params_edit=strip)
+    with pytest.warns(UserWarning, match="has no checksum"):
+        params, _ = model_io.load_model(model)
+    assert "backbone" in params
 
 
 @pytest.mark.parametrize("data", [b"", b"PK\x03\x04", b"garbage"])

@@ -38,3 +38,41 @@ def test_missing_pickled_and_non_unit(tmp_path):
     np.save(tmp_path / "r.npy", np.array([[0, 0, 0, 0, 0, 2.0]]))
     with pytest.raises(DmfInputError, match="direction 0 has length 2"):
         load_rays(tmp_path / "r.npy")
+
+
+@pytest.mark.parametrize("array, warning", [
+    (np.array([[0.1, 0.2, 0.3]], np.float16), "float16"),
+    (np.array([[1, 2, 2**24 + 1]], np.int64), "beyond 2\\^24"),
+    (np.array([[-(2**30), 0, 0]], np.int32), "beyond 2\\^24"),
+])
+def test_lossy_inputs_are_read_and_said_to_be(tmp_path, array, warning):
+    np.save(tmp_path / "p.npy", array)
+    with pytest.warns(UserWarning, match=warning):
+        points = load_points(tmp_path / "p.npy")
+    np.testing.assert_array_equal(points, array.astype(np.float64))  # read exactly as given
+
+
+@pytest.mark.parametrize("array", [np.array([[1, 2, 3]], np.int64), np.array([[2**24, -(2**24), 0]], np.int32),
+                                   np.array([[0.1, 0.2, 0.3]], np.float32)])
+def test_exact_inputs_give_no_warning(tmp_path, array):
+    import warnings
+
+    np.save(tmp_path / "p.npy", array)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_points(tmp_path / "p.npy")
+
+
+def test_json_is_strict_with_null_for_nan_and_inf(tmp_path):
+    import json
+
+    from dmf.atomic import save_json
+    from dmf.inputs import json_sha256
+
+    value = {"a": float("nan"), "b": [np.float32(np.inf), -np.inf, 1.5], "c": np.arange(2), "d": (1, None)}
+    save_json(tmp_path / "x.json", value)
+    text = (tmp_path / "x.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    back = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert back == {"a": None, "b": [None, None, 1.5], "c": [0, 1], "d": [1, None]}
+    assert json_sha256(value) == json_sha256(back)

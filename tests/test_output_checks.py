@@ -343,3 +343,82 @@ def test_eval_resolution_1_keeps_the_good_eval_json(trained, tmp_path, capsys):
         assert main(["eval", str(copy), "--resolution", res]) == 2
         _one_error_line(capsys, "--resolution")
     assert (copy / "eval.json").read_text() == '{"chamfer": 0.01}\n'
+
+
+@contextlib.contextmanager
+def small_disk(folder: pathlib.Path, size: str):
+    """A tmpfs of `size` mounted on `folder`; the test is skipped with the reason where mounting is not allowed."""
+    folder.mkdir()
+    try:
+        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)], check=True,
+                       capture_output=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("`mount` is not allowed here, so a small full disk cannot be made")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=False)
+
+
+def _fill(disk: pathlib.Path) -> None:
+    """Fill the disk to its last byte."""
+    with contextlib.suppress(OSError), open(disk / "filler", "wb", buffering=0) as f:
+        while True:
+            f.write(b"\0" * 4096)
+
+
+def test_full_disk_keeps_the_previous_checkpoint_and_model(tmp_path):
+    import jax
+
+    from dmf.model import model_io, network, training
+
+    config = training.preset("quick")
+    params = network.init(jax.random.PRNGKey(0), config.network)
+    newer = network.init(jax.random.PRNGKey(1), config.network)
+    state = {"m": np.ones(4096, np.float32)}  # stands in for the solver state: a checkpoint larger than params
+    run = training.run_record("torus", config, 0)
+    with small_disk(tmp_path / "disk", "1m") as disk:
+        checkpoint = disk / training.CHECKPOINT
+        training.save_checkpoint(checkpoint, params, state, 10, np.zeros(2, np.uint32), "sgd", run)
+        model_io.save_model(disk / "m", params, {"network": config.network.as_dict(), "preset": "quick"})
+        before = {p.relative_to(disk): p.read_bytes() for p in disk.rglob("*") if p.is_file()}
+        _fill(disk)
+        with pytest.raises(DmfInputError, match=f"cannot write {checkpoint}: No space left on device"):
+            training.save_checkpoint(checkpoint, newer, state, 20, np.zeros(2, np.uint32), "sgd", run)
+        with pytest.raises(DmfInputError, match="cannot write .*params.npz: No space left on device"):
+            model_io.save_model(disk / "m", newer, {"network": config.network.as_dict(), "preset": "quick"})
+        (disk / "filler").unlink()
+        after = {p.relative_to(disk): p.read_bytes() for p in disk.rglob("*") if p.is_file()}
+        assert after == before, "a previous file changed, or a temporary file was left behind"
+        # and what was kept is still good
+        assert training.checkpoint_info(checkpoint)[0] == 10
+        loaded, _ = model_io.load_model(disk / "m")
+        np.testing.assert_array_equal(model_io.flatten_params(loaded)["backbone/layer_0/w"],
+                                      np.asarray(params["backbone"]["layer_0"]["w"]))
+
+
+def test_full_disk_during_training_is_one_line_and_keeps_the_checkpoint(tmp_path, capsys):
+    """Room for one checkpoint but not for its successor (the temp file and the old one exist together): the
+    run stops at its second checkpoint with one line, the first stays intact, and with room again the same
+    command resumes from it and finishes."""
+    mesh = icosphere_ply(tmp_path)
+    common = ["train", str(mesh), "--preset", "quick", "--steps", "6", "--lbfgs-steps", "0",
+              "--checkpoint-every", "2", "--quiet", "--seed", "1"]
+    assert main([*common, "--out", str(tmp_path / "sized")]) == 0
+    size = (tmp_path / "sized" / "checkpoint.npz").stat().st_size
+    with small_disk(tmp_path / "disk", "4m") as disk:
+        out = disk / "model"
+        stat = os.statvfs(disk)
+        with open(disk / "filler", "wb") as f:
+            f.write(b"\0" * (stat.f_bavail * stat.f_frsize - int(1.5 * size)))
+        capsys.readouterr()
+        assert main([*common, "--out", str(out)]) == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dmf:")]
+        assert len(err) == 1 and err[0].startswith("dmf: error: cannot write") and "No space left" in err[0], err
+        from dmf.model import training
+        assert training.checkpoint_info(out / "checkpoint.npz")[0] == 2
+        # no temp file, no lock, no model: the checkpoint and the log of the steps it holds
+        assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz", "train_log.csv"]
+        (disk / "filler").unlink()
+        assert main([*common, "--out", str(out)]) == 0
+        assert "resuming step 2 of 6" in capsys.readouterr().err

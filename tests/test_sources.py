@@ -8,8 +8,9 @@ import pytest
 
 from dmf import source_options
 from dmf.apps.ambient_occlusion import medial_field_ao
-from dmf.apps.sources import FieldSource, framed_orbit, load_field_source, render_metadata, render_source
+from dmf.apps.sources import MODEL_BOUNDS, FieldSource, framed_orbit, load_field_source, render_metadata, render_source
 from dmf.errors import DmfInputError
+from dmf.render.camera import framing_distance
 from dmf.render import OVERHEAD_LIGHT, Images, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
 from dmf.render.tracers import TRACERS, Tracer
 
@@ -107,3 +108,67 @@ def test_building_the_parser_imports_no_jax():
     code = "import sys; from dmf.cli import build_parser; build_parser(); print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _box_mesh(tmp_path):
+    """A box far from the origin, 40 × 20 × 10 mesh units: the normalised frame is neither the mesh's nor a cube."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(40.0, 20.0, 10.0))
+    box.apply_translation((100.0, -50.0, 7.0))
+    path = tmp_path / "box.ply"
+    box.export(path)
+    return path
+
+
+def _untrained_model_of(mesh_path, directory):
+    from dmf.geometry import MeshGeometry
+    from dmf.model import model_io, network, training
+
+    config = training.preset("quick")
+    geometry = MeshGeometry(mesh_path)
+    params = network.init(jax.random.PRNGKey(0), config.network)
+    model_io.save_model(directory, params, training.model_config(params, config, preset="quick", source=mesh_path,
+                                                                  geometry=geometry, seed=0))
+    return directory
+
+
+def test_a_model_is_framed_as_its_mesh(tmp_path):
+    """`--model` and `--mesh` of the same shape give the same camera and t_max: centred on the solid, at the
+    distance that frames it (the model used to be framed by the normalised unit cube)."""
+    mesh = _box_mesh(tmp_path)
+    model = load_field_source(model=_untrained_model_of(mesh, tmp_path / "m"))
+    grid = load_field_source(mesh=mesh, grid=8, progress=False)
+    np.testing.assert_allclose(model.bounds, grid.bounds, rtol=0, atol=1e-12)
+    lo, hi = np.asarray(model.bounds)
+    np.testing.assert_allclose((lo + hi) / 2, 0.0, atol=1e-12)  # centred: the normalisation is the box's centre
+    for view in [(30.0, 20.0), (-75.0, 60.0)]:
+        (cam_a, t_a), (cam_b, t_b) = framed_orbit(model, *view, width=8), framed_orbit(grid, *view, width=8)
+        np.testing.assert_allclose(np.asarray(cam_a.eye), np.asarray(cam_b.eye), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(cam_a.rotation), np.asarray(cam_b.rotation), atol=1e-6)
+        assert t_a == pytest.approx(t_b, rel=1e-12)
+    # The box is 4 : 2 : 1, so the unit cube the old framing used is a different view.
+    _, cube_distance = framing_distance(MODEL_BOUNDS, 40.0)
+    assert np.linalg.norm(np.asarray(framed_orbit(model, 30.0, 20.0, width=8)[0].eye)) < 0.8 * cube_distance
+
+
+def test_render_metadata_states_one_unit_system(tmp_path):
+    """Every length of a render's metadata is in the units of Z and P: the camera's eye, in mesh units, is at
+    distance Z from each hit's P along its ray, and ε and t_max are scaled like them."""
+    mesh = _box_mesh(tmp_path)
+    source = load_field_source(mesh=mesh, grid=16, progress=False)
+    camera, t_max = framed_orbit(source, 30.0, 20.0, width=12, height=10)
+    tracer = Tracer("sphere", epsilon=1e-3, t_max=t_max)
+    view = render_source(source, camera, tracer, chunk=64)
+    meta = render_metadata(source, camera, tracer, shadows=False)
+    scale = source.normalization.scale
+    assert scale == pytest.approx(1 / 40.0)
+    assert meta["tracer"]["epsilon"] == pytest.approx(1e-3 / scale) and meta["tracer"]["t_max"] == pytest.approx(t_max / scale)
+    assert meta["normalization"] == source.normalization.as_dict() and "source units" in meta["units"]
+    hit = view.images.hit
+    assert hit.sum() > 20
+    eye = np.asarray(meta["camera"]["eye"])
+    distance = np.linalg.norm(view.images.position[hit] - eye, axis=-1)
+    np.testing.assert_allclose(distance, view.images.depth[hit], rtol=1e-4)
+    # and the eye is outside the box, in mesh units, not the normalised frame's
+    assert np.linalg.norm(eye - np.array([100.0, -50.0, 7.0])) > 20.0

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from training_testing import icosphere_ply
 
+from dmf import atomic
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import model_io, training
@@ -13,7 +14,7 @@ from dmf.model import model_io, training
 def test_trained_once_then_loaded(tmp_path):
     source = icosphere_ply(tmp_path)
     geometry = load_geometry(source)
-    overrides = {"steps": 5, "pool_surface": 512, "pool_volume": 512, "pool_medial": 256}
+    overrides = {"steps": 5, "lbfgs_steps": 0, "pool_surface": 512, "pool_volume": 512, "pool_medial": 256}
     models = tmp_path / "models"
     first = training.trained_model(geometry, source, "quick", models, seed=1, overrides=overrides, show_progress=False)
     assert not first.cached and first.train_seconds > 0
@@ -40,11 +41,17 @@ def test_trained_once_then_loaded(tmp_path):
     cfg = json.loads((first.directory / model_io.CONFIG).read_text())
     cfg["train"]["log_every"] = 7
     (first.directory / model_io.CONFIG).write_text(json.dumps(cfg))
-    with pytest.raises(DmfInputError, match="not the requested one"):
+    # params.npz records the checksum of the config.json it was saved with
+    with pytest.raises(DmfInputError, match="was not saved with this config.json"):
+        training.trained_model(geometry, source, "quick", models, seed=1, overrides=overrides)
+    # A model an older dmf wrote has no checksum: the cache's own comparison still refuses it.
+    arrays = atomic.load_npz(first.directory / model_io.PARAMS)
+    atomic.save_npz(first.directory / model_io.PARAMS, {k: v for k, v in arrays.items() if not k.startswith("__")})
+    with pytest.warns(UserWarning, match="no checksum"), pytest.raises(DmfInputError, match="not the requested one"):
         training.trained_model(geometry, source, "quick", models, seed=1, overrides=overrides)
     cfg["train"]["log_evry"] = 7
     (first.directory / model_io.CONFIG).write_text(json.dumps(cfg))
-    with pytest.raises(DmfInputError, match="unknown keys 'log_evry'"):
+    with pytest.warns(UserWarning, match="no checksum"), pytest.raises(DmfInputError, match="unknown keys 'log_evry'"):
         training.trained_model(geometry, source, "quick", models, seed=1, overrides=overrides)
 
 

@@ -15,6 +15,9 @@ class _Geometry:
     dim = 3
     normalization = Normalization(center=np.zeros(3), scale=1.0)
 
+    def bounds(self, pad=0.0):
+        return np.array([-0.5, -0.25, -0.125]) - pad, np.array([0.5, 0.25, 0.125]) + pad
+
 
 def _model(tmp_path, key, **kw):
     config = training.preset("quick")
@@ -28,7 +31,9 @@ def _model(tmp_path, key, **kw):
 
 def test_model_config_records_provenance_in_order(tmp_path, key):
     _, config, d = _model(tmp_path, key)
-    assert list(d) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "seed", "train"]
+    assert list(d) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "bounds",
+                       "seed", "train"]
+    assert d["bounds"] == {"lo": [-0.5, -0.25, -0.125], "hi": [0.5, 0.25, 0.125]}
     assert d["kind"] == "mesh" and d["seed"] == 3 and d["train"] == config.as_dict()
     assert d["source_sha256"] == training.file_sha256(tmp_path / "src.ply")
     _, _, d = _model(tmp_path, key, source_sha256="ab" * 32)

@@ -25,12 +25,13 @@ from dmf.fields import Field, field_from_network, field_from_scene, grids
 from dmf.fields.grids import field_from_grid
 from dmf.geometry import MeshGeometry, scenes
 from dmf.geometry.mesh import Normalization
-from dmf.model.model_io import load_model
+from dmf.model.model_io import load_model, model_bounds
 from dmf.render import Images, default_light, images_from_rays, iteration_stats, trace_in_chunks
 from dmf.render.camera import Camera, camera_rays, framing_distance, orbit
 from dmf.source_options import DEFAULT_GRID, GRID_RANGE, GRID_SUBDIVISIONS
 
-# A trained model lives in the normalised frame (largest extent 1), so this box frames any of them.
+# A trained model lives in the normalised frame (largest extent 1), so this box frames any of them: the
+# framing of a model whose config.json records no bounds (an older dmf wrote it).
 MODEL_BOUNDS = ((-0.5,) * 3, (0.5,) * 3)
 
 
@@ -79,7 +80,7 @@ def load_field_source(model=None, scene: str | None = None, mesh=None, grid: int
         params, config = load_model(model)
         norm = config.get("normalization")
         normalization = Normalization.from_dict(norm) if norm else Normalization.identity()
-        return FieldSource(field_from_network(), params, normalization, MODEL_BOUNDS,
+        return FieldSource(field_from_network(), params, normalization, model_bounds(config, MODEL_BOUNDS),
                            {"kind": "model", "path": str(model)})
     return mesh_grid_source(mesh, DEFAULT_GRID if grid is None else int(grid), need_bdf, raw_bdf, subdivisions,
                             progress)
@@ -153,11 +154,25 @@ def render_source(source: FieldSource, camera: Camera, tracer, chunk: int, shado
     return SourceView(images, ao, stats)
 
 
+# What render_metadata says of its numbers: one unit system for every length in a render's EXR and stats.
+RENDER_UNITS = ("source units (mesh units for --model and --mesh, the scene's for --scene): Z, P, camera.eye, "
+                "tracer.epsilon and tracer.t_max; field = (source - normalization.center) * normalization.scale")
+# The tracer's lengths; the other settings are ratios, counts or switches.
+TRACER_LENGTHS = ("epsilon", "t_max", "medial_cap")
+
+
 def render_metadata(source: FieldSource, camera: Camera, tracer, shadows: bool) -> dict:
-    """What a render's EXR and stats JSON record about how it was made."""
-    return {"camera": camera.as_dict(), "tracer": dataclasses.asdict(tracer), "field": source.field.name,
+    """What a render's EXR and stats JSON record about how it was made, every length in the source's units
+    (the depth and position channels are too), with the normalisation that gives the field's own."""
+    cam = camera.as_dict()
+    cam["eye"] = source.to_source(np.asarray(cam["eye"], np.float64)).tolist()
+    settings = dataclasses.asdict(tracer)
+    for k in TRACER_LENGTHS:
+        if settings.get(k) is not None:
+            settings[k] = float(source.length_to_source(np.float64(settings[k])))
+    return {"camera": cam, "tracer": settings, "field": source.field.name,
             "source": source.description, "shadows": bool(shadows), "dmf_version": dmf.__version__,
-            "units": "source (mesh units for --model/--mesh)"}
+            "normalization": source.normalization.as_dict(), "units": RENDER_UNITS}
 
 
 __all__ = ["FieldSource", "SourceView", "framed_orbit", "render_source", "render_metadata", "load_field_source", "mesh_grid_source", "MODEL_BOUNDS"]

@@ -11,12 +11,13 @@ import functools
 import json
 import math
 import pathlib
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import atomic
+from dmf import atomic, inputs
 from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
 from dmf.geometry.mesh import Normalization
@@ -67,7 +68,9 @@ def is_model_directory(directory) -> bool:
 def save_model(directory, params, config_dict: dict) -> None:
     d = pathlib.Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    atomic.save_npz(d / PARAMS, flatten_params(params))
+    # params.npz carries the checksum of its arrays and of the config.json written beside it, so that a damaged
+    # file, or a params.npz and a config.json of two different models, is refused on loading.
+    atomic.save_npz(d / PARAMS, inputs.with_checksum(flatten_params(params), config_dict))
     atomic.save_json(d / CONFIG, config_dict)
 
 
@@ -89,7 +92,8 @@ def load_config(directory) -> dict:
 def load_model(directory):
     """(params, config_dict); raises DmfInputError naming the file if DIR is not a model directory, a file is
     corrupt, or params.npz does not hold the network config.json describes (its names, shapes, float dtypes,
-    constants), or holds NaN or inf."""
+    constants), or holds NaN or inf, or its checksum shows that it was changed or belongs to another config.json.
+    A params.npz without a checksum (an older dmf wrote it) is checked for all the rest, with a warning."""
     config = load_config(directory)
     path = pathlib.Path(directory) / PARAMS
     try:
@@ -98,10 +102,17 @@ def load_model(directory):
         raise DmfInputError(f"{directory}: cannot read the model ({e})") from None
     except (OSError, ValueError) as e:
         raise DmfInputError(f"{directory}: cannot read the model ({path}: {str(e)[:200]})") from None
+    flat, config_checksum, checked = inputs.verified_arrays(flat, path)
+    if not checked:
+        warnings.warn(f"{path} has no checksum (an older dmf wrote it): its arrays are checked, not verified")
     net = _network_config(config, flat, pathlib.Path(directory))
     flat = checked_params(flat, net, path)
     if "normalization" in config:
         _check_normalization(config["normalization"], net.dim, pathlib.Path(directory) / CONFIG)
+    if "bounds" in config:
+        _check_bounds(config["bounds"], net.dim, pathlib.Path(directory) / CONFIG)
+    # Last, so that a config.json edited by hand is reported by what no longer fits, where something does not.
+    inputs.check_config_checksum(config_checksum, config, path, CONFIG)
     return unflatten_params(flat), config
 
 
@@ -201,6 +212,25 @@ def _check_normalization(d, dim: int, path: pathlib.Path) -> None:
                             f"\"scale\": a finite number > 0}}")
 
 
+def _check_bounds(d, dim: int, path: pathlib.Path) -> None:
+    lo = d.get("lo") if isinstance(d, dict) else None
+    hi = d.get("hi") if isinstance(d, dict) else None
+    if not (isinstance(lo, list) and isinstance(hi, list) and len(lo) == len(hi) == dim
+            and all(type(c) in (int, float) and math.isfinite(c) for c in lo + hi)
+            and all(a <= b for a, b in zip(lo, hi))):
+        raise DmfInputError(f"{path}: bounds must be {{\"lo\": {dim} finite numbers, \"hi\": {dim} finite numbers, "
+                            f"each >= lo}}")
+
+
+def model_bounds(config_dict: dict, default):
+    """((lo), (hi)) of the trained solid in the normalised frame, as config.json records it (`default` for a
+    model written before it did)."""
+    b = config_dict.get("bounds")
+    if b is None:
+        return default
+    return tuple(float(v) for v in b["lo"]), tuple(float(v) for v in b["hi"])
+
+
 def load_normalization(config_dict: dict) -> Normalization:
     return Normalization.from_dict(config_dict["normalization"])
 
@@ -210,8 +240,17 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
 
     Keys: sdf, grad (autodiff ∇Φ, unit-free), grad_head (the g head), medial (M), medial_inner,
     medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates)."""
+    from dmf.chunking import iter_chunked
+
     norm = load_normalization(config_dict)
-    x = norm.to_normalized(np.asarray(points, np.float64)).astype(np.float32)
+    points = np.asarray(points)
+    n = points.shape[0]
+    # Memory is bounded by the outputs: the points are normalised slice by slice into one float32 array
+    # (the same values as a whole-array pass), and each chunk's outputs are converted to mesh units and stored
+    # into preallocated arrays as they come, so no float64 copy of all the points and no list of chunks is held.
+    x = np.empty(points.shape, np.float32)
+    for s in range(0, n, chunk):
+        x[s:s + chunk] = norm.to_normalized(np.asarray(points[s:s + chunk], np.float64))
 
     @jax.jit
     def fn(p):
@@ -221,8 +260,15 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
         return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
                 "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
 
-    out = map_chunked(fn, x, chunk) if x.shape[0] else {}
-    for k in ("sdf", "medial", "medial_inner", "medial_outer"):
-        out[k] = norm.length_to_mesh(out[k].astype(np.float64))
-    out["medial_center"] = norm.to_mesh(out["medial_center"].astype(np.float64))
+    lengths = ("sdf", "medial", "medial_inner", "medial_outer")
+    to_mesh = {k: norm.length_to_mesh for k in lengths} | {"medial_center": norm.to_mesh}
+    if n == 0:
+        return {k: (to_mesh[k](v) if k in to_mesh else v) for k, v in map_chunked(fn, x, chunk).items()}
+    out: dict[str, np.ndarray] = {}
+    for start, part in iter_chunked(fn, x, chunk):
+        if not out:
+            out = {k: np.empty((n,) + v.shape[1:], np.float64 if k in to_mesh else v.dtype) for k, v in part.items()}
+        stop = start + len(part["sdf"])
+        for k, v in part.items():
+            out[k][start:stop] = to_mesh[k](v.astype(np.float64)) if k in to_mesh else v
     return out

@@ -12,6 +12,9 @@ import numpy as np
 from dmf.atomic import check_output_file, save_npz
 from dmf.errors import DmfInputError
 
+# Rows per slice of the host-side post-processing of a model's fields (memory, not the numbers).
+CLOSEST_SLICE = 1 << 18
+
 
 def register(sub) -> None:
     p = sub.add_parser("fields", help="exact (or learned) fields at points: sdf, closest, medial, medial_center, bdf")
@@ -52,8 +55,14 @@ def model_fields(directory, points: np.ndarray) -> dict[str, np.ndarray]:
 
     params, config = load_model(directory)
     out = fields_at(params, config, points)
-    unit = out["grad"] / np.maximum(np.linalg.norm(out["grad"], axis=1, keepdims=True), 1e-12)
-    out["closest"] = points - out["sdf"][:, None] * unit  # one Newton step onto the learned zero set
+    # One Newton step onto the learned zero set, in slices into one array so that 10⁷ points never hold the
+    # whole-array temporaries (the same values, row by row).
+    closest = np.empty(np.broadcast_shapes(points.shape, out["grad"].shape), np.result_type(points, out["sdf"], out["grad"]))
+    for s in range(0, len(points), CLOSEST_SLICE):
+        grad, sdf = out["grad"][s:s + CLOSEST_SLICE], out["sdf"][s:s + CLOSEST_SLICE]
+        unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+        closest[s:s + CLOSEST_SLICE] = points[s:s + CLOSEST_SLICE] - sdf[:, None] * unit
+    out["closest"] = closest
     return out
 
 

@@ -36,7 +36,7 @@ def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
     from dmf.atomic import check_output_file, save_json
-    from dmf.render.exr import write_preview_png, write_render_exr
+    from dmf.render.exr import render_channels, write_exr, write_preview_png
     from dmf.render.tracers import Tracer
 
     # Every output is checked before the render, so that an unwritable one fails at once, and never after the
@@ -69,11 +69,17 @@ def run(args) -> int:
                     max_iterations=int(args.max_iterations), understep=float(args.understep))
     rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",
                              desc=f"render {width}x{height} {args.tracer}")
-    images, stats = rendered.images, rendered.stats
+    stats = rendered.stats
     metadata = render_metadata(source, camera, tracer, args.shadows)
-    write_render_exr(args.out, images, metadata, ao=rendered.ao)
+    channels = render_channels(rendered.images, rendered.ao)
+    rgb, hit = rendered.images.rgb, rendered.images.hit
+    # Only the EXR's channels (and the preview's rgb and hit) are kept past this point: at 4096² the other
+    # whole-image arrays are some 400 MiB that would otherwise sit beside the writer's interleaved copy.
+    del rendered
+    write_exr(args.out, channels, metadata)
+    del channels
     if args.preview:
-        write_preview_png(args.preview, images.rgb, images.hit.astype(np.float32))
+        write_preview_png(args.preview, rgb, hit.astype(np.float32))
     if args.stats:
         save_json(args.stats, {"stats": stats, **metadata})
     h = stats["iterations_hit"]["mean"]

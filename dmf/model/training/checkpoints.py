@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf import atomic
+from dmf import atomic, inputs
 from dmf.errors import DmfInputError
 from dmf.model.model_io import flatten_params, unflatten_params
 from dmf.model.training.config import TrainConfig
@@ -86,10 +86,16 @@ def run_differences(recorded: dict | None, wanted: dict) -> list[str]:
 
 
 def _read(path) -> dict:
+    """The checkpoint's arrays, verified against the checksum it carries. A checkpoint without one was written
+    by an older dmf; it is refused like any other checkpoint that cannot be trusted (the run starts over with
+    --overwrite)."""
     try:
-        return atomic.load_npz(path)
+        data, _, checked = inputs.verified_arrays(atomic.load_npz(path), path)
     except _READ_ERRORS as e:
         raise DmfInputError(f"{path}: not a readable checkpoint ({str(e)[:200]})") from None
+    if not checked:
+        raise DmfInputError(f"{path}: not a readable checkpoint (it has no checksum: an older dmf wrote it)")
+    return data
 
 
 def save_checkpoint(path, params, state, step: int, key_data: np.ndarray, phase: str, run: dict | None = None) -> None:
@@ -102,7 +108,9 @@ def save_checkpoint(path, params, state, step: int, key_data: np.ndarray, phase:
     if run is not None:
         # A unicode scalar array: it loads without pickles, unlike an object array of a dict.
         arrays["run"] = np.asarray(json.dumps(run, sort_keys=True))
-    atomic.save_npz(path, arrays)
+    # The checksum covers the run record too, so the arrays and the run they belong to travel as one. The
+    # previous checkpoint stays in place until this one is complete (atomic rename).
+    atomic.save_npz(path, inputs.with_checksum(arrays))
 
 
 def checkpoint_info(path) -> tuple[int, dict | None]:

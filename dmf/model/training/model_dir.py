@@ -32,6 +32,7 @@ def model_config(params, config: TrainConfig, *, preset: str, source, geometry, 
     if dataclasses.replace(trained, fourier_sigma=recovered.fourier_sigma) != recovered:
         raise ValueError(f"the params are not those of the train config's network ({recovered} vs {trained})")
     identity = source_identity(source)
+    lo, hi = geometry.bounds(0.0)
     d = {
         "network": trained.as_dict(),
         "preset": preset,
@@ -45,6 +46,9 @@ def model_config(params, config: TrainConfig, *, preset: str, source, geometry, 
         "kind": "mesh" if geometry.dim == 3 else "silhouette",
         "dim": geometry.dim,
         "normalization": geometry.normalization.as_dict(),
+        # The solid's box in the normalised frame, so that a render of the model frames the shape exactly as a
+        # render of its mesh does (the normalised cube would centre and size the view differently).
+        "bounds": {"lo": [float(v) for v in lo], "hi": [float(v) for v in hi]},
         "seed": seed,
         "train": config.as_dict(),
     })
