@@ -73,6 +73,24 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         raise
 
 
+@contextlib.contextmanager
+def atomic_outputs(paths: Iterable[str | os.PathLike]) -> Iterator[list[pathlib.Path]]:
+    """Temporary paths for several outputs of one command, written as one: only when the block completes do
+    they replace their paths, so a failing last write (a full disk, a bad writer) leaves every old file as it
+    was and no new one. Writers may be atomic themselves (they then write into the temporary path atomically).
+    An error naming a temporary path is re-raised naming its output."""
+    paths = [pathlib.Path(p) for p in paths]
+    with contextlib.ExitStack() as stack:
+        temps = [stack.enter_context(atomic_path(p)) for p in paths]
+        try:
+            yield temps
+        except DmfInputError as e:
+            message = str(e)
+            for tmp, path in zip(temps, paths):
+                message = message.replace(str(tmp), str(path))
+            raise DmfInputError(message) from None
+
+
 def check_output_file(path: str | os.PathLike, argument: str,
                       suffixes: Iterable[str] | None = None) -> pathlib.Path:
     """Check, before any work, that the file output `argument` = `path` can be written (atomically, so what

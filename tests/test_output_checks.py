@@ -422,3 +422,29 @@ def test_full_disk_during_training_is_one_line_and_keeps_the_checkpoint(tmp_path
         (disk / "filler").unlink()
         assert main([*common, "--out", str(out)]) == 0
         assert "resuming step 2 of 6" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("failing", ["preview", "stats"])
+def test_render_outputs_are_replaced_together(failing, tmp_path, monkeypatch, capsys):
+    """A preview or stats write that fails after the EXR is written: no new file, the old ones unchanged."""
+    paths = {"out": tmp_path / "r.exr", "preview": tmp_path / "p.png", "stats": tmp_path / "s.json"}
+    argv = [*RENDER, "--out", paths["out"], "--preview", paths["preview"], "--stats", paths["stats"]]
+    assert main([str(a) for a in argv]) == 0
+    old = {k: p.read_bytes() for k, p in paths.items()}
+    if failing == "preview":
+        real_create = exr.oiio.ImageOutput.create
+        monkeypatch.setattr(exr.oiio.ImageOutput, "create",
+                            lambda path: _FailingWriter(path) if str(path).endswith(".png") else real_create(path))
+    else:
+        import dmf.atomic as atomic_module
+
+        def full_disk(path, obj):
+            raise DmfInputError(f"cannot write {path}: No space left on device")
+        monkeypatch.setattr(atomic_module, "save_json", full_disk)
+    capsys.readouterr()
+    assert main([str(a) for a in [*argv, "--view", "120", "40"]]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("dmf:")]
+    assert len(lines) == 1 and lines[0].startswith("dmf: error: cannot write"), lines
+    assert str(paths[failing]) in lines[0] and ".tmp" not in lines[0]  # named as the user gave it
+    assert {k: p.read_bytes() for k, p in paths.items()} == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png", "r.exr", "s.json"]

@@ -21,6 +21,14 @@ from dmf.errors import DmfInputError
 
 # What `dmf ao` writes into --out DIR: the two views, the figure, the metrics.
 RENDER_FILES = ("view0.exr", "view1.exr", "ao.png", "metrics.json")
+# One unit system for the lengths of the EXRs and metrics.json (AO itself is unit-free).
+UNITS = "mesh units: P, camera.eye and view_consistency.tolerance"
+
+
+def _camera_in_mesh_units(cam, norm) -> dict:
+    d = cam.as_dict()
+    d["eye"] = norm.to_mesh(np.asarray(d["eye"], np.float64)).tolist()
+    return d
 
 
 def register(sub) -> None:
@@ -116,7 +124,7 @@ def run_render(args, model_dir) -> int:
 
     from dmf import __version__
     from dmf.apps import ambient_occlusion as ao, ao_views
-    from dmf.atomic import check_output_dir, check_output_file, save_json
+    from dmf.atomic import atomic_outputs, check_output_dir, check_output_file, save_json
     from dmf.render.camera import framing_distance, orbit
     from dmf.render.exr import write_exr
 
@@ -146,7 +154,7 @@ def run_render(args, model_dir) -> int:
     metrics = {"views": [], "constants": {"which": which, **constants.as_dict()}}
     for v, cam in zip(views, cameras):
         row = {k: ao.image_metrics(v[k], v["reference"], v["mask"]) for k in methods}
-        row["camera"] = cam.as_dict()
+        row["camera"] = _camera_in_mesh_units(cam, norm)
         metrics["views"].append(row)
     # Same surface points in both views: within half a pixel footprint at the framing distance, so that the
     # nearest-pixel lookup adds little spatial mismatch to the view dependence being measured.
@@ -157,23 +165,26 @@ def run_render(args, model_dir) -> int:
         metrics["view_consistency"][k] = ao.view_consistency(
             views[0][k], views[0][pos_key], views[0]["mask"], views[1][k], views[1][pos_key], views[1]["mask"],
             cameras[1], tol)
-    metrics["view_consistency"]["tolerance"] = tol
+    metrics["view_consistency"]["tolerance"] = float(norm.length_to_mesh(tol))
     metrics["mean"] = {k: {m: float(np.mean([r[k][m] for r in metrics["views"]])) for m in ("mae", "ssim", "pearson")}
                        for k in methods}
     metrics.update({"model": str(pathlib.Path(model_dir).resolve()), "mesh": str(pathlib.Path(args.mesh).resolve()),
-                    "samples": int(args.samples), "resolution": int(args.res), "dmf_version": __version__})
+                    "samples": int(args.samples), "resolution": int(args.res), "dmf_version": __version__,
+                    "units": UNITS})
     out.mkdir(parents=True, exist_ok=True)
-    for i, v in enumerate(views):
-        ch = {k: np.asarray(v[k], np.float32) for k in methods + ["reference"]}
-        ch["mask"] = v["mask"].astype(np.float32)
-        ch["hit"] = v["hit"].astype(np.float32)
-        for axis, name in enumerate("XYZ"):
-            ch[f"P.{name}"] = np.where(v["hit"], norm.to_mesh(v["position"].reshape(-1, 3))[:, axis].reshape(v["hit"].shape), 0.0).astype(np.float32)
-            ch[f"N.{name}"] = v["normal"][..., axis].astype(np.float32)
-        write_exr(out / RENDER_FILES[i], ch, {"camera": cameras[i].as_dict(), "constants": metrics["constants"],
-                                            "units": "P in mesh units"})
-    _figure(out / RENDER_FILES[2], views, metrics)
-    save_json(out / RENDER_FILES[3], metrics)
+    # The four files replace their old versions together, so a failed last write leaves no mixed set.
+    with atomic_outputs([out / name for name in RENDER_FILES]) as temps:
+        for i, v in enumerate(views):
+            ch = {k: np.asarray(v[k], np.float32) for k in methods + ["reference"]}
+            ch["mask"] = v["mask"].astype(np.float32)
+            ch["hit"] = v["hit"].astype(np.float32)
+            for axis, name in enumerate("XYZ"):
+                ch[f"P.{name}"] = np.where(v["hit"], norm.to_mesh(v["position"].reshape(-1, 3))[:, axis].reshape(v["hit"].shape), 0.0).astype(np.float32)
+                ch[f"N.{name}"] = v["normal"][..., axis].astype(np.float32)
+            write_exr(temps[i], ch, {"camera": metrics["views"][i]["camera"], "constants": metrics["constants"],
+                                     "units": UNITS})
+        _figure(temps[2], views, metrics)
+        save_json(temps[3], metrics)
     m = metrics["mean"]
     print(f"dmf ao: {out}: MFAO ({which}) Pearson {m['mfao']['pearson']:.3f} MAE {m['mfao']['mae']:.3f}; "
           f"SSAO Pearson {m['ssao']['pearson']:.3f} MAE {m['ssao']['mae']:.3f}; view consistency MFAO "

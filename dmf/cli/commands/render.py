@@ -35,7 +35,7 @@ def register(sub) -> None:
 def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
     from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
-    from dmf.atomic import check_output_file, save_json
+    from dmf.atomic import atomic_outputs, check_output_file, save_json
     from dmf.render.exr import render_channels, write_exr, write_preview_png
     from dmf.render.tracers import Tracer
 
@@ -76,12 +76,16 @@ def run(args) -> int:
     # Only the EXR's channels (and the preview's rgb and hit) are kept past this point: at 4096² the other
     # whole-image arrays are some 400 MiB that would otherwise sit beside the writer's interleaved copy.
     del rendered
-    write_exr(args.out, channels, metadata)
-    del channels
-    if args.preview:
-        write_preview_png(args.preview, rgb, hit.astype(np.float32))
-    if args.stats:
-        save_json(args.stats, {"stats": stats, **metadata})
+    # The EXR, preview and stats replace their files together: if the preview or the stats cannot be written
+    # (a full disk), no new EXR is left without them, and every old file is still there.
+    outputs = [args.out] + [p for p in (args.preview, args.stats) if p]
+    with atomic_outputs(outputs) as temps:
+        write_exr(temps[0], channels, metadata)
+        del channels
+        if args.preview:
+            write_preview_png(temps[1], rgb, hit.astype(np.float32))
+        if args.stats:
+            save_json(temps[-1], {"stats": stats, **metadata})
     h = stats["iterations_hit"]["mean"]
     print(f"dmf: {args.out}: {width}x{height} {args.tracer}, hit {stats['hit_fraction']:.3f}, "
           f"iterations {stats['iterations_all']['mean']:.2f} (hit {h if h is None else round(h, 2)}), "
