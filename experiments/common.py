@@ -41,6 +41,16 @@ SHAPES2D = SHARED / "shapes2d"
 # Built-in stand-ins (trimesh.creation) for quick mode when ../shared is absent.
 BUILTIN_MESHES = ("torus", "capsule", "icosphere")
 
+# Quick mode trains the quick preset as it was before issue 12 (100 ArmijoSGD steps, no LBFGS, the old volume
+# sampling): the preset now runs 1000 SGD + 400 LBFGS steps for a recognisable shape, which would make every
+# quick mode slower and change its numbers. Given explicitly, so that both stay what they were.
+QUICK_OVERRIDES = {"steps": 100, "lbfgs_steps": 0, "noise_sigmas": (0.01, 0.05), "uniform_fraction": 0.2}
+
+
+def quick_overrides(args) -> dict | None:
+    """The train-config overrides of quick mode (None in the default mode: the preset as it is)."""
+    return dict(QUICK_OVERRIDES) if args.quick else None
+
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)

@@ -46,7 +46,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     if geometry.dim != 2:
         raise common.DmfInputError(f"{spec.path}: medial_2d needs a PNG silhouette")
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
-                                 show_progress=not args.quiet)
+                                 overrides=common.quick_overrides(args), show_progress=not args.quiet)
     cap = float(np.asarray(model.params["constants"]["exterior_cap"]))
     lo, hi = geometry.bounds(0.0)
     margin = 0.1 * float(np.max(hi - lo))

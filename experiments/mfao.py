@@ -48,7 +48,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, list]:
     geometry = MeshGeometry(spec.path)
     exact = geometry.exact
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
-                                 show_progress=not args.quiet)
+                                 overrides=common.quick_overrides(args), show_progress=not args.quiet)
     field, params = field_from_network(), model.params
     medial_at, normal_at = field_medial_numpy(field, params)
     common.say(f"{NAME}: {spec.name}: calibrating on {cfg['calibration_points']} surface points")

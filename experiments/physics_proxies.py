@@ -92,7 +92,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     geometry = load_geometry(spec.path)
     dim = geometry.dim
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
-                                 show_progress=not args.quiet)
+                                 overrides=common.quick_overrides(args), show_progress=not args.quiet)
     params = model.params
     _, net_field = proxies.network_functions(params)
     lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))

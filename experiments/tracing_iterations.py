@@ -79,7 +79,7 @@ def checked_summary(views: list) -> dict | None:
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
-                                 show_progress=not args.quiet)
+                                 overrides=common.quick_overrides(args), show_progress=not args.quiet)
     field = field_from_network()
     lo, hi = geometry.lo, geometry.hi
     centre = (lo + hi) / 2

@@ -46,8 +46,9 @@ def test_train_2d_silhouette(tmp_path):
     assert config["dim"] == 2 and config["kind"] == "silhouette" and "normalization" in config
     assert network.apply(params, jnp.zeros((3, 2), jnp.float32)).grad.shape == (3, 2)
     assert (out / "train_log.csv").exists() and (out / "metrics.json").exists()
-    assert list(config) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "seed",
-                            "train"]
+    assert list(config) == ["network", "preset", "source", "source_sha256", "kind", "dim", "normalization", "bounds",
+                            "seed", "train"]
+    assert len(config["bounds"]["lo"]) == len(config["bounds"]["hi"]) == 2
     assert training.load_train_config(out).steps == 30
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics) == ["steps", "steps_done", "param_count", "wall_s", "pool_s", "final"]

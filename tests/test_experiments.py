@@ -88,7 +88,8 @@ def test_tracing_iterations_quick(tmp_path, models):
         ch, meta = read_exr(out / "renders" / f"bunny_view0_{kind}.exr")
         assert float(ch["trace.iterations"].mean()) == pytest.approx(row["views"][0][f"{kind}_mean"], rel=1e-5)
     # A second call finds the model in the cache instead of training again.
-    again = common.trained_model(MeshGeometry(row["mesh"]), row["mesh"], "quick", models)
+    again = common.trained_model(MeshGeometry(row["mesh"]), row["mesh"], "quick", models,
+                                 overrides=common.QUICK_OVERRIDES)
     assert again.cached and str(again.directory) == row["model"]
 
 

@@ -28,7 +28,7 @@ def sphere_path(tmp_path_factory):
 
 
 def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
-    common = ["--preset", "quick", "--steps", "200", "--checkpoint-every", "20", "--quiet", "--seed", "3"]
+    common = ["--preset", "quick", "--steps", "200", "--lbfgs-steps", "0", "--checkpoint-every", "20", "--quiet", "--seed", "3"]
     cmd_a, env = dmf_command("train", sphere_path, "--out", tmp_path / "a", *common)
     cmd_b, _ = dmf_command("train", sphere_path, "--out", tmp_path / "b", *common)
     ref = subprocess.Popen(cmd_a, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -56,8 +56,9 @@ def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
     log_b = training.read_log(tmp_path / "b" / "train_log.csv")
     assert [r["step"] for r in log_a] == [r["step"] for r in log_b] == list(range(10, 201, 10))
     np.testing.assert_array_equal([r["loss"] for r in log_a], [r["loss"] for r in log_b])
-    # it trains (from step 10 on: the medial heads start near typical radii, so the early drop is small)
-    assert log_a[-1]["loss"] < 0.95 * log_a[0]["loss"]
+    # it trains (from step 10 on: the medial heads start near typical radii, so the early drop is small, and
+    # the quick preset's far volume samples (σ 0.2) keep a large SDF term: 56.7 → 54.4 measured)
+    assert log_a[-1]["loss"] < 0.98 * log_a[0]["loss"]
     # and the trained model evaluates
     assert cli_main(["eval", str(tmp_path / "a"), "--points", "400", "--resolution", "24"]) == 0
     metrics = json.loads((tmp_path / "a" / "eval.json").read_text())
@@ -80,7 +81,7 @@ def _collect(stream, chunks):
 def test_sigint_and_sigterm_write_a_checkpoint_and_resume_bitwise(sphere_path, tmp_path):
     # One periodic checkpoint, at 60 of 120; the signal goes once the progress bar shows a step past it, so
     # the interrupt's checkpoint is a later one, whatever the machine's load.
-    common = ["--preset", "quick", "--steps", "120", "--checkpoint-every", "60", "--seed", "3"]
+    common = ["--preset", "quick", "--steps", "120", "--lbfgs-steps", "0", "--checkpoint-every", "60", "--seed", "3"]
     ref_cmd, env = dmf_command("train", sphere_path, "--out", tmp_path / "ref", *common, "--quiet")
     ref = subprocess.Popen(ref_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     runs = {}
@@ -144,7 +145,7 @@ def test_sigint_and_sigterm_write_a_checkpoint_and_resume_bitwise(sphere_path, t
 
 def test_stop_after_then_resume_in_process(sphere_path, tmp_path):
     geometry = load_geometry(sphere_path)
-    config = dataclasses.replace(training.preset("quick"), steps=30, checkpoint_every=25)
+    config = dataclasses.replace(training.preset("quick"), steps=30, lbfgs_steps=0, checkpoint_every=25)
     pools = training.build_pools(geometry, config, 0)
     whole = training.train(geometry, config, seed=0, show_progress=False, pools=pools)
     assert isinstance(whole, training.TrainResult) and whole.steps_done == 30

@@ -2,7 +2,7 @@
 
 1. Ground truth: the exact fields of a torus mesh built in code (signed distance, medial field, backface
    distance) on a slice through its tube, checked against the torus's closed forms (slice.exr, slice.png).
-2. Training: what `dmf train` does, with the quick preset on that mesh (model/).
+2. Training: what `dmf train MESH --preset quick` does, with the preset's own steps (model/).
 3. Rendering: what `dmf render` does, with sphere tracing and with medial sphere tracing (EXR + PNG preview +
    stats), then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
 """
@@ -18,10 +18,12 @@ from dmf.atomic import atomic_path, save_json
 from dmf.errors import DmfInputError
 
 MAJOR, MINOR = 1.0, 0.35
-# The quick preset, with a short LBFGS phase after SGD: 600 SGD steps alone leave the tiny net without a
-# clean zero set (sdf_mae_near 0.036, no hits), 200 + 400 LBFGS reach 0.0037 on this torus.
-DEMO_STEPS = 200
-DEMO_LBFGS_STEPS = 400
+# The demo trains the quick preset as `dmf train --preset quick` does, with its steps (200 SGD + 400 LBFGS):
+# there is one "quick". On this torus it printed sphere 10.26 / medial 8.82 iterations per hit pixel and depth
+# agreement 0.9991 (issue 12; with half the volume pool uniform, 10.49 / 10.83 and 0.9578; with the
+# preset's sampling of before 0.9922, but its torus *scene* model traced a
+# wall of spurious surface). --steps and --lbfgs-steps default to None, the preset's, read when the command
+# runs: the preset's module imports JAX, which `dmf --help` must not wait for.
 VIEW = (30.0, 35.0, 1.7)  # azimuth, elevation (degrees), distance (normalised units)
 
 
@@ -29,8 +31,8 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on a built-in shape (no arguments needed)")
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--res", type=int, default=96, help="slice resolution (default 96)")
-    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"SGD steps (default {DEMO_STEPS})")
-    p.add_argument("--lbfgs-steps", type=int, default=DEMO_LBFGS_STEPS, help=f"LBFGS steps after SGD (default {DEMO_LBFGS_STEPS})")
+    p.add_argument("--steps", type=int, default=None, help="SGD steps (default: the quick preset's)")
+    p.add_argument("--lbfgs-steps", type=int, default=None, help="LBFGS steps after SGD (default: the quick preset's)")
     p.add_argument("--render-res", type=int, default=160, help="render resolution (default 160²)")
     p.set_defaults(func=run)
 
@@ -59,7 +61,8 @@ def closed_form_torus(x: np.ndarray):
 def run(args) -> int:
     # The library (JAX, libigl, training) is imported in the steps below, not at the top, so that `dmf --help`
     # and argument errors stay instant.
-    if args.steps < 0 or args.lbfgs_steps < 0 or args.steps + args.lbfgs_steps < 1:
+    given = [n for n in (args.steps, args.lbfgs_steps) if n is not None]
+    if any(n < 0 for n in given) or (len(given) == 2 and sum(given) < 1):
         raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
     if not 16 <= args.render_res <= 4096:
         raise DmfInputError(f"--render-res must be within 16..4096, got {args.render_res}")
@@ -82,9 +85,10 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
     with atomic_path(mesh_path, suffix=".ply") as tmp:
         trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
     model = out / "model"
-    print(f"\n[2/3] training the quick preset on {mesh_path} ({args.steps} SGD + {args.lbfgs_steps} LBFGS steps)")
+    steps, lbfgs_steps = quick_steps(args.steps, args.lbfgs_steps)
+    print(f"\n[2/3] training the quick preset on {mesh_path} ({steps} SGD + {lbfgs_steps} LBFGS steps)")
     t0 = time.perf_counter()
-    train_quick_model(mesh_path, model, args.steps, args.lbfgs_steps)
+    train_quick_model(mesh_path, model, steps, lbfgs_steps)
     t_train = time.perf_counter() - t0
     print("[3/3] rendering with sphere tracing and medial sphere tracing")
     images, stats = {}, {}
@@ -107,6 +111,18 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
           f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3 of the farthest depth)")
     print(f"  wrote {out}/render_sphere.exr, render_medial.exr, iterations.png, summary.json "
           f"({summary['total_seconds']:.0f} s in all)")
+
+
+def quick_steps(steps: int | None, lbfgs_steps: int | None) -> tuple[int, int]:
+    """(SGD steps, LBFGS steps): the ones given, else the quick preset's."""
+    from dmf.model import training
+
+    quick = training.preset("quick")
+    steps = quick.steps if steps is None else steps
+    lbfgs_steps = quick.lbfgs_steps if lbfgs_steps is None else lbfgs_steps
+    if steps + lbfgs_steps < 1:
+        raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
+    return steps, lbfgs_steps
 
 
 def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, lbfgs_steps: int, seed: int = 0) -> None:

@@ -10,6 +10,7 @@ current step and exits 130 or 143; rerunning the same command resumes it.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import math
@@ -33,15 +34,37 @@ class Terminated(KeyboardInterrupt):
     either the same way."""
 
 
+# Each preset's figures come from the command named beside them (BUILD_NOTES.md has the full tables); written
+# here, not read from the presets, so that `dmf --help` imports no JAX.
+PRESETS_HELP = """\
+presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near the surface, normalised units):
+  quick    3,934 params (8 Fourier features, 2 x 32 backbone, 16-wide heads); 200 ArmijoSGD steps then
+           400 LBFGS iterations, small sample pools, no time budget. A recognisable shape for a first look
+           and `dmf demo`; M is crude. `dmf train torus --preset quick`: 66 s (load 3.5), sdf_mae_near
+           0.0072; `dmf train bunny_20k.ply --preset quick`: 49 s with a render (load 3), sdf_mae_near
+           0.0050; both sphere-trace cleanly at 128^2 (`dmf render --tracer sphere --res 128`).
+  default  91,750 params (32 Fourier features, 4 x 128, 64-wide heads); exact SDF and medial-field
+           supervision from pools precomputed once, LBFGS only (rotating fixed batches, at most 8000
+           iterations), stopped by a 560 s wall budget: 568-577 s per 20k-face mesh, sdf_mae_near
+           0.0018-0.0028, interior M error 0.020-0.047, exterior median 0.038-0.058 on six meshes
+           (`python -m benchmarks.train_quality --preset default --models out/models`).
+  paper    445,766 params (the release's net: 64 Fourier features at sigma 16, 6 x 256, two 64-wide head
+           layers) and loss weights (self-supervised medial terms, no M supervision); 2000 ArmijoSGD steps at
+           batches of 8192, no budget. GPU-sized: on this CPU (loaded; BUILD_NOTES, first session) a 300 s
+           budget ran 20 steps in 392 s, essentially untrained (sdf_mae_near 0.084); not timed on a GPU.
+"""
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a deep medial field on a mesh or a PNG silhouette",
-                              description=__doc__)
+                              description=__doc__, epilog=PRESETS_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl), PNG silhouette (dark = inside) or analytic scene name")
     p.add_argument("--out", default=None,
                    help="model directory (default runs/<stem>-<first 8 hex of the file's sha256>_<preset>, "
                         "runs/<scene>_<preset> for a scene)")
     p.add_argument("--preset", default="default", choices=PRESET_NAMES, metavar="PRESET",
-                   help="one of: %(choices)s (default %(default)s)")
+                   help="one of: %(choices)s (default %(default)s; each is described below)")
     p.add_argument("--steps", type=int, default=None, help="main-phase steps (default: the preset's)")
     p.add_argument("--lbfgs-steps", type=int, default=None, help="final LBFGS iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
@@ -128,11 +151,15 @@ def out_lock(out: pathlib.Path):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
             continue
+        except OSError as e:
+            raise DmfInputError(f"--out {out}: cannot create the lock {path} ({e.strerror or e})") from None
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(f"{os.getpid()} {host}\n")
-        except BaseException:
+        except BaseException as e:
             path.unlink()  # a lock that names no pid would refuse every later run
+            if isinstance(e, OSError):  # a full disk or quota: the run could not write its checkpoints either
+                raise DmfInputError(f"--out {out}: cannot write the lock {path} ({e.strerror or e})") from None
             raise
         break
     else:

@@ -63,9 +63,10 @@ class TrainConfig:
 def preset(name: str, dim: int = 3) -> TrainConfig:
     """The named preset for a d-dimensional source.
 
-    quick: a tiny net for tests and demos (a few thousand params).
+    quick: a tiny net (3934 params in 3D), 200 ArmijoSGD steps then 400 LBFGS iterations: a recognisable
+      shape in about 70 s of CPU time (`dmf demo`, a first look; tests train shortened runs of it).
     default: the CPU quality preset — exact volume-SDF supervision and direct M supervision from the exact
-      medial field, pools precomputed once, ArmijoSGD with momentum then LBFGS.
+      medial field, pools precomputed once, LBFGS within a 560 s wall budget.
     paper: the release's architecture and loss weights (self-supervised medial terms, no M supervision).
     """
     if name == "quick":
@@ -77,9 +78,16 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
             # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
             # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
             solver="armijo", learning_rate=1e-2,
-            steps=100, surface_batch=256, volume_batch=256, medial_batch=128,
+            # 200 SGD steps then 400 LBFGS iterations (what `dmf demo` ran before issue 12): a recognisable
+            # shape in about a minute. With the volume sampling of before (σ 0.01, 0.05) the torus scene
+            # sphere-traced as a wall of spurious surface and bunny_20k with floaters by its ears; adding
+            # σ 0.2 removed both. Half the pool uniform did too, but the demo's medial tracer then tunnelled
+            # (depth agreement 0.958 against 0.999 with a fifth); 1000 SGD steps halved the torus's SDF error
+            # but tunnelled more (0.82). BUILD_NOTES, issue 12.
+            steps=200, lbfgs_steps=400,
+            surface_batch=256, volume_batch=256, medial_batch=128,
             pool_surface=4096, pool_volume=4096, pool_medial=1024,
-            noise_sigmas=(0.01, 0.05), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=25,
+            noise_sigmas=(0.01, 0.05, 0.2), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=50,
         )
     if name == "default":
         # Exact-geometry supervision (volume SDF from the exact SDF, M from the exact medial field), pools
