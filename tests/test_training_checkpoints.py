@@ -49,12 +49,12 @@ def test_run_differences_name_source_config_keys_and_seed(tmp_path):
     quick = training.preset("quick")
     run = training.run_record(mesh, quick, 0)
     assert run["source"] == {"sha256": training.file_sha256(mesh)}
-    assert run["train"]["noise_sigmas"] == [0.01, 0.05]  # the JSON form, as read back from a file
+    assert run["train"]["noise_sigmas"] == list(quick.noise_sigmas)  # the JSON form, as read back from a file
     assert training.run_differences(run, run) == []
     other = training.run_record("sphere", dataclasses.replace(quick, steps=7), 2)
     diff = training.run_differences(run, other)
     assert diff == [f"source (sha256 {run['source']['sha256'][:12]}, this run scene 'sphere')",
-                    "config (steps 100, this run 7)", "seed (0, this run 2)"]
+                    f"config (steps {quick.steps}, this run 7)", "seed (0, this run 2)"]
     sigma = dataclasses.replace(quick, network=dataclasses.replace(quick.network, fourier_sigma=3.0))
     assert training.run_differences(run, training.run_record(mesh, sigma, 0)) == [
         "config (network.fourier_sigma 2.0, this run 3.0)"]
