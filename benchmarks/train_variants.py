@@ -51,6 +51,10 @@ _PREVIOUS = _chain(_weights(medial_outer=10.0), _fields(surface_batch=2048, volu
                                                         outer_target_clip=None))
 VARIANTS = {
     "committed": lambda c: c,
+    # issue 13: the LBFGS line search (benchmarks.train_step measured evaluations per iteration on one batch)
+    "lbfgs_zoom": _fields(lbfgs_linesearch="zoom", lbfgs_linesearch_init="increase"),
+    "lbfgs_backtracking_max": _fields(lbfgs_linesearch="backtracking", lbfgs_linesearch_init="max"),
+    "lbfgs_zoom_max": _fields(lbfgs_linesearch="zoom", lbfgs_linesearch_init="max"),
     "previous": _PREVIOUS,  # the preset before: outer weight 10, batches 2048, targets up to the cap
     "outer_weight_10": _weights(medial_outer=10.0),
     "no_target_clip": _fields(outer_target_clip=None),

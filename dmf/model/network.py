@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +53,7 @@ class NetworkConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
+    def from_dict(cls, d: dict[str, Any]) -> NetworkConfig:
         """The inverse of as_dict; missing keys take their defaults, unknown keys are a DmfInputError."""
         reject_unknown_keys("network config", d, [f.name for f in dataclasses.fields(cls)])
         return cls(**d)
@@ -99,7 +100,7 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
             * jax.random.normal(k_fourier, (d, config.fourier_features), jnp.float32)
         }
         in_dim = d + 2 * config.fourier_features
-    he = lambda fi, fo: (2.0 / fi) ** 0.5  # noqa: E731
+    he = lambda fi, fo: (2.0 / fi) ** 0.5
     params["backbone"] = _mlp_init(k_backbone, [in_dim] + [config.width] * config.depth, he)
     outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1}
     head_keys = jax.random.split(k_heads, len(HEADS))
@@ -153,19 +154,71 @@ def _softplus_beta(z: jax.Array, beta: jax.Array) -> jax.Array:
     return jax.nn.softplus(beta * z) / beta
 
 
+@jax.custom_jvp
+def softplus_shared_exp(z: jax.Array, beta: jax.Array) -> jax.Array:
+    """softplus(βz)/β = relu(z) + log1p(e)/β with e = exp(−β|z|), whose derivative sigmoid(βz) reuses e:
+    one exp and one log1p per unit for the value and its derivative (jax.nn.softplus's derivative takes
+    another exp). Equal to softplus(βz)/β to float32 rounding, first and second derivatives included (the
+    jvp rule is itself differentiable). An optional activation (issue 13 lever); not the default."""
+    e = jnp.exp(-beta * jnp.abs(z))
+    return jax.nn.relu(z) + jnp.log1p(e) / beta
+
+
+@softplus_shared_exp.defjvp
+def _softplus_shared_exp_jvp(primals, tangents):
+    z, beta = primals
+    dz, _ = tangents  # β is a constant under stop_gradient in the network
+    e = jnp.exp(-beta * jnp.abs(z))
+    value = jax.nn.relu(z) + jnp.log1p(e) / beta
+    inv = 1.0 / (1.0 + e)
+    slope = jnp.where(z > 0, inv, e * inv)  # sigmoid(βz) from e
+    return value, slope * dz
+
+
+def relu_log1p(z: jax.Array, beta: jax.Array) -> jax.Array:
+    """relu(z) + log1p(exp(−β|z|))/β: the exact rewrite of softplus(βz)/β, differentiated by autodiff."""
+    return jax.nn.relu(z) + jnp.log1p(jnp.exp(-beta * jnp.abs(z))) / beta
+
+
+def squareplus(z: jax.Array, beta: jax.Array) -> jax.Array:
+    """(z + sqrt(z² + b))/2 with b = (2 ln2/β)²: a smooth ReLU with the value of softplus_β at 0 and no
+    transcendental but a sqrt. NOT equal to softplus (a different network); measured for its cost only."""
+    b = (2.0 * math.log(2.0) / beta) ** 2
+    return 0.5 * (z + jnp.sqrt(z * z + b))
+
+
+# The backbone and head activations that apply_with_radii(..., activation=NAME) accepts. "softplus" is the
+# default and the only one a trained model has used; the others are optional (issue 13's activation lever).
+ACTIVATIONS: dict[str, Callable[[jax.Array, jax.Array], jax.Array]] = {
+    "softplus": _softplus_beta,
+    "softplus_shared_exp": softplus_shared_exp,
+    "relu_log1p": relu_log1p,
+    "squareplus": squareplus,
+}
+
+
+def activation_fn(name: str) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """The activation registered as ``name`` in ACTIVATIONS (ValueError for an unknown one)."""
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r} (expected one of {', '.join(ACTIVATIONS)})") from None
+
+
 def _lead(v: jax.Array, like: jax.Array) -> jax.Array:
     """v with leading unit axes to match like's rank (rank promotion is explicit in this codebase)."""
     return v.reshape((1,) * (like.ndim - v.ndim) + v.shape)
 
 
-def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool) -> jax.Array:
+def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool,
+         act: Callable[[jax.Array, jax.Array], jax.Array] = _softplus_beta) -> jax.Array:
     n = len(layers)
     for i in range(n):
         layer = layers[f"layer_{i}"]
         h = h @ layer["w"]
         h = h + _lead(layer["b"], h)
         if not (final_linear and i == n - 1):
-            h = _softplus_beta(h, beta)
+            h = act(h, beta)
     return h
 
 
@@ -183,20 +236,30 @@ def encode(params: Params, x: jax.Array) -> jax.Array:
     return jnp.concatenate([x, jnp.sin(z) * scale, jnp.cos(z) * scale], axis=-1)
 
 
-def apply_with_radii(params: Params, x: jax.Array) -> tuple[NetworkOutput, jax.Array, jax.Array]:
+def apply_with_radii(params: Params, x: jax.Array,
+                     activation: str = "softplus") -> tuple[NetworkOutput, jax.Array, jax.Array]:
     """The four heads and the medial heads' raw radii (h⁻, h⁺), before the smooth max with |Φ|.
 
     Training supervises the radii: ∂M/∂h = sigmoid(k (h − |Φ|)) vanishes wherever h < |Φ|, so a loss on M
-    alone cannot lift a head radius that has fallen below |Φ| (the trap that kept M⁺ ≈ |Φ| far out)."""
+    alone cannot lift a head radius that has fallen below |Φ| (the trap that kept M⁺ ≈ |Φ| far out).
+    ``activation`` names the hidden layers' activation in ACTIVATIONS (default "softplus", softplus(βz)/β;
+    the others are optional variants measured by benchmarks.train_step)."""
+    act = activation_fn(activation)
     consts = jax.lax.stop_gradient(params["constants"])
     beta = consts["softplus_beta"]
-    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
-    heads = params["heads"]
-    sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
-    grad = _mlp(heads["grad"], h, beta, final_linear=True)
-    radius_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True)[..., 0])
+    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False, act=act)
+    sdf = _mlp(params["heads"]["sdf"], h, beta, final_linear=True, act=act)[..., 0]
+    return _heads_beside_sdf(params["heads"], consts, h, sdf, act)
+
+
+def _heads_beside_sdf(heads, consts, h, sdf, act):
+    """(outputs, h⁻, h⁺) from the backbone features h and the SDF head's value: the g head, the medial heads'
+    raw radii, and M± as the smooth max of each radius with |Φ|."""
+    beta = consts["softplus_beta"]
+    grad = _mlp(heads["grad"], h, beta, final_linear=True, act=act)
+    radius_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True, act=act)[..., 0])
     radius_outer = consts["exterior_cap"] * jax.nn.sigmoid(
-        _mlp(heads["medial_outer"], h, beta, final_linear=True)[..., 0]
+        _mlp(heads["medial_outer"], h, beta, final_linear=True, act=act)[..., 0]
     )
     abs_sdf = jnp.abs(sdf)
     k = consts["medial_sharpness"]
@@ -208,9 +271,74 @@ def apply_with_radii(params: Params, x: jax.Array) -> tuple[NetworkOutput, jax.A
     return out, radius_inner, radius_outer
 
 
-def apply(params: Params, x: jax.Array) -> NetworkOutput:
-    """All four heads at points x of shape (..., d)."""
-    return apply_with_radii(params, x)[0]
+def _value_and_slope(activation: str, z: jax.Array, beta: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The activation and its derivative at z, sharing what they can."""
+    if activation == "softplus_shared_exp":
+        e = jnp.exp(-beta * jnp.abs(z))
+        inv = 1.0 / (1.0 + e)
+        return jax.nn.relu(z) + jnp.log1p(e) / beta, jnp.where(z > 0, inv, e * inv)
+    if activation == "squareplus":
+        b = (2.0 * math.log(2.0) / beta) ** 2
+        r = jnp.sqrt(z * z + b)
+        return 0.5 * (z + r), 0.5 * (1.0 + z / r)
+    return activation_fn(activation)(z, beta), jax.nn.sigmoid(beta * z)
+
+
+def _mlp_with_jacobian(layers, h, jac, beta, final_linear: bool, activation: str):
+    """_mlp, carrying the input Jacobian jac (..., d, fan_in) forward beside h (..., fan_in) with 2-D matmuls."""
+    n = len(layers)
+    for i in range(n):
+        layer = layers[f"layer_{i}"]
+        w = layer["w"]
+        z = h @ w
+        z = z + _lead(layer["b"], z)
+        jz = (jac.reshape((-1, jac.shape[-1])) @ w).reshape(jac.shape[:-1] + (w.shape[1],))
+        if final_linear and i == n - 1:
+            h, jac = z, jz
+        else:
+            h, slope = _value_and_slope(activation, z, beta)
+            jac = jz * slope[..., None, :]
+    return h, jac
+
+
+def encode_with_jacobian(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """encode(params, x) and its Jacobian (..., d, encoded width), in closed form."""
+    d = x.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), x.shape[:-1] + (d, d))
+    fourier = params.get("fourier")
+    if fourier is None:
+        return x, eye
+    B = fourier["B"]
+    amplitude = jax.lax.stop_gradient(params["constants"]["fourier_amplitude"])
+    scale = amplitude / jnp.linalg.norm(B, axis=0)
+    z = x @ B
+    scale = _lead(scale, z)
+    s, c = jnp.sin(z) * scale, jnp.cos(z) * scale
+    b = _lead(B, c[..., None, :])
+    jac = jnp.concatenate([eye, c[..., None, :] * b, -s[..., None, :] * b], axis=-1)
+    return jnp.concatenate([x, s, c], axis=-1), jac
+
+
+def apply_with_radii_and_sdf_gradient(params: Params, x: jax.Array, activation: str = "softplus"):
+    """(apply_with_radii's output, h⁻, h⁺, ∇Φ) with ∇Φ propagated forward through the layers analytically
+    (the d×width Jacobian rides beside each layer's activations as 2-D matmuls): no autodiff for the input
+    gradient, so a parameter gradient of a loss on ∇Φ is first-order reverse mode. Equal to the autodiff ∇Φ
+    to float32 rounding. Optional (issue 13's input-gradient lever); training's default is reverse mode."""
+    act = activation_fn(activation)
+    consts = jax.lax.stop_gradient(params["constants"])
+    beta = consts["softplus_beta"]
+    enc, jac = encode_with_jacobian(params, x)
+    h, jac = _mlp_with_jacobian(params["backbone"], enc, jac, beta, False, activation)
+    heads = params["heads"]
+    sdf, jac_sdf = _mlp_with_jacobian(heads["sdf"], h, jac, beta, True, activation)
+    sdf, grad_sdf = sdf[..., 0], jac_sdf[..., 0]
+    out, radius_inner, radius_outer = _heads_beside_sdf(heads, consts, h, sdf, act)
+    return out, radius_inner, radius_outer, grad_sdf
+
+
+def apply(params: Params, x: jax.Array, activation: str = "softplus") -> NetworkOutput:
+    """All four heads at points x of shape (..., d) (``activation``: see apply_with_radii)."""
+    return apply_with_radii(params, x, activation)[0]
 
 
 def make_network(config: NetworkConfig) -> tuple[Callable, Callable]:

@@ -24,6 +24,8 @@ class TrainConfig:
     curvature_batch: int = 0  # 0: the curvature term is skipped
     lbfgs_batch_scale: int = 4  # the LBFGS batch is this many times the step batch
     lbfgs_rotate: int = 100  # LBFGS iterations per fixed batch; then a new batch and a fresh LBFGS state
+    lbfgs_linesearch: str = "zoom"  # jaxopt.LBFGS linesearch: zoom | backtracking | hager-zhang
+    lbfgs_linesearch_init: str = "increase"  # its first trial step: increase (the last ×1.5) | max (1) | current
     pool_surface: int = 200_000
     pool_volume: int = 200_000
     pool_medial: int = 50_000

@@ -117,7 +117,8 @@ def train(
     def lbfgs_batch_key(step):
         # One fixed batch per block of lbfgs_rotate iterations: LBFGS needs a deterministic objective.
         return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
-    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale)) if config.lbfgs_steps else None
+    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale),
+                       config.lbfgs_linesearch, config.lbfgs_linesearch_init) if config.lbfgs_steps else None
 
     def progress_of(step):
         return jnp.asarray(step, jnp.float32) / jnp.float32(max(total_steps, 1))

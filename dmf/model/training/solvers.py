@@ -47,5 +47,17 @@ def make_solver(config: TrainConfig, fun):
     raise DmfInputError(f"unknown solver {config.solver!r} (expected armijo, polyak or gd)")
 
 
-def make_lbfgs(fun):
-    return jaxopt.LBFGS(fun=fun, has_aux=True, history_size=20, linesearch="zoom", maxls=20)
+LINESEARCHES = ("zoom", "backtracking", "hager-zhang")
+LINESEARCH_INITS = ("increase", "max", "current")
+
+
+def make_lbfgs(fun, linesearch: str = "zoom", linesearch_init: str = "increase"):
+    """jaxopt.LBFGS with a history of 20 and at most 20 line-search trials per iteration. The line search is
+    most of an iteration's cost (each trial is one value-and-gradient): backtracking from a unit first step
+    ("max") runs ≈ 1.3 evaluations per iteration where zoom from an increased one runs ≈ 2.6–3.4
+    (benchmarks.train_step, BUILD_NOTES issue 13)."""
+    if linesearch not in LINESEARCHES or linesearch_init not in LINESEARCH_INITS:
+        raise DmfInputError(f"unknown LBFGS line search {linesearch!r}/{linesearch_init!r} (expected one of "
+                            f"{', '.join(LINESEARCHES)} and one of {', '.join(LINESEARCH_INITS)})")
+    return jaxopt.LBFGS(fun=fun, has_aux=True, history_size=20, linesearch=linesearch,
+                        linesearch_init=linesearch_init, maxls=20)
