@@ -1,6 +1,6 @@
 """Benchmark of medial-field ambient occlusion (issue 5): MFAO from a learned field and from the exact
-medial field, with the release's constants and with calibrated ones, and SSAO, against ray-traced AO
-(libigl embree on the exact mesh).
+medial field, with the release's constants, the defaults (DEFAULT_CONSTANTS, what an uncalibrated model
+uses) and calibrated ones, and SSAO, against ray-traced AO (libigl embree on the exact mesh).
 
     python -m benchmarks.mfao_quality --model DIR --mesh MESH [--res 128] [--out out/mfao_quality]
 
@@ -64,14 +64,16 @@ def main(argv=None):
         mask, hit, mesh_hit = v["mask"], v["hit"], v["mesh_hit"]
         pos, nrm = v["position"].reshape(-1, 3), v["normal"].reshape(-1, 3)
         images = {"ssao": v["ssao"], "mfao_learned_calibrated": v["mfao"]}
-        rel = np.asarray(ao.mfao_at(field, params, jnp.asarray(pos, jnp.float32), jnp.asarray(nrm, jnp.float32),
-                                    constants=ao.RELEASE_CONSTANTS)).reshape(hit.shape)
-        images["mfao_learned_release"] = np.where(hit, rel, 0.0)
-        # Exact medial field at the mesh hits, both constant sets (one medial query per ε).
+        for name, c in (("mfao_learned_release", ao.RELEASE_CONSTANTS), ("mfao_learned_default", ao.DEFAULT_CONSTANTS)):
+            img = np.asarray(ao.mfao_at(field, params, jnp.asarray(pos, jnp.float32), jnp.asarray(nrm, jnp.float32),
+                                        constants=c)).reshape(hit.shape)
+            images[name] = np.where(hit, img, 0.0)
+        # Exact medial field at the mesh hits, each constant set (one medial query per ε).
         rp = v["reference_position"].reshape(-1, 3)[mesh_hit.reshape(-1)]
         _, _, face = exact.unsigned_distance(rp)
         n_face = exact.face_normals[face]
-        for name, c in (("mfao_exact_release", ao.RELEASE_CONSTANTS), ("mfao_exact_calibrated", exact_c)):
+        for name, c in (("mfao_exact_release", ao.RELEASE_CONSTANTS), ("mfao_exact_default", ao.DEFAULT_CONSTANTS),
+                        ("mfao_exact_calibrated", exact_c)):
             m = exact_medial_at(rp + c.epsilon * n_face)
             img = np.zeros(hit.size)
             img[mesh_hit.reshape(-1)] = np.asarray(ao.mfao(jnp.asarray(np.minimum(m, 1e6), jnp.float32), c.a, c.p,
@@ -98,7 +100,8 @@ def main(argv=None):
                "samples": args.samples, "azimuths": args.azimuths, "elevation": args.elevation,
                "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
                "calibration": {"learned": learned_report, "exact": exact_report},
-               "constants": {"release": ao.RELEASE_CONSTANTS.as_dict(), "learned_calibrated": learned_c.as_dict(),
+               "constants": {"release": ao.RELEASE_CONSTANTS.as_dict(), "default": ao.DEFAULT_CONSTANTS.as_dict(),
+                             "learned_calibrated": learned_c.as_dict(),
                              "exact_calibrated": exact_c.as_dict()},
                "views": rows, "median_over_views": summary, "view_consistency": consistency,
                "view_consistency_tolerance": tol, "wall_s": time.perf_counter() - t_start}

@@ -73,7 +73,7 @@ def add_source_arguments(p) -> None:
     p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
     p.add_argument("--ao", choices=("none", "mfao"), default="none",
                    help="add an 'ao' channel/array: medial-field AO (MODEL_DIR/ao.json constants if present, "
-                        "else the release's)")
+                        "else the defaults fitted across the shared meshes)")
 
 
 def check_tracer_arguments(args) -> None:

@@ -3,13 +3,19 @@
 All AO values here are *visibility*: 1 is open, 0 fully occluded (MFAO's convention). libigl's embree
 ambient_occlusion returns the occluded fraction; `reference_ao` converts it.
 
-    ao = mfao_at(field, params, positions, normals, constants=RELEASE_CONSTANTS)   # JAX, jit-able
+    constants, which = load_constants(model_dir)                                    # "calibrated" or "default"
+    ao = mfao_at(field, params, positions, normals, constants=constants)            # JAX, jit-able
     ref = reference_ao(exact_mesh, hit_points, hit_faces, samples=256)              # numpy edge (embree)
     ss = ssao(positions, normals, hit, camera, key)                                 # JAX, depth buffer
 
-MFAO(x) = clip(a·(M(x + ε∇Φ) + bias)^p, floor, 1). The release's constants (a = 2.5, p = 0.3, ε = 0.01)
-saturate at our normalisation (largest extent 1); `calibrate` refits a, p, ε against the ray-traced
-reference on the training mesh, and the fit is stored beside the model (MODEL_DIR/ao.json).
+MFAO(x) = clip(a·(M(x + ε∇Φ) + bias)^p, floor, 1). Three sets of constants:
+
+- calibrated: `calibrate` refits a, p, ε against the ray-traced reference on the training mesh; `dmf train`
+  does so at the end of training (and `dmf ao calibrate` on demand), stored beside the model (MODEL_DIR/ao.json).
+- DEFAULT_CONSTANTS: what a model without ao.json (and a scene or a mesh) uses, fitted once to the exact
+  medial fields of the shared meshes pooled (`python -m benchmarks.mfao_default_constants`).
+- RELEASE_CONSTANTS (a = 2.5, p = 0.3, ε = 0.01): the release's, kept for comparison; they saturate at our
+  normalisation (largest extent 1), 68% of surface points at 1 on the shared meshes.
 
 Whole views and models (tracing a view, loading a model with its mesh) are `dmf.apps.ao_views`.
 """
@@ -18,7 +24,6 @@ from __future__ import annotations
 import functools
 import json
 import pathlib
-import warnings
 from typing import Any, NamedTuple
 
 import igl.embree
@@ -48,6 +53,14 @@ class AOConstants(NamedTuple):
 
 RELEASE_CONSTANTS = AOConstants(a=2.5, p=0.3, epsilon=0.01, bias=0.005, floor=0.05)
 
+# One (a, p, ε) for all meshes, for models that were never calibrated: fitted by
+# `python -m benchmarks.mfao_default_constants --points 2048 --samples 128` (the exact medial field of the six
+# shared *_20k.ply meshes, normalised to largest extent 1, vs embree AO at 2048 surface points each, pooled;
+# BUILD_NOTES.md "MFAO defaults"). Pooled: Pearson 0.766, MAE 0.090, 29% of points saturated at 1; the release
+# constants on the same points: Pearson 0.673, MAE 0.154, 68% saturated. Per mesh the pooled fit is within
+# 0.03 in Pearson of the mesh's own fit. The fitted values, rounded to four significant digits.
+DEFAULT_CONSTANTS = AOConstants(a=1.394, p=0.2434, epsilon=0.02, bias=0.005, floor=0.05)
+
 
 # ---- MFAO (JAX) -----------------------------------------------------------------------------------------
 
@@ -57,7 +70,7 @@ def mfao(m_at_offset, a, p, bias, floor):
     return jnp.clip(a * jnp.power(m_at_offset + bias, p), floor, 1.0)
 
 
-def mfao_at(field, params, positions, normals, epsilon=None, constants: AOConstants = RELEASE_CONSTANTS):
+def mfao_at(field, params, positions, normals, epsilon=None, constants: AOConstants = DEFAULT_CONSTANTS):
     """MFAO at surface points (..., 3) with unit normals: M of the field at x + ε·n, one evaluation each.
 
     `field` is a `dmf.fields.Field` with a medial function; ε defaults to the constants' own."""
@@ -213,30 +226,39 @@ def _grid_losses(thetas, m, ref, bias, floor):
     return jax.vmap(lambda t: _fit_loss(t, m, ref, bias, floor))(flat).reshape(thetas.shape[:-1])
 
 
+def _fit_loss_numpy(theta, m, ref, bias, floor) -> float:
+    """_fit_loss in numpy float64: what Nelder–Mead calls, ~200 times per ε, where a JAX dispatch per call
+    (and jaxopt's wrapper) cost seconds of the few that `dmf train`'s calibration has."""
+    ao = np.clip(np.exp(theta[0]) * np.power(m + bias, theta[1]), floor, 1.0)
+    return float(np.mean((ao - ref) ** 2))
+
+
 def fit_constants(m_by_epsilon: dict[float, np.ndarray], reference: np.ndarray,
                   bias: float = RELEASE_CONSTANTS.bias, floor: float = RELEASE_CONSTANTS.floor) -> tuple[AOConstants, dict]:
-    """Least-squares a, p of MFAO against the reference, per ε: a grid search over (log a, p), refined by
-    jaxopt's Nelder–Mead (the clip makes the loss flat where MFAO saturates, so gradient steps stall
+    """Least-squares a, p of MFAO against the reference, per ε: a grid search over (log a, p) in JAX, refined
+    by scipy's Nelder–Mead (the clip makes the loss flat where MFAO saturates, so gradient steps stall
     there). The ε with the lowest error wins. Returns the constants and the per-ε table."""
-    import jaxopt  # deferred: ~1 s to import, and only calibration needs it (not `dmf render --ao mfao`)
+    from scipy.optimize import minimize  # deferred: only calibration needs it (not `dmf render --ao mfao`)
 
     ref = jnp.asarray(reference, jnp.float32)
+    ref64 = np.asarray(ref, np.float64)
     log_a = jnp.linspace(np.log(0.2), np.log(8.0), 48, dtype=jnp.float32)
     ps = jnp.linspace(0.02, 1.2, 60, dtype=jnp.float32)
     thetas = jnp.stack(jnp.meshgrid(log_a, ps, indexing="ij"), axis=-1)
-    solver = jaxopt.ScipyMinimize(fun=_fit_loss, method="Nelder-Mead", maxiter=200)
     table, best = [], None
     for eps, m in sorted(m_by_epsilon.items()):
         mj = jnp.asarray(np.minimum(np.asarray(m, np.float64), 1e6), jnp.float32)  # ∞ → large: MFAO = 1
+        m64 = np.asarray(mj, np.float64)
         losses = _grid_losses(thetas, mj, ref, bias, floor)
         i, j = np.unravel_index(int(jnp.argmin(losses)), losses.shape)
-        with warnings.catch_warnings():
-            # jaxopt hands scipy a gradient that Nelder–Mead ignores, and says so on every call.
-            warnings.filterwarnings("ignore", message=".*does not use gradient information.*", category=RuntimeWarning)
-            theta = solver.run(thetas[i, j], m=mj, ref=ref, bias=bias, floor=floor).params
-        if not float(_fit_loss(theta, mj, ref, bias, floor)) <= float(losses[i, j]):
-            theta = thetas[i, j]
-        a, p = float(jnp.exp(theta[0])), float(theta[1])
+        start = np.asarray(thetas[i, j], np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):  # a wild simplex vertex may overflow a·M^p (a NaN loss
+            # there loses every comparison, so the simplex moves away and the start stands against it)
+            theta = minimize(_fit_loss_numpy, start, args=(m64, ref64, bias, floor), method="Nelder-Mead",
+                             options={"maxiter": 200}).x
+            if not _fit_loss_numpy(theta, m64, ref64, bias, floor) <= _fit_loss_numpy(start, m64, ref64, bias, floor):
+                theta = start
+        a, p = float(np.exp(theta[0])), float(theta[1])
         ao = np.asarray(mfao(mj, a, p, bias, floor))
         row = {"epsilon": float(eps), "a": a, "p": p, "mse": float(np.mean((ao - np.asarray(ref)) ** 2)),
                "pearson": pearson(ao, ref)}
@@ -260,10 +282,11 @@ def save_constants(model_dir, constants: AOConstants, report: dict) -> pathlib.P
 
 
 def load_constants(model_dir) -> tuple[AOConstants, str]:
-    """The model's calibrated constants (MODEL_DIR/ao.json) if present, else the release's; and which."""
+    """The model's calibrated constants (MODEL_DIR/ao.json) if present, else DEFAULT_CONSTANTS; and which
+    ("calibrated" or "default"). Never the release's: they saturate at our normalisation."""
     path = pathlib.Path(model_dir) / AO_FILE
     if not path.is_file():
-        return RELEASE_CONSTANTS, "release"
+        return DEFAULT_CONSTANTS, "default"
     try:
         c = json.loads(path.read_text())["constants"]
         return AOConstants(float(c["a"]), float(c["p"]), float(c["epsilon"]), float(c["bias"]), float(c["floor"])), "calibrated"
@@ -279,7 +302,7 @@ def calibrate(medial_at: "callable", points: np.ndarray, normals: np.ndarray, re
     """Fit a, p, ε of MFAO against reference visibility at surface points with unit normals.
 
     ``medial_at(x) -> M`` (numpy) is the field's medial function (learned or exact). The report holds the
-    fit per ε and the release constants' Pearson/MSE/saturation on the same points, for comparison."""
+    fit per ε and the release and default constants' Pearson/MSE/saturation on the same points, for comparison."""
     m_by_eps = {float(e): np.asarray(medial_at(points + e * normals), np.float64) for e in epsilons}
     constants, report = fit_constants(m_by_eps, reference)
     rel = RELEASE_CONSTANTS
@@ -291,8 +314,21 @@ def calibrate(medial_at: "callable", points: np.ndarray, normals: np.ndarray, re
                 "mae": float(np.mean(np.abs(ao - reference))), "saturated_fraction": float(np.mean(ao >= 1.0))}
 
     report.update({"points": int(len(points)), "release": {"constants": rel.as_dict(), **summary(rel)},
+                   "default": {"constants": DEFAULT_CONSTANTS.as_dict(), **summary(DEFAULT_CONSTANTS)},
                    "calibrated": {"constants": constants.as_dict(), **summary(constants)},
                    "spearman_raw_m": _spearman(m_by_eps[min(m_by_eps, key=lambda e: abs(e - rel.epsilon))], reference)})
+    return constants, report
+
+
+def calibrate_on_mesh(medial_at: "callable", normal_at: "callable", exact, points: int = 2048,
+                      samples: int = 128, seed: int = 0) -> tuple[AOConstants, dict]:
+    """`calibrate` at `points` area-uniform surface points of the exact mesh (in the field's frame), against
+    embree AO with `samples` rays each; the normals are the field's own (`normal_at`), as rendering uses them.
+    The report also records the points, rays and seed."""
+    x, faces = calibration_points(exact, points, seed)
+    reference = reference_ao(exact, x, faces, samples)
+    constants, report = calibrate(medial_at, x, normal_at(x), reference)
+    report.update({"samples": int(samples), "seed": int(seed)})
     return constants, report
 
 
@@ -303,7 +339,7 @@ def _spearman(a, b) -> float:
 
 
 def medial_field_ao(field: Field, params: Any, positions: np.ndarray, normals: np.ndarray, hit: np.ndarray,
-                    constants: AOConstants = RELEASE_CONSTANTS) -> np.ndarray:
+                    constants: AOConstants = DEFAULT_CONSTANTS) -> np.ndarray:
     """MFAO at hit points (field units) as float32, 0 on misses; `hit` gives the output's shape."""
     field.require("medial")
     ao = jax.jit(mfao_at)(field, params, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32),

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple, Optional
 import numpy as np
 
 import dmf
-from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS, AOConstants, load_constants, medial_field_ao
+from dmf.apps.ambient_occlusion import DEFAULT_CONSTANTS, AOConstants, load_constants, medial_field_ao
 from dmf.errors import DmfInputError
 from dmf.fields import Field, field_from_network, field_from_scene, grids
 from dmf.fields.grids import field_from_grid
@@ -54,10 +54,11 @@ class FieldSource(NamedTuple):
         return self.normalization.length_to_mesh(d)
 
     def ao_constants(self) -> AOConstants:
-        """The model's calibrated MFAO constants when it has them, else the release's."""
+        """The model's calibrated MFAO constants when it has them, else the defaults fitted across the shared
+        meshes (also for a scene or a mesh: the release's saturate at our normalisation)."""
         if self.description["kind"] == "model":
             return load_constants(self.description["path"])[0]
-        return RELEASE_CONSTANTS
+        return DEFAULT_CONSTANTS
 
 
 def load_field_source(model=None, scene: str | None = None, mesh=None, grid: int | None = None,

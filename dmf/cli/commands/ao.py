@@ -4,11 +4,13 @@
 ray-traced reference (libigl embree on the exact mesh) side by side from two views: DIR/view0.exr and
 DIR/view1.exr (channels mfao, ssao, reference, mask, ...), DIR/ao.png (the figure) and DIR/metrics.json
 (MAE, SSIM and Pearson against the reference, and the view consistency between the two views).
-MFAO uses the model's calibrated constants (MODEL_DIR/ao.json) when present, else the release's
-(a = 2.5, p = 0.3, ε = 0.01, bias 0.005, floor 0.05); --constants picks one explicitly.
+MFAO uses the model's calibrated constants (MODEL_DIR/ao.json, which `dmf train` writes) when present,
+else the defaults fitted across the shared meshes (dmf.apps.ambient_occlusion.DEFAULT_CONSTANTS); --constants
+picks one explicitly: auto (calibrated if present, else default), default, calibrated, or release (the
+release's a = 2.5, p = 0.3, ε = 0.01, which saturate at our normalisation; for comparison).
 
 `dmf ao calibrate` fits a, p and ε against the reference at surface points of the training mesh and
-stores them in MODEL_DIR/ao.json.
+stores them in MODEL_DIR/ao.json (again: `dmf train` has done it with fewer points and rays).
 """
 from __future__ import annotations
 
@@ -42,7 +44,9 @@ def register(sub) -> None:
     p.add_argument("--view", type=float, nargs=2, default=[30.0, 20.0], metavar=("AZ", "EL"),
                    help="first orbit view in degrees (default 30 20); the second is 40° further in azimuth")
     p.add_argument("--samples", type=int, default=256, help="reference rays per point (default 256)")
-    p.add_argument("--constants", choices=("auto", "release", "calibrated"), default="auto")
+    p.add_argument("--constants", choices=("auto", "default", "calibrated", "release"), default="auto",
+                   help="MFAO constants: auto = MODEL_DIR/ao.json if present, else default (fitted across the "
+                        "shared meshes); release = the release's (saturate at our scale). Default auto")
     p.add_argument("--exact-mfao", action="store_true", help="also MFAO from the mesh's exact medial field (slow)")
     p.add_argument("--points", type=int, default=4096, help="calibrate: surface points (default 4096)")
     p.add_argument("--seed", type=int, default=0)
@@ -80,10 +84,8 @@ def run_calibrate(args, model_dir) -> int:
     check_output_file(pathlib.Path(model_dir) / ao.AO_FILE, "MODEL_DIR")
     medial_at, normal_at = ao_views.field_medial_numpy(field, params)
     print(f"dmf ao calibrate: reference AO at {args.points} surface points ({args.samples} rays each)", file=sys.stderr)
-    points, faces = ao.calibration_points(exact, args.points, args.seed)
-    reference = ao.reference_ao(exact, points, faces, args.samples)
-    constants, report = ao.calibrate(medial_at, points, normal_at(points), reference)
-    report.update({"mesh": str(pathlib.Path(args.mesh).resolve()), "samples": int(args.samples), "seed": int(args.seed)})
+    constants, report = ao.calibrate_on_mesh(medial_at, normal_at, exact, args.points, args.samples, args.seed)
+    report["mesh"] = str(pathlib.Path(args.mesh).resolve())
     path = ao.save_constants(model_dir, constants, report)
     rel, cal = report["release"], report["calibrated"]
     print(f"dmf ao calibrate: {path}: a={constants.a:.3f} p={constants.p:.3f} eps={constants.epsilon:g}; "
@@ -138,6 +140,8 @@ def run_render(args, model_dir) -> int:
     field, params, exact, norm = ao_views.load_model_and_mesh(model_dir, args.mesh)
     if args.constants == "release":
         constants, which = ao.RELEASE_CONSTANTS, "release"
+    elif args.constants == "default":
+        constants, which = ao.DEFAULT_CONSTANTS, "default"
     else:
         constants, which = ao.load_constants(model_dir)
         if args.constants == "calibrated" and which != "calibrated":

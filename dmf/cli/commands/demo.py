@@ -3,8 +3,11 @@
 1. Ground truth: the exact fields of a torus mesh built in code (signed distance, medial field, backface
    distance) on a slice through its tube, checked against the torus's closed forms (slice.exr, slice.png).
 2. Training: what `dmf train MESH --preset quick` does, with the preset's own steps (model/).
-3. Rendering: what `dmf render` does, with sphere tracing and with medial sphere tracing (EXR + PNG preview +
-   stats), then the iteration comparison and the depth agreement of the two, read back from the EXRs by name.
+3. Quality: the four issue-13 metrics of `dmf eval` (dmf.model.evaluate) against the exact fields, on fewer
+   points than `dmf eval`'s 20000 so that they take seconds.
+4. Rendering: what `dmf render` does, with sphere tracing and with medial sphere tracing (EXR + PNG preview +
+   stats), then the iteration comparison and the depth agreement of the two, read back from the EXRs by name;
+   one figure (demo.png) with the shaded shape, both iteration maps and the learned and exact M on the slice.
 """
 from __future__ import annotations
 
@@ -19,12 +22,34 @@ from dmf.errors import DmfInputError
 
 MAJOR, MINOR = 1.0, 0.35
 # The demo trains the quick preset as `dmf train --preset quick` does, with its steps (200 SGD + 400 LBFGS):
-# there is one "quick". On this torus it printed sphere 10.26 / medial 8.82 iterations per hit pixel and depth
-# agreement 0.9991 (issue 12; with half the volume pool uniform, 10.49 / 10.83 and 0.9578; with the
-# preset's sampling of before 0.9922, but its torus *scene* model traced a
-# wall of spurious surface). --steps and --lbfgs-steps default to None, the preset's, read when the command
-# runs: the preset's module imports JAX, which `dmf --help` must not wait for.
+# there is one "quick". On this torus, with the release's medial understep 0.95, it printed sphere 10.26 /
+# medial 8.82 iterations per hit pixel and depth agreement 0.9991 in issue 12, and 10.52 / 11.48 and 0.976 on
+# 2026-12-16 (issue 13; the same preset and seed: why its model differs was not looked into; see
+# MEDIAL_UNDERSTEP). --steps and
+# --lbfgs-steps default to None, the preset's, read when the command runs: the preset's module imports JAX,
+# which `dmf --help` must not wait for.
 VIEW = (30.0, 35.0, 1.7)  # azimuth, elevation (degrees), distance (normalised units)
+# Near-surface and uniform points (each) of the quality metrics: `dmf eval` takes 20000, whose exact M costs
+# minutes on 2 cores; 1000 cost about 10 s at load 8 (2000 took 20 s) and are enough to see which targets are
+# met, not to rank models (that is `dmf eval`'s job).
+EVAL_POINTS = 1000
+EVAL_SEED = 1  # `dmf eval`'s default: the demo's figures are those `dmf eval --points 1000` prints
+# Issue 13's targets for the metrics of dmf.model.evaluate (normalised units; maximality is a fraction).
+TARGETS = {"sdf_mae_near": 2e-3, "medial_mae_inner": 2e-2, "medial_median_outer": 5e-2,
+           "maximality_violation": 0.02}
+LABELS = {"sdf_mae_near": "SDF MAE near surface", "medial_mae_inner": "M MAE inside",
+          "medial_median_outer": "M median error outside", "maximality_violation": "maximality violations"}
+# The medial tracer's settings; both tracers share ε, the iteration cap, t_max and the camera's rays. Measured
+# on the demo's quick torus (160², load 8, BUILD_NOTES "The demo"): the release's understep 0.95 alone gave
+# medial/sphere 1.09 with depth agreement 0.976 (the crude M⁺ overshoots, and 0.95 shortens every step that
+# the sphere tracer takes whole); understep 1 gave 0.94 / 0.986; with the back-check (medial_check 1) and the
+# sphere's excess M − |Φ| halved (medial_scale 0.5), 0.95 / 0.998; without the back-check 0.943 / 0.9945, the
+# lowest ratio of the ten settings tried, kept out for the margin in depth agreement.
+MEDIAL_UNDERSTEP = 1.0
+MEDIAL_CHECK = 1.0
+MEDIAL_SCALE = 0.5
+# demo.png: 2 rows of 3 panels, 1350 x 800 pixels (the test checks the size).
+FIGURE_INCHES, FIGURE_DPI = (13.5, 8.0), 100
 
 
 def register(sub) -> None:
@@ -58,22 +83,32 @@ def closed_form_torus(x: np.ndarray):
     return sdf, np.where(sdf < 0, MINOR, m_out)
 
 
-def run(args) -> int:
-    # The library (JAX, libigl, training) is imported in the steps below, not at the top, so that `dmf --help`
-    # and argument errors stay instant.
+def check_args(args) -> pathlib.Path:
+    """Every argument checked before any work or any file: one line and exit 2, nothing written."""
+    from dmf.atomic import check_output_dir
+
     given = [n for n in (args.steps, args.lbfgs_steps) if n is not None]
     if any(n < 0 for n in given) or (len(given) == 2 and sum(given) < 1):
         raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
     if not 16 <= args.render_res <= 4096:
         raise DmfInputError(f"--render-res must be within 16..4096, got {args.render_res}")
+    if not 8 <= args.res <= 2048:
+        raise DmfInputError(f"--res must be within 8..2048, got {args.res}")
+    return check_output_dir(args.out, "--out")
+
+
+def run(args) -> int:
+    # The library (JAX, libigl, training) is imported in the steps below, not at the top, so that `dmf --help`
+    # and argument errors stay instant.
+    out = check_args(args)
     t_start = time.perf_counter()
-    out = pathlib.Path(args.out)
-    ground_truth = exact_fields_slice(args, out)
-    train_and_render(args, out, ground_truth, t_start)
+    out.mkdir(exist_ok=True)
+    ground_truth, exact_slice = exact_fields_slice(args, out)
+    train_and_render(args, out, ground_truth, exact_slice, t_start)
     return 0
 
 
-def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float) -> None:
+def train_and_render(args, out: pathlib.Path, ground_truth: dict, exact_slice: dict, t_start: float) -> None:
     import json
 
     import trimesh
@@ -86,11 +121,13 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
         trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
     model = out / "model"
     steps, lbfgs_steps = quick_steps(args.steps, args.lbfgs_steps)
-    print(f"\n[2/3] training the quick preset on {mesh_path} ({steps} SGD + {lbfgs_steps} LBFGS steps)")
+    print(f"\n[2/4] training the quick preset on {mesh_path} ({steps} SGD + {lbfgs_steps} LBFGS steps)")
     t0 = time.perf_counter()
     train_quick_model(mesh_path, model, steps, lbfgs_steps)
     t_train = time.perf_counter() - t0
-    print("[3/3] rendering with sphere tracing and medial sphere tracing")
+    print(f"[3/4] measuring the learned fields against the exact ones ({EVAL_POINTS} + {EVAL_POINTS} points)")
+    quality = model_quality(model, mesh_path)
+    print("[4/4] rendering with sphere tracing and medial sphere tracing")
     images, stats = {}, {}
     for tracer in ("sphere", "medial"):
         exr = out / f"render_{tracer}.exr"
@@ -99,18 +136,75 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, t_start: float
         images[tracer], _ = read_exr(exr)
         stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
     comparison = compare_tracers(images["sphere"], images["medial"])
-    summary = {"ground_truth": ground_truth, "train_seconds": t_train, "tracers": comparison,
+    learned = learned_slice(model, exact_slice)
+    _plot_demo(out / "demo.png", images["sphere"], images["medial"], comparison, exact_slice, learned)
+    summary = {"ground_truth": ground_truth, "train_seconds": t_train, "quality": quality, "tracers": comparison,
+               "tracer_settings": {"medial_understep": MEDIAL_UNDERSTEP, "medial_check": MEDIAL_CHECK,
+                                   "medial_scale": MEDIAL_SCALE},
                "render_stats": stats, "total_seconds": time.perf_counter() - t_start}
-    _plot_iterations(out / "iterations.png", images["sphere"], images["medial"], comparison)
     save_json(out / "summary.json", summary)
-    s, m = comparison["sphere"], comparison["medial"]
-    print("\n  tracer   mean iterations (hit pixels)  (all pixels)")
-    print(f"  sphere   {s['mean_iterations_hit']:8.2f}                  {s['mean_iterations_all']:8.2f}")
-    print(f"  medial   {m['mean_iterations_hit']:8.2f}                  {m['mean_iterations_all']:8.2f}")
-    print(f"  medial / sphere = {comparison['ratio_hit']:.2f} on hit pixels; depth agreement "
-          f"{comparison['depth_agreement']:.4f} (both miss, or both hit within 1e-3 of the farthest depth)")
-    print(f"  wrote {out}/render_sphere.exr, render_medial.exr, iterations.png, summary.json "
+    print()
+    for line in side_by_side(tracing_lines(comparison), quality_lines(quality)):
+        print(line)
+    print("  (hit pixels: each tracer's own; depth agreement: both miss, or both hit within 1e-3 of the farthest "
+          "depth)")
+    print(f"  wrote {out}/render_sphere.exr, render_medial.exr, demo.png, summary.json "
           f"({summary['total_seconds']:.0f} s in all)")
+
+
+def tracing_lines(comparison: dict) -> list[str]:
+    s, m = comparison["sphere"], comparison["medial"]
+    return ["tracer   iterations/hit pixel  (all pixels)",
+            f"sphere   {s['mean_iterations_hit']:8.2f}              {s['mean_iterations_all']:8.2f}",
+            f"medial   {m['mean_iterations_hit']:8.2f}              {m['mean_iterations_all']:8.2f}",
+            f"medial / sphere {comparison['ratio_hit']:.2f} (target <= 0.7)",
+            f"depth agreement {comparison['depth_agreement']:.4f} (target >= 0.99)"]
+
+
+def quality_lines(quality: dict) -> list[str]:
+    lines = ["vs exact fields           value    target"]
+    for key, target in TARGETS.items():
+        value, met = quality["metrics"][key], quality["met"][key]
+        if key == "maximality_violation":
+            shown, goal = f"{100 * value:6.2f} %", f"<= {100 * target:g} %"
+        else:
+            shown, goal = f"{value:8.2e}", f"<= {target:.0e}"
+        lines.append(f"{LABELS[key]:<24}{shown:>10}  {goal:<9} {'met' if met else 'not met'}")
+    return lines
+
+
+def side_by_side(left: list[str], right: list[str], gap: int = 4) -> list[str]:
+    width = max(map(len, left)) + gap
+    rows = max(len(left), len(right))
+    pad = lambda lines: lines + [""] * (rows - len(lines))
+    return [f"  {a:<{width}}{b}".rstrip() for a, b in zip(pad(left), pad(right))]
+
+
+def model_quality(model: pathlib.Path, mesh_path: pathlib.Path) -> dict:
+    """The four issue-13 metrics, as `dmf eval MODEL --points EVAL_POINTS` computes them (the same ground truth
+    and field_metrics), without its chamfer: a 128³ marching cubes is not one of the four and costs more."""
+    from dmf.geometry import load_geometry
+    from dmf.model import evaluate, model_io
+
+    t0 = time.perf_counter()
+    params, _ = model_io.load_model(model)
+    metrics = evaluate.field_metrics(params, evaluate.ground_truth(load_geometry(mesh_path), EVAL_POINTS, EVAL_SEED))
+    values = {k: float(metrics[k]) for k in TARGETS}
+    # NaN (no inner point) is not met: a comparison with NaN is False.
+    return {"metrics": values, "targets": dict(TARGETS), "met": {k: bool(values[k] <= TARGETS[k]) for k in TARGETS},
+            "points": EVAL_POINTS, "seed": EVAL_SEED, "counts": metrics["counts"],
+            "seconds": time.perf_counter() - t0}
+
+
+def learned_slice(model: pathlib.Path, exact_slice: dict) -> dict:
+    """The learned Φ and M on the ground truth's slice, in mesh units (what `dmf fields MODEL` gives there)."""
+    from dmf.model.model_io import fields_at, load_model
+
+    X, Z = exact_slice["X"], exact_slice["Z"]
+    params, config = load_model(model)
+    pts = np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], axis=1)
+    f = fields_at(params, config, pts)
+    return {"sdf": f["sdf"].reshape(X.shape), "medial": f["medial"].reshape(X.shape)}
 
 
 def quick_steps(steps: int | None, lbfgs_steps: int | None) -> tuple[int, int]:
@@ -160,8 +254,9 @@ def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, st
 
     source = load_field_source(model=str(model))
     camera, t_max = framed_orbit(source, *VIEW, width=res, height=res)
+    # The same ε, cap, t_max and rays for both kinds; understep and medial_check act on medial tracing only.
     tracer = Tracer(kind, epsilon=defaults.EPSILON, t_max=float(t_max), max_iterations=defaults.MAX_ITERATIONS,
-                    understep=defaults.UNDERSTEP)
+                    understep=MEDIAL_UNDERSTEP, medial_check=MEDIAL_CHECK, medial_scale=MEDIAL_SCALE)
     rendered = render_source(source, camera, tracer, defaults.CHUNK, desc=f"render {res}x{res} {kind}")
     metadata = render_metadata(source, camera, tracer, shadows=False)
     write_render_exr(exr, rendered.images, metadata)
@@ -194,36 +289,60 @@ def compare_tracers(sphere: dict, medial: dict) -> dict:
     return out
 
 
-def _plot_iterations(path, sphere, medial, comparison):
+def _plot_demo(path, sphere, medial, comparison, exact_slice, learned):
+    """demo.png, 2 x 3 panels: the shaded shape and both iteration maps (one colour scale), then on the slice
+    y = 0 the learned M, the exact M (one colour scale, Φ = 0 of each drawn) and their difference."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
-    vmax = float(max(np.percentile(sphere["trace.iterations"], 99), 1))
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4), constrained_layout=True)
+    fig, axes = plt.subplots(2, 3, figsize=FIGURE_INCHES, constrained_layout=True)
     rgb = np.stack([medial["R"], medial["G"], medial["B"]], axis=-1)
-    axes[0].imshow(np.clip(rgb, 0, 1) ** (1 / 2.2))
-    axes[0].set_title("medial sphere tracing (shaded)")
-    for ax, img, name in ((axes[1], sphere, "sphere"), (axes[2], medial, "medial")):
+    # The EXR's RGB is linear; the background (alpha 0) is shown white.
+    shaded = np.clip(rgb, 0, 1) ** (1 / 2.2)
+    alpha = medial["A"][..., None] if "A" in medial else 1.0
+    axes[0, 0].imshow(shaded * alpha + (1 - alpha))
+    axes[0, 0].set_title("learned torus (medial tracing, shaded)")
+    # One scale for both maps, from the sphere tracer's (larger) counts, so that the colours compare.
+    vmax = float(max(np.percentile(sphere["trace.iterations"], 99), 1))
+    for ax, img, name in ((axes[0, 1], sphere, "sphere"), (axes[0, 2], medial, "medial")):
         im = ax.imshow(img["trace.iterations"], cmap="magma", vmin=0, vmax=vmax)
-        ax.set_title(f"{name} tracing: {comparison[name]['mean_iterations_hit']:.1f} iterations/hit pixel")
-        fig.colorbar(im, ax=ax, shrink=0.8)
-    for ax in axes:
+        ax.set_title(f"{name} tracing: {comparison[name]['mean_iterations_hit']:.2f} iterations/hit px")
+    fig.colorbar(im, ax=axes[0, 1:], shrink=0.85, label="iterations")
+    for ax in axes[0]:
         ax.set_axis_off()
+
+    X, Z = exact_slice["X"], exact_slice["Z"]
+    extent = (X.min(), X.max(), Z.min(), Z.max())
+    m_exact = np.where(np.isfinite(exact_slice["medial"]), exact_slice["medial"], np.nan)
+    for ax, m, sdf, title in ((axes[1, 0], learned["medial"], learned["sdf"], "learned M on y = 0 (line: its Φ = 0)"),
+                              (axes[1, 1], m_exact, exact_slice["sdf"], "exact M (white: unbounded)")):
+        im = ax.imshow(m, extent=extent, cmap="viridis", vmin=0.0, vmax=1.5)
+        ax.contour(X, Z, sdf, levels=[0], colors="w", linewidths=1.0)
+        ax.set_title(title)
+    fig.colorbar(im, ax=axes[1, :2], shrink=0.85, label="M (mesh units)")
+    err = np.abs(learned["medial"] - m_exact)
+    im = axes[1, 2].imshow(np.clip(err, 1e-3, None), extent=extent, cmap="magma", norm=LogNorm(1e-3, 1.0))
+    axes[1, 2].contour(X, Z, exact_slice["sdf"], levels=[0], colors="w", linewidths=1.0)
+    axes[1, 2].set_title("|learned M − exact M|")
+    fig.colorbar(im, ax=axes[1, 2], shrink=0.85)
+    for ax in axes[1]:
+        ax.set_xlabel("x")
+    axes[1, 0].set_ylabel("z")
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=100)
+        fig.savefig(tmp, dpi=FIGURE_DPI)
     plt.close(fig)
 
 
-def exact_fields_slice(args, out: pathlib.Path) -> dict:
+def exact_fields_slice(args, out: pathlib.Path) -> tuple[dict, dict]:
+    """(summary, slice arrays X, Z, sdf, medial): the exact fields on the slice y = 0, checked and written."""
     from tqdm import tqdm
 
     from dmf.geometry.exact import ExactMesh
     from dmf.render.exr import write_exr
 
-    if args.res < 8 or args.res > 2048:
-        raise DmfInputError(f"--res must be within 8..2048, got {args.res}")
     mesh = builtin_torus()
     exact = ExactMesh(mesh)
     # The x-z half-plane slice cuts the tube in two discs: interior, hole and outside are all on it.
@@ -266,14 +385,14 @@ def exact_fields_slice(args, out: pathlib.Path) -> dict:
         metadata={"source": summary["shape"], "slice": "y=0", "note": "medial = -1 where the spoke is unbounded"},
     )
     _plot(out / "slice.png", X, Z, img(sdf), img(medial), img(bdf))
-    print(f"[1/3] dmf demo: exact fields of a {summary['shape']} on a {X.shape[1]}x{X.shape[0]} slice")
+    print(f"[1/4] dmf demo: exact fields of a {summary['shape']} on a {X.shape[1]}x{X.shape[0]} slice")
     print(f"  sdf max error vs closed form      {summary['sdf_max_error_vs_closed_form']:.2e}")
     print(f"  interior M p95 error (M⁻ = r)      {summary['medial_inner_p95_error']:.2e}")
     print(f"  exterior M median error (to axis)  {summary['medial_outer_median_error_steep_spokes']:.2e}")
     print(f"  BDF = SDF inside, BDF >= SDF outside: {summary['bdf_eq_sdf_inside'] and summary['bdf_ge_sdf_outside']}")
     print(f"  times: sdf {t_sdf:.2f}s, medial {t_medial:.2f}s, bdf {t_bdf:.2f}s")
     print(f"  wrote {out / 'slice.exr'}, {out / 'slice.png'}")
-    return summary
+    return summary, {"X": X, "Z": Z, "sdf": img(sdf), "medial": img(medial)}
 
 
 def _plot(path, X, Z, sdf, medial, bdf):

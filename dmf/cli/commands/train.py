@@ -7,6 +7,10 @@ is refused unless --overwrite is given.
 One run at a time per directory: a lock file there names the running pid and host; a second run refuses, and
 the lock of a run that died without removing it is taken over. Ctrl-C or SIGTERM writes a checkpoint at the
 current step and exits 130 or 143; rerunning the same command resumes it.
+
+Once the model is written, a mesh's run fits the MFAO constants of `dmf render/trace --ao mfao` against embree
+AO on the training mesh (seconds) and stores them as MODEL_DIR/ao.json; --no-ao-calibration skips it. A
+scene or a silhouette, a skipped or a failed calibration leaves the model on the default constants.
 """
 from __future__ import annotations
 
@@ -26,6 +30,10 @@ from dmf.source_options import PRESET_NAMES
 
 SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 2**32 would be one run
 LOCK = ".dmf-train.lock"
+# The end-of-training MFAO calibration: ~10 s for the quick preset's net on a 1k-face torus on this 2-core CPU at
+# load 6-8 (the fit 4.8 s of it, mostly its JAX compile); `dmf ao calibrate` refits with 4096 x 256.
+AO_POINTS, AO_RAYS = 2048, 128
+AO_FILE = "ao.json"  # dmf.apps.ambient_occlusion.AO_FILE, written here so that `dmf --help` imports no JAX
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal, as a shell reports it
 
 
@@ -75,6 +83,9 @@ def register(subparsers) -> None:
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds of wall time for the main phase (pools included); then LBFGS, if any")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-ao-calibration", dest="ao_calibration", action="store_false",
+                   help="do not fit the MFAO constants (MODEL_DIR/ao.json) on the mesh after training; the model "
+                        "then uses the defaults (`dmf ao calibrate` fits them later)")
     p.set_defaults(func=run)
 
 
@@ -299,6 +310,42 @@ def _train(args, geometry, config, total: int, run_record: dict, out: pathlib.Pa
         "pool_s": round(result.pool_seconds, 3),
         "final": result.log[-1] if result.log else {},
     }
+    # An ao.json already here was fitted to other params (an --overwrite of an older run): gone before the new
+    # model is, so that neither a skipped nor a failed calibration leaves it beside the new model.
+    stale_ao = out / AO_FILE
+    stale_ao.unlink(missing_ok=True)
     training.save_trained_model(out, result.params, config_dict, result.log, metrics)
     print(f"dmf train: wrote {out}", file=sys.stderr)
+    if getattr(args, "ao_calibration", True):
+        calibrate_ao(out, result.params, geometry, args.seed)
     return 0
+
+
+def calibrate_ao(out: pathlib.Path, params, geometry, seed: int) -> bool:
+    """Fit the MFAO constants of the trained network against embree AO on its training mesh and store them as
+    out/ao.json (atomically). After the model is saved, so an interrupted calibration leaves a whole model.
+
+    Skipped (the model keeps the default constants) without a mesh: a silhouette has no AO, and an analytic
+    scene has no triangles to ray-trace the reference on. A failure is one warning line, never a failed run:
+    the model is already written and usable. Ctrl-C / SIGTERM still interrupt (they are not Exceptions)."""
+    from dmf.geometry import MeshGeometry
+
+    if not isinstance(geometry, MeshGeometry):
+        return False
+    print(f"dmf train: calibrating MFAO against embree AO at {AO_POINTS} surface points ({AO_RAYS} rays each) "
+          f"-> {out / AO_FILE}", file=sys.stderr)
+    try:
+        from dmf.apps import ambient_occlusion as ao
+        from dmf.apps.ao_views import field_medial_numpy
+        from dmf.fields import field_from_network
+
+        medial_at, normal_at = field_medial_numpy(field_from_network(), params)
+        constants, report = ao.calibrate_on_mesh(medial_at, normal_at, geometry.exact, AO_POINTS, AO_RAYS, seed)
+        report["mesh"] = geometry.path
+        ao.save_constants(out, constants, report)
+    except Exception as e:  # noqa: BLE001 - any failure: the model stands, with the defaults
+        reason = (str(e).strip().splitlines() or [""])[0]  # one line, whatever the exception says
+        print(f"dmf train: warning: MFAO calibration failed ({type(e).__name__}: {reason}); {out} uses the default AO "
+              f"constants ('dmf ao calibrate' retries)", file=sys.stderr)
+        return False
+    return True
