@@ -1,12 +1,14 @@
 """Ablation of the `default` training preset: named variants trained for the same wall-time budget.
 
     python -m benchmarks.train_variants VARIANT [VARIANT ...] [--scene bunny_20k] [--budget-s 240]
-                                        [--out runs/variants]
+                                        [--iterations N] [--out runs/variants]
 
 Every variant trains on the same cached pools (built once per scene and pool configuration) and is scored
 by `dmf.model.evaluate.field_metrics` against one cached ground truth (the `dmf eval` points, without the
 chamfer), so that rows differ only by the variant. One JSON row per variant is printed and appended to
 OUT/variants.jsonl. Run variants one after another on an otherwise idle machine: the budget is wall time.
+With --iterations N every variant runs exactly N LBFGS iterations instead (no wall budget): quality per
+iteration, which a loaded machine does not change; combine it with benchmarks.train_step's cost per iteration.
 
 The variants are the ones BUILD_NOTES.md reports; `committed` is the preset as it is in dmf/model/training/config.py.
 """
@@ -65,6 +67,11 @@ VARIANTS = {
     "head_depth_2": _network(head_depth=2),
     "width_192": _network(width=192),
     "fourier_sigma_4": _network(fourier_sigma=4.0),
+    # issue 13's levers
+    "lbfgs_batch_scale_1": _fields(lbfgs_batch_scale=1),
+    "grid_2x16": _network(grid_levels=2, grid_base=16, grid_features=4),
+    "grid_3x16": _network(grid_levels=3, grid_base=16, grid_features=4),
+    "grid_3x16_width64": _network(grid_levels=3, grid_base=16, grid_features=2, width=64),
 }
 
 
@@ -90,6 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("variants", nargs="+", choices=sorted(VARIANTS))
     ap.add_argument("--scene", default="bunny_20k")
     ap.add_argument("--budget-s", type=float, default=240.0)
+    ap.add_argument("--iterations", type=int, default=None,
+                    help="exactly this many LBFGS iterations per variant, no wall budget (load-independent)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/variants")
     args = ap.parse_args(argv)
@@ -103,14 +112,17 @@ def main(argv=None) -> int:
     print(f"machine: {os.cpu_count()} CPUs; load before: {os.getloadavg()}", flush=True)
     for name in args.variants:
         config = VARIANTS[name](training.preset("default"))
+        if args.iterations is not None:
+            config = dc.replace(config, lbfgs_steps=args.iterations, time_budget_s=None)
         pools = training.Pools(**_cached(out / f"pools_{args.scene}_{_pool_key(config)}.npz",
                                          lambda: training.build_pools(geometry, config, args.seed)._asdict()))
         t0 = time.perf_counter()
         result = training.train(geometry, config, seed=args.seed, pools=pools, show_progress=False,
-                             time_budget_s=args.budget_s)
+                             time_budget_s=args.budget_s if args.iterations is None else float("inf"))
         wall = time.perf_counter() - t0
         m = evaluate.field_metrics(result.params, truth)
-        row = {"variant": name, "scene": args.scene, "budget_s": args.budget_s, "iterations": result.steps_done,
+        row = {"variant": name, "scene": args.scene,
+               "budget_s": args.budget_s if args.iterations is None else None, "iterations": result.steps_done,
                "wall_s": round(wall, 1), "load_after": round(os.getloadavg()[0], 2),
                **{k: round(m[k], 5) for k in ("sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner",
                                               "medial_median_outer", "maximality_violation", "orthogonality_rms")}}

@@ -3,6 +3,8 @@ forward-mode and analytic ∇Φ (losses.value_radii_and_input_grad_forward, netw
 loss_terms(input_gradient="forward" | "analytic")) and the exact
 softplus rewrites (network.ACTIVATIONS) give the default's loss value and parameter gradient to float32 tolerance,
 and the defaults are the path they were."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,3 +115,101 @@ def test_squareplus_is_smooth_and_positive():
     y = network.squareplus(z, beta)
     assert bool(jnp.all(y > 0)) and bool(jnp.all(jnp.diff(y) > 0))
     np.testing.assert_allclose(float(network.squareplus(jnp.float32(0.0), beta)), np.log(2.0) / 100.0, rtol=1e-5)
+
+
+# ---- the feature-grid encoding (NetworkConfig.grid_levels) -------------------------------------------------
+
+GRID_CONFIG = network.NetworkConfig(dim=3, fourier_features=4, fourier_sigma=2.0, fourier_amplitude=1.0,
+                                    width=16, depth=2, head_width=8, head_depth=1,
+                                    grid_levels=2, grid_base=4, grid_features=2)
+
+
+@pytest.fixture(scope="module")
+def grid_params():
+    params = network.init(jax.random.PRNGKey(3), GRID_CONFIG)
+    # The grid starts at ±1e-4, too small to matter; scaled up so that these checks test the grid's part.
+    params["grid"] = jax.tree_util.tree_map(lambda a: a * 3e3, params["grid"])
+    return params
+
+
+def test_grid_input_gradient_matches_finite_differences(grid_params):
+    x = jax.random.uniform(jax.random.PRNGKey(4), (32, 3), minval=-0.9, maxval=0.9)
+    _, grad = network.sdf_and_gradient(grid_params, x)
+    h = 1e-3
+    fd = np.stack([(np.asarray(network.sdf(grid_params, x + h * e[None])) - np.asarray(network.sdf(grid_params, x - h * e[None])))
+                   / (2 * h) for e in np.eye(3, dtype=np.float32)], axis=-1)
+    assert np.max(np.abs(fd - np.asarray(grad))) < 2e-3 * max(1.0, float(np.max(np.abs(fd))))
+    assert float(np.max(np.abs(grad))) > 1e-2  # the grid does move Φ here
+
+
+def test_grid_gradient_is_continuous_across_cell_faces(grid_params):
+    """Smoothstep weights: ∇Φ has no jump where a point crosses a cell face (trilinear weights would jump)."""
+    extent, r = GRID_CONFIG.grid_extent, GRID_CONFIG.grid_base
+    face = -extent + 2 * extent / r * 2  # a face of level 0 (and of level 1)
+    x = jnp.array([[face - 1e-5, 0.13, -0.21], [face + 1e-5, 0.13, -0.21]])
+    _, g = network.sdf_and_gradient(grid_params, x)
+    assert float(jnp.max(jnp.abs(g[0] - g[1]))) < 1e-3
+
+
+def test_grid_config_round_trips_through_the_params(grid_params):
+    recovered = network.config_from_params(grid_params)
+    assert recovered == dataclasses.replace(GRID_CONFIG, fourier_sigma=recovered.fourier_sigma)
+    assert "grid_extent" not in network.init(jax.random.PRNGKey(0), CONFIG)["constants"]  # old models unchanged
+
+
+def test_grid_loss_gradient_reaches_the_grid(grid_params):
+    batch = _batch(jax.random.PRNGKey(5))
+    value, grad = _value_and_grad(grid_params, batch)
+    assert np.isfinite(float(value))
+    for level in grad["grid"].values():
+        assert np.all(np.isfinite(np.asarray(level))) and float(jnp.max(jnp.abs(level))) > 0
+
+
+def test_grid_model_saves_loads_and_is_refused_under_another_config(tmp_path, grid_params):
+    from dmf.errors import DmfInputError
+    from dmf.model import model_io
+
+    flat = model_io.flatten_params(jax.tree_util.tree_map(np.asarray, grid_params))
+    checked = model_io.checked_params(flat, GRID_CONFIG, tmp_path / "params.npz")
+    assert set(checked) == set(flat)
+    with pytest.raises(DmfInputError, match="unexpected .*grid/level_0"):
+        model_io.checked_params(flat, CONFIG, tmp_path / "params.npz")
+    with pytest.raises(DmfInputError, match="grid_extent"):
+        model_io.checked_params(flat, dataclasses.replace(GRID_CONFIG, grid_extent=0.5), tmp_path / "params.npz")
+    # A config.json asking for grids of more than 1 GiB is refused before init would allocate them.
+    huge = dataclasses.replace(GRID_CONFIG, grid_levels=6, grid_base=256)
+    model_io.save_model(tmp_path / "model", jax.tree_util.tree_map(np.asarray, grid_params), {"network": huge.as_dict()})
+    with pytest.raises(DmfInputError, match="feature grids would hold"):
+        model_io.load_model(tmp_path / "model")
+
+
+def test_lbfgs_objective_executions_per_iteration_are_pinned():
+    """The training LBFGS (solvers.make_lbfgs with TrainConfig's line-search defaults) runs the objective
+    2.5–3.5 times per iteration on this problem (3.03 measured, zoom from an increased step); counted inside the
+    compiled update by a callback, and equal to jaxopt's own count. A change that makes the line search
+    costlier (or silently skips it) fails here. benchmarks.train_step measures the same on a real scene."""
+    from dmf.model.training import TrainConfig, solvers
+
+    params = network.init(jax.random.PRNGKey(0), CONFIG)
+    trainable, constants = solvers.split_constants(params)
+    batch = _batch(jax.random.PRNGKey(1), 64)
+    calls = []
+
+    def fun(t, key, progress):
+        jax.debug.callback(lambda: calls.append(1))
+        return losses.total_loss({**t, "constants": constants}, batch, WEIGHTS, progress)
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    solver = solvers.make_lbfgs(fun, defaults["lbfgs_linesearch"], defaults["lbfgs_linesearch_init"])
+    state = jax.jit(lambda t: solver.init_state(t, None, 0.0))(trainable)
+    update = jax.jit(lambda t, s: solver.update(t, s, None, 0.0))
+    calls.clear()
+    iterations = 30
+    for _ in range(iterations):
+        trainable, state = update(trainable, state)
+    jax.block_until_ready(trainable)
+    jax.effects_barrier()
+    per_iteration = len(calls) / iterations
+    assert 2.5 <= per_iteration <= 3.5
+    assert abs(int(state.num_grad_eval) - (len(calls) + 1)) <= 1  # + the init's evaluation
+    assert float(state.value) < float(losses.total_loss(params, batch, WEIGHTS, 0.0)[0])

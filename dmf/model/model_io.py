@@ -30,7 +30,12 @@ CONFIG = "config.json"
 MAX_LAYERS = 64
 MAX_WIDTH = 1 << 16
 # The network divides by these (softplus β, the smooth max's k) or takes a logit against the cap.
-POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness")
+POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness", "grid_extent")
+# A grid's finest level has (grid_base·2^(levels−1) + 1)^d vertices: these bounds keep a hostile config.json
+# from asking init for more memory than a machine has before the params are even compared.
+MAX_GRID_LEVELS = 6
+MAX_GRID_BASE = 256
+MAX_GRID_VALUES = 1 << 28  # 1 GiB of float32
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -140,7 +145,8 @@ def checked_params(flat: dict, net: network.NetworkConfig, path) -> dict[str, np
             raise DmfInputError(f"{path}: {name} holds NaN or inf")
         out[name] = value
     # The constants are what the network computes with; a config.json that disagrees describes another model.
-    for field in ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness"):
+    for field in ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness") + \
+            (("grid_extent",) if net.grid_levels > 0 else ()):
         stored, described = float(out[f"constants/{field}"]), float(np.float32(getattr(net, field)))
         if not math.isclose(stored, described, rel_tol=1e-6, abs_tol=0.0):
             raise DmfInputError(f"{path}: constants/{field} is {stored:g} but {CONFIG} says {described:g}")
@@ -188,8 +194,9 @@ def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkC
     for field in dataclasses.fields(net):
         value = getattr(net, field.name)
         if field.type in ("int", int):
-            lowest = 0 if field.name == "fourier_features" else 1
-            highest = MAX_LAYERS if field.name in ("depth", "head_depth") else MAX_WIDTH
+            lowest = 0 if field.name in ("fourier_features", "grid_levels") else 1
+            highest = {"depth": MAX_LAYERS, "head_depth": MAX_LAYERS, "grid_levels": MAX_GRID_LEVELS,
+                       "grid_base": MAX_GRID_BASE}.get(field.name, MAX_WIDTH)
             if type(value) is not int or not lowest <= value <= highest:
                 raise DmfInputError(f"{where}.{field.name} must be an integer in [{lowest}, {highest}], got {value!r}")
         elif type(value) not in (int, float) or not abs(value) <= FLOAT32_MAX:
@@ -199,6 +206,9 @@ def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkC
             raise DmfInputError(f"{where}.{field.name} must be > 0, got {value!r}")
     if net.dim not in (2, 3):
         raise DmfInputError(f"{where}.dim must be 2 or 3, got {net.dim}")
+    grid_values = sum((net.grid_base * 2**level + 1) ** net.dim for level in range(net.grid_levels)) * net.grid_features
+    if grid_values > MAX_GRID_VALUES:
+        raise DmfInputError(f"{where}: the feature grids would hold {grid_values} values (at most {MAX_GRID_VALUES})")
     return net
 
 

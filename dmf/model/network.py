@@ -23,6 +23,7 @@ trained model is usable from its params alone.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -48,6 +49,13 @@ class NetworkConfig:
     softplus_beta: float = 100.0
     exterior_cap: float = 3.0  # M⁺ ≤ |Φ| + cap, normalised units
     medial_sharpness: float = 200.0  # k of the smooth max(h, |Φ|)
+    # Optional dense multiresolution feature grids in front of the MLP (issue 13's encoding lever; 0: none):
+    # level l has grid_base·2^l cells per axis over [−grid_extent, grid_extent]^d and grid_features features
+    # per vertex, read by C¹ (smoothstep) interpolation so that ∇Φ stays continuous across cells.
+    grid_levels: int = 0
+    grid_base: int = 16
+    grid_features: int = 4
+    grid_extent: float = 0.75
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -100,6 +108,10 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
             * jax.random.normal(k_fourier, (d, config.fourier_features), jnp.float32)
         }
         in_dim = d + 2 * config.fourier_features
+    if config.grid_levels > 0:
+        k_fourier, k_grid = jax.random.split(k_fourier)
+        params["grid"] = grid_init(k_grid, config)
+        in_dim += config.grid_levels * config.grid_features
     he = lambda fi, fo: (2.0 / fi) ** 0.5
     params["backbone"] = _mlp_init(k_backbone, [in_dim] + [config.width] * config.depth, he)
     outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1}
@@ -124,7 +136,50 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
         "fourier_amplitude": jnp.asarray(config.fourier_amplitude, jnp.float32),
         "medial_sharpness": jnp.asarray(config.medial_sharpness, jnp.float32),
     }
+    if config.grid_levels > 0:  # only with a grid, so that models without one keep their exact param set
+        params["constants"]["grid_extent"] = jnp.asarray(config.grid_extent, jnp.float32)
     return params
+
+
+GRID_INIT_SCALE = 1e-4  # uniform(−s, s): the grid starts as (almost) nothing, the MLP's Fourier path leads
+
+
+def grid_init(key: jax.Array, config: NetworkConfig) -> dict[str, jax.Array]:
+    """{"level_l": (R_l + 1,)·d + (F,)} with R_l = grid_base·2^l vertices' features."""
+    keys = jax.random.split(key, config.grid_levels)
+    out = {}
+    for level in range(config.grid_levels):
+        r = config.grid_base * 2**level
+        shape = (r + 1,) * config.dim + (config.grid_features,)
+        out[f"level_{level}"] = jax.random.uniform(keys[level], shape, jnp.float32, -GRID_INIT_SCALE, GRID_INIT_SCALE)
+    return out
+
+
+def _smoothstep(t: jax.Array) -> jax.Array:
+    return t * t * (3.0 - 2.0 * t)
+
+
+def grid_encode(grid: dict[str, jax.Array], x: jax.Array, extent: jax.Array) -> jax.Array:
+    """The grids' features at x (..., d): (..., levels·F), each level interpolated between its cell's 2^d
+    vertices with smoothstep weights (C¹ in x, so the losses' ∇Φ and its parameter gradient are continuous;
+    trilinear weights would make ∇Φ jump at every cell face). Points outside the extent read the boundary."""
+    d = x.shape[-1]
+    feats = []
+    for level in range(len(grid)):
+        table = grid[f"level_{level}"]
+        r = table.shape[0] - 1
+        u = (jnp.clip(x, -extent, extent) + extent) * (r / (2.0 * extent))
+        i0 = jnp.clip(jnp.floor(u), 0, r - 1)
+        w = _smoothstep(u - i0)
+        i0 = i0.astype(jnp.int32)
+        acc = 0.0
+        for corner in range(2**d):
+            bits = [(corner >> k) & 1 for k in range(d)]
+            weight = functools.reduce(jnp.multiply, [w[..., k] if b else 1.0 - w[..., k] for k, b in enumerate(bits)])
+            value = table[tuple(i0[..., k] + b for k, b in enumerate(bits))]
+            acc = acc + weight[..., None] * value
+        feats.append(acc)
+    return jnp.concatenate(feats, axis=-1)
 
 
 def config_from_params(params: Params) -> NetworkConfig:
@@ -147,7 +202,17 @@ def config_from_params(params: Params) -> NetworkConfig:
         exterior_cap=float(c["exterior_cap"]),
         fourier_amplitude=float(c["fourier_amplitude"]),
         medial_sharpness=float(c["medial_sharpness"]),
+        **_grid_config_from_params(params, dim),
     )
+
+
+def _grid_config_from_params(params: Params, dim: int) -> dict[str, Any]:
+    grid = params.get("grid")
+    if not grid:
+        return {}
+    first = grid["level_0"]
+    return {"grid_levels": len(grid), "grid_base": int(first.shape[0]) - 1, "grid_features": int(first.shape[-1]),
+            "grid_extent": float(params["constants"]["grid_extent"])}
 
 
 def _softplus_beta(z: jax.Array, beta: jax.Array) -> jax.Array:
@@ -223,6 +288,15 @@ def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bo
 
 
 def encode(params: Params, x: jax.Array) -> jax.Array:
+    """[x, Fourier features, grid features]: the backbone's input (the parts the config enables)."""
+    parts = [_fourier_encode(params, x)]
+    if params.get("grid"):
+        extent = jax.lax.stop_gradient(params["constants"]["grid_extent"])
+        parts.append(grid_encode(params["grid"], x, extent))
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=-1)
+
+
+def _fourier_encode(params: Params, x: jax.Array) -> jax.Array:
     fourier = params.get("fourier")
     if fourier is None:
         return x
@@ -302,7 +376,9 @@ def _mlp_with_jacobian(layers, h, jac, beta, final_linear: bool, activation: str
 
 
 def encode_with_jacobian(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """encode(params, x) and its Jacobian (..., d, encoded width), in closed form."""
+    """encode(params, x) and its Jacobian (..., d, encoded width), in closed form (no feature grid)."""
+    if params.get("grid"):
+        raise ValueError("the analytic input gradient does not support the feature-grid encoding")
     d = x.shape[-1]
     eye = jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), x.shape[:-1] + (d, d))
     fourier = params.get("fourier")
@@ -396,3 +472,30 @@ def medial_center(params: Params, x: jax.Array) -> jax.Array:
 def param_count(params: Params) -> int:
     trainable = {k: v for k, v in params.items() if k != "constants"}
     return int(sum(a.size for a in jax.tree_util.tree_leaves(trainable)))
+
+
+# ---- the medial tracer's step, split by side (issue 13 item 6) ------------------------------------------
+
+def apply_medial_outside(params: Params, x: jax.Array):
+    """(Φ, g, M⁺, features) without the M⁻ head: a medial tracing step reads M⁻ only on a ray that started
+    inside, so the tracer evaluates it (`medial_inner_from_features`) only when some lane needs it. The
+    operations are those of `apply` (softplus activation), so the values are the same."""
+    consts = jax.lax.stop_gradient(params["constants"])
+    beta = consts["softplus_beta"]
+    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
+    heads = params["heads"]
+    sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
+    grad = _mlp(heads["grad"], h, beta, final_linear=True)
+    radius_outer = consts["exterior_cap"] * jax.nn.sigmoid(_mlp(heads["medial_outer"], h, beta, final_linear=True)[..., 0])
+    abs_sdf = jnp.abs(sdf)
+    k = consts["medial_sharpness"]
+    return sdf, grad, abs_sdf + jax.nn.softplus(k * (radius_outer - abs_sdf)) / k, h
+
+
+def medial_inner_from_features(params: Params, h: jax.Array, sdf: jax.Array) -> jax.Array:
+    """M⁻ from `apply_medial_outside`'s backbone features and Φ, as `apply` computes it."""
+    consts = jax.lax.stop_gradient(params["constants"])
+    radius_inner = jax.nn.softplus(_mlp(params["heads"]["medial_inner"], h, consts["softplus_beta"], final_linear=True)[..., 0])
+    abs_sdf = jnp.abs(sdf)
+    k = consts["medial_sharpness"]
+    return abs_sdf + jax.nn.softplus(k * (radius_inner - abs_sdf)) / k
