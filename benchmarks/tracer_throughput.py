@@ -2,6 +2,12 @@
 
     python -m benchmarks.tracer_throughput [--res 512] [--repeats 3] [--model DIR] [--skip-network]
                                            [--grids 64] [--grid-mesh bunny_20k.ply] [--out results.json]
+    python -m benchmarks.tracer_throughput --skip-network --grids --res 256 --compare 3   # issue 13 item 6
+
+Compare section (--compare ROUNDS, issue 13 item 6): render rays/s of sphere and medial tracing on the fast path
+(the default) and the previous one (Tracer(fast=False): all four heads every medial step, two Φ-gradients on
+every ray at the end), the fixed 100-step Φ-only baseline and a faithful copy of the release's tracer (all heads
+plus the autodiff input gradient every step, 100 fixed steps, ×0.95), timed alternately in one process.
 
 Network section (docs/algorithms.md §2, issue 4 item 8):
 - the network has `dmf.model.training.preset("default")`'s architecture. Without --model its backbone is the random
@@ -41,7 +47,7 @@ from dmf.model import network, training
 from dmf.model.model_io import load_model
 from dmf.render import render, render_rays
 from dmf.render.camera import camera_rays, orbit
-from dmf.render.tracers import Tracer, march_queue
+from dmf.render.tracers import Tracer, march_queue, medial_step
 
 
 def _compiled(fn, *args):
@@ -156,6 +162,105 @@ def fixed_step_baseline(field, params, origins, directions, steps: int, chunk: i
     n = origins.shape[0]
     k = n // chunk
     return jax.lax.map(chunk_fn, (origins.reshape(k, chunk, 3), directions.reshape(k, chunk, 3))).reshape(n)
+
+
+def release_baseline(params, origins, directions, steps: int = 100, chunk: int = 4096):
+    """A faithful copy of the DMF release's medial tracer (`rendering.py`, `trace_rays`; /work/shared/reference
+    PEERS.md): `steps` fixed steps for every ray, no early exit; each step evaluates all four heads plus the
+    autodiff input gradient (`with_sdf_grad`), centres the medial sphere with the gradient head, and multiplies
+    the step by 0.95; a ray is converged (frozen) at |Φ| < 1e-4 or t > 4. Under one jax.jit (the release's loop
+    is eager Python, 2.5× slower again). The autodiff gradient is carried as the normal, so XLA keeps it."""
+    cap = 10.0 * 4.0
+
+    def chunk_fn(od):
+        o, d = od
+
+        def body(_, carry):
+            t, _normal = carry
+            x = o + t[:, None] * d
+            out, vjp = jax.vjp(lambda p: network.apply(params, p), x)
+            (grad,) = vjp(network.NetworkOutput(jnp.ones_like(out.sdf), jnp.zeros_like(out.grad),
+                                                jnp.zeros_like(out.sdf), jnp.zeros_like(out.sdf)))
+            phi = out.sdf
+            converged = (jnp.abs(phi) < 1e-4) | (t > 4.0)
+            forward = medial_step(phi, out.grad, network.signed_medial(out), d, cap)
+            step = jnp.where(phi > 0, forward, phi) * 0.95
+            return jnp.where(converged, t, t + step), grad
+
+        return jax.lax.fori_loop(0, steps, body, (jnp.zeros(o.shape[0], jnp.float32), jnp.zeros_like(o)))
+
+    n = origins.shape[0]
+    k = n // chunk
+    t, normal = jax.lax.map(chunk_fn, (origins.reshape(k, chunk, 3), directions.reshape(k, chunk, 3)))
+    return t.reshape(n), normal.reshape(n, 3)
+
+
+def compare_section(args, rounds: int):
+    """Issue 13 item 6: rays/s of the full per-ray render (march, Newton step, normals, shading) for sphere and
+    medial tracing, fast path (Tracer(fast=True), the default) and the previous path (fast=False), with the
+    fixed 100-step Φ-only baseline and the release-faithful baseline, timed alternately round after round in
+    one process; medians of the per-round rays/s. The fixed-step baselines do the same work for every ray,
+    so they are timed on the first --baseline-rays rays of the view (a multiple of their 4096-ray chunk)."""
+    if args.model:
+        params, _ = load_model(args.model)
+        source = f"trained model {args.model}"
+    else:
+        params, info = fitted_default_network()
+        source = info["source"]
+    field = field_from_network()
+    origins, directions = camera_rays(orbit(30.0, 20.0, 1.6, fov_degrees=40.0, width=args.res))
+    n = int(origins.shape[0])
+    nb = int(min(args.baseline_rays, n))
+    ob, db = origins[:nb], directions[:nb]
+    fns, rays, iters = {}, {}, {}
+    for kind in ("sphere", "medial"):
+        for fast in (True, False):
+            tr = Tracer(kind, epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=args.lanes, fast=fast)
+            name = f"{kind}{'' if fast else ' (before)'}"
+            fns[name] = (_compiled(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk),
+                                   params, origins, directions)[0], (params, origins, directions))
+            rays[name] = n
+    fns["fixed 100 steps, Φ only"] = (_compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, 4096),
+                                                params, ob, db)[0], (params, ob, db))
+    fns["release (all heads + ∇Φ, 100 steps)"] = (_compiled(release_baseline, params, ob, db)[0], (params, ob, db))
+    rays["fixed 100 steps, Φ only"] = rays["release (all heads + ∇Φ, 100 steps)"] = nb
+    load_start = os.getloadavg()
+    times = {k: [] for k in fns}
+    outputs = {}
+    for _ in range(rounds):
+        for k, (f, a) in fns.items():
+            t, outputs[k] = _timed(lambda: f(*a), 1)
+            times[k].append(t)
+    load_end = os.getloadavg()
+    per_round = {k: [rays[k] / t for t in v] for k, v in times.items()}
+    rate = {k: float(np.median(v)) for k, v in per_round.items()}
+    ratio = lambda a, b: float(np.median([x / y for x, y in zip(per_round[a], per_round[b])]))  # noqa: E731
+    for k in ("sphere", "medial", "sphere (before)", "medial (before)"):
+        o = outputs[k]
+        iters[k] = {"iterations_mean": float(np.asarray(o.iterations).mean()),
+                    "hit_fraction": float(np.asarray(o.hit).mean())}
+    same = all(np.array_equal(np.asarray(outputs[k].iterations), np.asarray(outputs[f"{k} (before)"].iterations))
+               and np.array_equal(np.asarray(outputs[k].hit), np.asarray(outputs[f"{k} (before)"].hit))
+               for k in ("sphere", "medial"))
+    out = {"source": source, "res": args.res, "rays": n, "baseline_rays": nb, "rounds": rounds, "lanes": args.lanes,
+           "chunk": args.chunk, "load_start": load_start, "load_end": load_end, "times_s": times,
+           "rays_per_s": rate, "tracing": iters, "same_hits_and_iterations_as_before": bool(same),
+           "medial_over_sphere": ratio("medial", "sphere"),
+           "medial_over_sphere_before": ratio("medial (before)", "sphere (before)"),
+           "medial_now_over_before": ratio("medial", "medial (before)"),
+           "sphere_now_over_before": ratio("sphere", "sphere (before)")}
+    lines = [f"rays/s at {args.res}², medians of {rounds} interleaved rounds (load {load_start[0]:.2f} → "
+             f"{load_end[0]:.2f}; {source}):",
+             f"  {'':38s} {'rays/s':>9s}  iterations  hit"]
+    for k, r in rate.items():
+        it = iters.get(k)
+        extra = f"  {it['iterations_mean']:10.2f}  {it['hit_fraction']:.3f}" if it else f"  (first {nb} rays)"
+        lines.append(f"  {k:38s} {r:9.0f}{extra}")
+    lines += [f"  medial/sphere now x{out['medial_over_sphere']:.2f}, before x{out['medial_over_sphere_before']:.2f}",
+              f"  medial now/before x{out['medial_now_over_before']:.2f}; sphere now/before x{out['sphere_now_over_before']:.2f}",
+              f"  same hits and iterations as before: {same}"]
+    print("\n".join(lines), file=sys.stderr)
+    return out
 
 
 def interleaved_ratio(args, rounds: int):
@@ -316,12 +421,18 @@ def main(argv=None):
     p.add_argument("--subdivisions", type=int, default=2)
     p.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
                    help="also time sphere/medial against the baseline alternately for ROUNDS rounds")
+    p.add_argument("--compare", type=int, default=0, metavar="ROUNDS",
+                   help="issue 13 item 6: fast vs previous sphere/medial render and both baselines, ROUNDS rounds")
+    p.add_argument("--baseline-rays", type=int, default=16384,
+                   help="--compare: rays of the view that the fixed-step baselines trace (a multiple of 4096)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     results = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "jax": jax.__version__,
                "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()}
     if not args.skip_network:
         results["network"] = network_section(args, args.repeats)
+    if args.compare:
+        results["compare"] = compare_section(args, args.compare)
     if args.interleave:
         results["interleaved"] = interleaved_ratio(args, args.interleave)
     if args.grids:

@@ -209,6 +209,13 @@ def test_hard_shadows_of_a_sphere_on_a_plane():
     shading = np.asarray(im.shading)
     np.testing.assert_allclose(shading[clear & (r < 0.3)], 0.2, atol=1e-5)  # ambient only
     assert (np.asarray(im.shadow_iterations)[clear] > 0).all()
+    for lanes in (4096, 0):  # shadow rays skip the final step now (trace_hits); the same shadows as before
+        tr = Tracer("sphere", t_max=8.0, max_iterations=300, lanes=lanes)
+        fast = render(field, None, cam, tr, light=light, shadows=True)
+        slow = render(field, None, cam, tr.replace(fast=False), light=light, shadows=True)
+        for k in ("hit", "iterations", "shadow", "shadow_iterations"):
+            np.testing.assert_array_equal(np.asarray(getattr(fast, k)), np.asarray(getattr(slow, k)))
+        np.testing.assert_allclose(np.asarray(fast.shading), np.asarray(slow.shading), atol=1e-5)
 
 
 # ---- the dmf render command ----------------------------------------------------------------------------
@@ -248,3 +255,19 @@ def test_render_command_errors_exit_2_and_write_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("dmf: error:") == 3 and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_render_gradient_of_the_fast_path_equals_the_previous_path(tiny_params):
+    """The hits-only final step (issue 13 item 6) gives the previous path's values and parameter gradients."""
+    field = _tiny_network_field()
+    cam = orbit(20.0, 10.0, 1.8, width=10)
+
+    def scalar(params, fast):
+        im = render(field, params, cam, Tracer("sphere", epsilon=1e-6, max_iterations=200, fast=fast), chunk_size=64)
+        return jnp.sum(jnp.where(im.hit, im.depth, 0.0)) + jnp.sum(im.shading) + jnp.sum(im.normal[..., 0])
+
+    (v_fast, g_fast), (v_slow, g_slow) = (jax.jit(jax.value_and_grad(scalar), static_argnums=1)(tiny_params, f)
+                                          for f in (True, False))
+    np.testing.assert_allclose(float(v_fast), float(v_slow), rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_slow)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)

@@ -508,3 +508,96 @@ def test_trace_command_rejects_bad_rays(tmp_path, capsys):
                      "--out", str(tmp_path / "o.npz")]) == 2
     assert not (tmp_path / "o.npz").exists()
     assert "Traceback" not in capsys.readouterr().err
+
+
+# ---- the fast path (issue 13 item 6) equals the previous one --------------------------------------------
+
+def _assert_same_trace(fast, slow):
+    np.testing.assert_array_equal(np.asarray(fast.hit), np.asarray(slow.hit))
+    np.testing.assert_array_equal(np.asarray(fast.iterations), np.asarray(slow.iterations))
+    h = np.asarray(slow.hit)
+    np.testing.assert_array_equal(np.isinf(np.asarray(fast.t)), ~h)
+    np.testing.assert_allclose(np.asarray(fast.t)[h], np.asarray(slow.t)[h], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(fast.normal), np.asarray(slow.normal), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fast.position), np.asarray(slow.position), atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def random_tiny_network():
+    """A random (untrained) dmf.model.network, its Φ output scaled up to ±0.4 over the box: a wiggly field on
+    which rays hit, miss and run out of iterations."""
+    from dmf.model import network
+
+    config = network.NetworkConfig(fourier_features=8, fourier_sigma=1.0, width=32, depth=2, head_width=16,
+                                   head_depth=1, softplus_beta=20.0)
+    params = network.init(jax.random.PRNGKey(3), config)
+    heads = dict(params["heads"])
+    heads["sdf"] = dict(heads["sdf"], layer_1={k: 20.0 * v for k, v in heads["sdf"]["layer_1"].items()})
+    return dict(params, heads=heads)
+
+
+def test_network_medial_split_equals_apply(random_tiny_network):
+    from dmf.model import network
+
+    x = jax.random.uniform(jax.random.PRNGKey(0), (500, 3), minval=-1.0, maxval=1.0)
+    out = network.apply(random_tiny_network, x)
+    phi, g, m_out, features = network.apply_medial_outside(random_tiny_network, x)
+    m_in = network.medial_inner_from_features(random_tiny_network, features, phi)
+    for a, b in ((phi, out.sdf), (g, out.grad), (m_out, out.medial_outer), (m_in, out.medial_inner)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("medial"), Tracer("medial", medial_check=1.0)],
+                         ids=["sphere", "medial", "medial_check"])
+def test_fast_path_equals_previous_path_on_a_random_network(tracer, random_tiny_network):
+    """Rays from random points in a box (about half start inside, so the lane pool evaluates M⁻ on some
+    steps and not on others), through the lane pool and the chunked final step (groups of 128 rays, the
+    last part-filled), against Tracer(fast=False): same hits and iterations, depths within 1e-5."""
+    from dmf.fields import field_from_network
+    from dmf.render.tracers import trace_chunked
+
+    field = field_from_network()
+    k1, k2 = jax.random.split(jax.random.PRNGKey(5))
+    o = jax.random.uniform(k1, (1000, 3), minval=-1.0, maxval=1.0)
+    d = jax.random.normal(k2, (1000, 3))
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    tr = tracer.replace(epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=256)
+    fast = trace_chunked(field, random_tiny_network, o, d, tr, chunk_size=128)
+    slow = trace_chunked(field, random_tiny_network, o, d, tr.replace(fast=False), chunk_size=128)
+    h = np.asarray(slow.hit)
+    assert 0.2 < h.mean() < 0.98
+    inside = np.asarray(field.sdf(random_tiny_network, o)) < 0
+    assert 0.1 < inside.mean() < 0.9
+    _assert_same_trace(fast, slow)
+    unchunked = trace(field, random_tiny_network, o, d, tr)
+    _assert_same_trace(unchunked, slow)
+
+
+def test_fast_medial_path_equals_previous_path_on_camera_rays(tiny_sphere_network):
+    """Camera rays all start outside: the lane pool never evaluates the M⁻ head, and nothing changes."""
+    from dmf.fields import field_from_network
+    from dmf.render.camera import camera_rays, orbit
+    from dmf.render.tracers import trace_chunked
+
+    field = field_from_network()
+    o, d = camera_rays(orbit(30.0, 15.0, 1.6, width=32))
+    tr = Tracer("medial", epsilon=1e-5, max_iterations=300, lanes=512)
+    fast = trace_chunked(field, tiny_sphere_network, o, d, tr)
+    slow = trace_chunked(field, tiny_sphere_network, o, d, tr.replace(fast=False))
+    assert 0.1 < np.asarray(slow.hit).mean() < 0.9
+    _assert_same_trace(fast, slow)
+
+
+@pytest.mark.parametrize("kind", TRACERS)
+def test_fast_path_equals_previous_path_on_a_scene(kind, key):
+    from dmf.render.tracers import trace_chunked
+
+    scene = scenes.get_scene("torus")
+    field = field_from_scene(scene)
+    o, d = random_rays(key, 700, scene.bounds, inside_fraction=0.1)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    for lanes in (300, 0):
+        tr = Tracer(kind, epsilon=1e-5, t_max=10.0, max_iterations=300, lanes=lanes)
+        fast = trace_chunked(field, None, o, d, tr, chunk_size=256)
+        slow = trace_chunked(field, None, o, d, tr.replace(fast=False), chunk_size=256)
+        _assert_same_trace(fast, slow)

@@ -10,7 +10,10 @@ what they need per step:
 - ``medial(params, x) -> (Φ, g, M)``                             medial tracing; g is a direction whose
   normalisation points along ∇Φ (a gradient head or the autodiff gradient), M ≥ 0 may be inf
 - ``bdf(params, x) -> b``                                        backface tracing
-- ``normal(params, x)``                                          autodiff of ``sdf``, once per ray at the end
+- ``normal(params, x)``                                          autodiff of ``sdf``, once per hit at the end
+- ``medial_outside(params, x) -> (Φ, g, M⁺, features)`` and      optional, together: the medial step split by
+  ``medial_inside(params, features, Φ) -> M⁻``                   side, so that the lane pool evaluates M⁻ only
+  when a lane needs it (a ray that started inside and is inside); their values must equal ``medial``'s
 
 All functions must be pointwise (each output depends only on its own input point), which is what makes
 ``normal`` a gradient of a sum.
@@ -37,6 +40,8 @@ class Field:
     sdf: Callable[[Params, jax.Array], jax.Array]
     medial: Optional[Callable[[Params, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]] = None
     bdf: Optional[Callable[[Params, jax.Array], jax.Array]] = None
+    medial_outside: Optional[Callable[[Params, jax.Array], tuple]] = None
+    medial_inside: Optional[Callable[[Params, Any, jax.Array], jax.Array]] = None
 
     def sdf_and_grad(self, params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         value, vjp = jax.vjp(lambda p: self.sdf(params, p), x)
@@ -106,7 +111,10 @@ def _network_medial(params, x):
     return out.sdf, out.grad, network.signed_medial(out)
 
 
-NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial)
+NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial,
+                      # The lane pool's medial step: Φ, g and M⁺ first, M⁻ only when some lane needs it
+                      # (camera rays start outside, so it never does): 3 of the 4 heads per step.
+                      medial_outside=network.apply_medial_outside, medial_inside=network.medial_inner_from_features)
 
 
 def field_from_network() -> Field:

@@ -4,7 +4,9 @@
     jax.jit(render)(field, params, camera, Tracer("backface"))     # Field and Tracer are static pytrees
     jax.grad(lambda p: render(field, p, camera).shading.sum())(params)
 
-Rays are traced in chunks with ``lax.map`` so memory is bounded by the chunk, not by the image.
+Memory is bounded by the lane pool and the chunk, not by the image: rays march through the tracer's lane
+pool, and the final step (Newton step and normal, hits only) runs over groups of at most ``chunk_size`` rays
+with ``lax.map``. Shadow rays skip the final step (`trace_hits`): only whether they hit is used.
 `trace_in_chunks` instead loops over jitted fixed-size chunk calls of `render_rays` on the host, so that a
 progress bar can show the work and compile and run times can be measured apart (the CLI's path).
 """
@@ -21,7 +23,7 @@ from tqdm import tqdm
 
 from dmf.fields import Field, unit
 from dmf.render.camera import Camera, camera_rays
-from dmf.render.tracers import Tracer, as_tracer, trace_chunked
+from dmf.render.tracers import Tracer, as_tracer, trace_chunked, trace_hits
 
 AMBIENT = 0.2
 ALBEDO = (0.82, 0.8, 0.78)
@@ -83,10 +85,14 @@ def render_rays(field: Field, params: Any, origins: jax.Array, directions: jax.A
         offset = 8.0 * tr.epsilon
         start = jax.lax.stop_gradient(res.position + res.normal * offset)
         dirs = jnp.broadcast_to(light, start.shape)
-        sres = trace_chunked(field, params, start, dirs, tr.replace(refine=False), chunk_size=chunk_size)
-        shadow = res.hit & sres.hit
+        if tr.fast:
+            s_hit, s_iterations = trace_hits(field, params, start, dirs, tr, chunk_size=chunk_size)
+        else:
+            sres = trace_chunked(field, params, start, dirs, tr.replace(refine=False), chunk_size=chunk_size)
+            s_hit, s_iterations = sres.hit, sres.iterations
+        shadow = res.hit & s_hit
         lit = ~shadow
-        shadow_iterations = jnp.where(res.hit, sres.iterations, 0)
+        shadow_iterations = jnp.where(res.hit, s_iterations, 0)
     return RayOutputs(depth=res.t, position=res.position, normal=res.normal, hit=res.hit, iterations=res.iterations,
                       shading=shade(res.normal, res.hit, light, lit), shadow=shadow,
                       shadow_iterations=shadow_iterations)

@@ -6,7 +6,14 @@ the last ray of the batch finishes, finished rays frozen but still evaluated), a
 (`march_queue`): a fixed number of lanes, each taking the next ray from a queue as soon as its ray finishes,
 so the evaluations are the sum of the rays' iterations plus one pool's tail. One iteration is one field
 evaluation; a rejected relaxed/enhanced step costs its evaluation. The final Newton step and normal (one
-SDF value-and-gradient and one SDF gradient per ray) are not counted.
+SDF value-and-gradient and one SDF gradient per hit; misses need none) are not counted.
+
+Cost (issue 13 item 6; ``Tracer(fast=False)`` keeps the previous path for comparison, with identical hits,
+iterations and, to float rounding, depths and normals). A medial step in the lane pool evaluates only the
+heads it reads where the field offers the split (`Field.medial_outside` / `medial_inside`, the network
+does): Φ, the gradient head and M⁺ for every lane, M⁻ only on an iteration where some active lane is inside
+on a ray that started inside. The final step orders the rays hits first and runs the gradients over
+groups of rays behind a ``lax.cond`` (see `_finish`), so misses cost nothing there.
 
 Sign convention. The first evaluation, at the origin, fixes the side s = ±1 the ray starts on; every
 tracer then steps by s·f, so a ray that starts inside traces the complement and finds its exit point,
@@ -69,6 +76,9 @@ class Tracer:
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
     lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
+    # False: the previous (issue 13 item 6) path, kept for benchmarks and equality tests: every medial step
+    # evaluates all four heads, and the final step evaluates two Φ-gradients on every ray, misses included.
+    fast: bool = True
 
     def __post_init__(self):
         if self.kind not in TRACERS:
@@ -200,34 +210,61 @@ def medial_step(phi, g, m, d, cap, scale=1.0):
     return jnp.maximum(exit_far, abs_phi)
 
 
-def _medial_body(field: Field, tr: Tracer):
-    cap = 10.0 * tr.t_max if tr.medial_cap is None else float(tr.medial_cap)
-    big = 4.0 * tr.t_max
+def _medial_constants(tr: Tracer):
+    return (10.0 * tr.t_max if tr.medial_cap is None else float(tr.medial_cap)), 4.0 * tr.t_max
 
+
+def _medial_update(tr: Tracer, d, state, phi, g, m):
+    """One medial step from the field's (Φ, g, M) at the ray's current point."""
+    cap, big = _medial_constants(tr)
+    # t_prev, r_prev: where the last step started and its |Φ| there.
+    t, i, hit, s, t_prev, r_prev = state
+    phi = _finite(phi, big)
+    s = _side(i, phi, s)
+    hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
+    forward = medial_step(phi, g, m, d, cap, tr.medial_scale)
+    step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
+    # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
+    # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
+    # part the first sphere wrongly contained: then go back and retry a shorter step. Both
+    # spheres come from evaluations already made, so the check costs none unless it rejects.
+    if tr.medial_check > 0:
+        backward = medial_step(phi, g, m, -d, cap, tr.medial_scale)
+        taken = t - t_prev
+        reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
+        retry = t_prev + jnp.maximum(r_prev * tr.understep, tr.medial_retry * taken)
+    else:
+        reject, retry = jnp.bool_(False), t
+    t_new = jnp.where(hit, t, jnp.where(reject, retry, t + step))
+    return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)))
+
+
+def _medial_body(field: Field, tr: Tracer):
     def body(params, o, d, state):
-        # t_prev, r_prev: where the last step started and its |Φ| there.
-        t, i, hit, s, t_prev, r_prev = state
-        phi, g, m = field.medial(params, o + t * d)
-        phi = _finite(phi, big)
-        s = _side(i, phi, s)
-        hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
-        forward = medial_step(phi, g, m, d, cap, tr.medial_scale)
-        step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
-        # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
-        # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
-        # part the first sphere wrongly contained: then go back and retry a shorter step. Both
-        # spheres come from evaluations already made, so the check costs none unless it rejects.
-        if tr.medial_check > 0:
-            backward = medial_step(phi, g, m, -d, cap, tr.medial_scale)
-            taken = t - t_prev
-            reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
-            retry = t_prev + jnp.maximum(r_prev * tr.understep, tr.medial_retry * taken)
-        else:
-            reject, retry = jnp.bool_(False), t
-        t_new = jnp.where(hit, t, jnp.where(reject, retry, t + step))
-        return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)))
+        phi, g, m = field.medial(params, o + state[0] * d)
+        return _medial_update(tr, d, state, phi, g, m)
 
     return _zeros(2), body
+
+
+def _split_medial_pool_step(field: Field, tr: Tracer, params):
+    """The lane pool's medial step for a field with ``medial_outside``/``medial_inside``: Φ, g and M⁺ for every
+    lane, and M⁻ (one more head) only when some active lane is inside on a ray that started inside — the
+    only lanes whose step reads M⁻ (a ray that started outside steps back by Φ once inside). Camera rays
+    start outside, so their march evaluates three of the network's four heads per step. The values are
+    those of ``field.medial``, so hits, depths and iteration counts are unchanged."""
+    big = 4.0 * tr.t_max
+
+    def step(origins, directions, state, active):
+        t, i, s = state[0], state[1], state[3]
+        phi, g, m_out, features = field.medial_outside(params, origins + t[:, None] * directions)
+        inside_start = (_side(i, _finite(phi, big), s) < 0) & (phi < 0)
+        m_in = jax.lax.cond(jnp.any(active & inside_start),
+                            lambda: field.medial_inside(params, features, phi), lambda: jnp.zeros_like(phi))
+        m = jnp.where(phi < 0, m_in, m_out)
+        return jax.vmap(lambda d, st, p, gg, mm: _medial_update(tr, d, st, p, gg, mm))(directions, state, phi, g, m)
+
+    return step
 
 
 def tracer_parts(field: Field, tracer: Tracer):
@@ -261,7 +298,11 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
     b = int(min(lanes, n))
     init, body = tracer_parts(field, tracer)
     lane_init = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), init)
-    step = jax.vmap(lambda o, d, s: body(params, o, d, s))
+    if tracer.kind == "medial" and tracer.fast and field.medial_outside is not None:
+        step = _split_medial_pool_step(field, tracer, params)
+    else:
+        vstep = jax.vmap(lambda o, d, s: body(params, o, d, s))
+        step = lambda o, d, s, active: vstep(o, d, s)  # noqa: E731
     running = jax.vmap(lambda s: _running(tracer, s))
 
     def select(mask, a, c):
@@ -269,7 +310,7 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
 
     def loop_body(carry):
         lane_ray, state, active, next_ray, res_t, res_hit, res_it = carry
-        new = step(origins[lane_ray], directions[lane_ray], state)
+        new = step(origins[lane_ray], directions[lane_ray], state, active)
         new = jax.tree_util.tree_map(lambda a, c: select(active, a, c), new, state)
         still = running(new) & active
         finished = active & ~still
@@ -308,21 +349,76 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
     return carry[4], carry[5], carry[6]
 
 
-def _finish(field: Field, params, origins, directions, t, hit, iters, tr: Tracer) -> TraceResult:
-    """Positions, normals and the differentiable Newton step, from the loop's (stopped) t."""
+FINISH_CHUNK = 2048  # rays per final-step evaluation: small enough that the last, part-filled one wastes little
+
+
+def _finish_all(field: Field, params, origins, directions, t, hit, iters, tr: Tracer) -> TraceResult:
+    """The previous final step (Tracer(fast=False)): two Φ-gradients on every ray, misses included."""
     t = jnp.where(hit, t, jnp.float32(tr.t_max))
     x0 = origins + t[:, None] * directions
     if tr.refine:
         f, g = field.sdf_and_grad(params, x0)
-        slope = jax.lax.stop_gradient(jnp.sum(g * directions, axis=-1))
-        slope = jnp.where(jnp.abs(slope) > 1e-6, slope, jnp.where(slope < 0, -1e-6, 1e-6))
-        # Clipped so a grazing hit cannot be thrown far; the clip keeps the implicit derivative inside it.
-        delta = jnp.clip(-f / slope, -4.0 * tr.epsilon, 4.0 * tr.epsilon)
+        delta = _newton_delta(f, g, directions, tr)
         t = jnp.where(hit, t + delta, t)
         position = origins + t[:, None] * directions
     else:
         position = x0
     normal = jnp.where(hit[:, None], field.normal(params, position), 0.0)
+    return TraceResult(jnp.where(hit, t, jnp.inf), hit, position, normal, iters)
+
+
+def _newton_delta(f, g, directions, tr: Tracer):
+    slope = jax.lax.stop_gradient(jnp.sum(g * directions, axis=-1))
+    slope = jnp.where(jnp.abs(slope) > 1e-6, slope, jnp.where(slope < 0, -1e-6, 1e-6))
+    # Clipped so a grazing hit cannot be thrown far; the clip keeps the implicit derivative inside it.
+    return jnp.clip(-f / slope, -4.0 * tr.epsilon, 4.0 * tr.epsilon)
+
+
+def _finish(field: Field, params, origins, directions, t, hit, iters, tr: Tracer,
+            chunk: int = FINISH_CHUNK) -> TraceResult:
+    """Positions, normals and the differentiable Newton step, from the loop's (stopped) t.
+
+    Only hits need the field (a miss's position is o + t_max·d and its normal 0), so the rays are ordered
+    hits first and the Newton step and normal run over fixed-size groups of `chunk` rays (lax.map), each
+    behind a lax.cond on whether it holds a hit: the two Φ-gradients (value-and-gradient at the stopping
+    point, gradient at the refined point) are paid per hit plus one part-filled group, not per ray.
+    Static shapes throughout, and differentiable (the gathers, lax.map and lax.cond all have reverse
+    mode). The values are those of `_finish_all`: the same points reach the same field functions."""
+    if not tr.fast:
+        return _finish_all(field, params, origins, directions, t, hit, iters, tr)
+    n = t.shape[0]
+    chunk = int(min(chunk, n))
+    groups = -(-n // chunk)
+    pad = groups * chunk - n
+    t = jnp.where(hit, t, jnp.float32(tr.t_max))
+    order = jnp.argsort(~hit, stable=True).astype(jnp.int32)  # hits first
+    hit_sorted = hit[order]
+    if pad:  # padding rays are misses: they never switch a group's evaluation on
+        order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
+        hit_sorted = jnp.concatenate([hit_sorted, jnp.zeros((pad,), bool)])
+
+    def group(args):
+        idx, h = args
+
+        def evaluate():
+            o, d, t0 = origins[idx], directions[idx], t[idx]
+            if tr.refine:
+                f, g = field.sdf_and_grad(params, o + t0[:, None] * d)
+                delta = jnp.where(h, _newton_delta(f, g, d, tr), 0.0)
+            else:
+                delta = jnp.zeros_like(t0)
+            normal = jnp.where(h[:, None], field.normal(params, o + (t0 + delta)[:, None] * d), 0.0)
+            return delta, normal
+
+        return jax.lax.cond(jnp.any(h), evaluate,
+                            lambda: (jnp.zeros((chunk,), jnp.float32), jnp.zeros((chunk, 3), jnp.float32)))
+
+    delta_s, normal_s = jax.lax.map(group, (order.reshape(groups, chunk), hit_sorted.reshape(groups, chunk)))
+    inverse = jnp.zeros((n,), jnp.int32).at[order[:n]].set(jnp.arange(n, dtype=jnp.int32))
+    delta = delta_s.reshape(-1)[inverse]
+    normal = normal_s.reshape(-1, 3)[inverse]
+    t = jnp.where(hit, t + delta, t)
+    position = origins + t[:, None] * directions
     return TraceResult(jnp.where(hit, t, jnp.inf), hit, position, normal, iters)
 
 
@@ -354,6 +450,12 @@ def trace_chunked(field: Field, params, origins, directions, tracer: "Tracer | s
     tr = as_tracer(tracer, **tracer_options)
     n = origins.shape[0]
     chunk = int(min(chunk_size, n))
+    if tr.lanes > 0 and tr.fast:
+        # The lane pool takes any number of rays; then one ordering of all of them, hits first, so that the
+        # final step's groups (at most chunk rays each, memory bounded) hold only hits.
+        o_stop, d_stop, p_stop = jax.lax.stop_gradient((origins, directions, params))
+        t, hit, iters = march_queue(field, p_stop, o_stop, d_stop, tr, tr.lanes)
+        return _finish(field, params, origins, directions, t, hit, iters, tr, chunk=min(chunk, FINISH_CHUNK))
     n_chunks = -(-n // chunk)
     total = n_chunks * chunk
     o_all, d_all = _pad_rows(origins, total), _pad_rows(directions, total)
@@ -367,3 +469,23 @@ def trace_chunked(field: Field, params, origins, directions, tracer: "Tracer | s
     else:
         out = jax.lax.map(lambda od: trace(field, params, od[0], od[1], tr), (o, d))
     return jax.tree_util.tree_map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
+
+
+def trace_hits(field: Field, params, origins, directions, tracer: "Tracer | str" = "sphere",
+               chunk_size: int = 16384, **tracer_options) -> tuple[jax.Array, jax.Array]:
+    """(hit, iterations) of `trace_chunked` without its final step: for rays whose only output is whether
+    they hit (shadow rays), the Newton step and the normal's gradient would be thrown away. Not
+    differentiable (hit is a boolean)."""
+    tr = as_tracer(tracer, **tracer_options)
+    o, d, p = jax.lax.stop_gradient((origins, directions, params))
+    if tr.lanes > 0:
+        _, hit, iters = march_queue(field, p, o, d, tr, tr.lanes)
+        return hit, iters
+    n = o.shape[0]
+    chunk = int(min(chunk_size, n))
+    n_chunks = -(-n // chunk)
+    total = n_chunks * chunk
+    oc = _pad_rows(o, total).reshape(n_chunks, chunk, 3)
+    dc = _pad_rows(d, total).reshape(n_chunks, chunk, 3)
+    _, hit, iters = jax.lax.map(lambda od: jax.vmap(lambda a, b: march(field, p, a, b, tr))(od[0], od[1]), (oc, dc))
+    return hit.reshape(total)[:n], iters.reshape(total)[:n]
