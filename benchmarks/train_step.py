@@ -104,8 +104,7 @@ OBJECTIVES = {
     "library default (reverse ∇Φ, softplus)": ("reverse", "softplus", True),
     "(a) forward ∇Φ (jax.linearize, 3 tangents)": ("forward", "softplus", True),
     "(a') analytic ∇Φ (Jacobian through the layers)": ("analytic", "softplus", True),
-    "(a')+(c) analytic ∇Φ, shared exp": ("analytic", "softplus_shared_exp", False),
-    "(c) softplus, shared exp (custom jvp)": ("reverse", "softplus_shared_exp", True),
+    "(c) jax.nn.softplus (the default before issue 13)": ("reverse", "softplus_reference", True),
     "(c) relu + log1p(exp(-β|z|))/β": ("reverse", "relu_log1p", False),
     "(c') squareplus (NOT softplus)": ("reverse", "squareplus", False),
 }

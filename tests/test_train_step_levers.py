@@ -85,12 +85,12 @@ def test_analytic_input_gradient_matches_reverse(setup):
     assert _max_rel(g, grad) < 1e-4
 
 
-@pytest.mark.parametrize("activation", ["softplus_shared_exp", "relu_log1p"])
+@pytest.mark.parametrize("activation", ["softplus", "softplus_shared_exp", "relu_log1p"])
 def test_exact_softplus_rewrites_match(activation):
     z = jnp.linspace(-0.3, 0.3, 2001)
     beta = jnp.float32(100.0)
     act = network.activation_fn(activation)
-    ref = network.activation_fn("softplus")
+    ref = network.activation_fn("softplus_reference")  # jax.nn.softplus(βz)/β
     np.testing.assert_allclose(act(z, beta), ref(z, beta), rtol=1e-6, atol=1e-8)
     d1 = jax.vmap(jax.grad(lambda t: act(t, beta)))(z)
     d2 = jax.vmap(jax.grad(jax.grad(lambda t: act(t, beta))))(z)

@@ -253,9 +253,13 @@ def squareplus(z: jax.Array, beta: jax.Array) -> jax.Array:
 
 
 # The backbone and head activations that apply_with_radii(..., activation=NAME) accepts. "softplus" is the
-# default and the only one a trained model has used; the others are optional (issue 13's activation lever).
+# default and the only function a trained model has used; the others are optional (issue 13's activation lever).
+# "softplus" is computed by softplus_shared_exp (issue 13: the same function to float32 rounding, first and
+# second derivatives included, with one exp per unit; benchmarks.train_step measured value 1.30x and
+# value-and-gradient 1.08x faster than jax.nn.softplus's logaddexp); "softplus_reference" is jax.nn.softplus.
 ACTIVATIONS: dict[str, Callable[[jax.Array, jax.Array], jax.Array]] = {
-    "softplus": _softplus_beta,
+    "softplus": softplus_shared_exp,
+    "softplus_reference": _softplus_beta,
     "softplus_shared_exp": softplus_shared_exp,
     "relu_log1p": relu_log1p,
     "squareplus": squareplus,
@@ -276,7 +280,7 @@ def _lead(v: jax.Array, like: jax.Array) -> jax.Array:
 
 
 def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool,
-         act: Callable[[jax.Array, jax.Array], jax.Array] = _softplus_beta) -> jax.Array:
+         act: Callable[[jax.Array, jax.Array], jax.Array] = softplus_shared_exp) -> jax.Array:
     n = len(layers)
     for i in range(n):
         layer = layers[f"layer_{i}"]
@@ -347,7 +351,7 @@ def _heads_beside_sdf(heads, consts, h, sdf, act):
 
 def _value_and_slope(activation: str, z: jax.Array, beta: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The activation and its derivative at z, sharing what they can."""
-    if activation == "softplus_shared_exp":
+    if activation in ("softplus", "softplus_shared_exp"):
         e = jnp.exp(-beta * jnp.abs(z))
         inv = 1.0 / (1.0 + e)
         return jax.nn.relu(z) + jnp.log1p(e) / beta, jnp.where(z > 0, inv, e * inv)

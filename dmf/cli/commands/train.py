@@ -53,8 +53,9 @@ presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near t
            0.0050; both sphere-trace cleanly at 128^2 (`dmf render --tracer sphere --res 128`).
   default  91,750 params (32 Fourier features, 4 x 128, 64-wide heads); exact SDF and medial-field
            supervision from pools precomputed once, LBFGS only (rotating fixed batches, at most 8000
-           iterations), stopped by a 560 s wall budget: 568-577 s per 20k-face mesh, sdf_mae_near
-           0.0018-0.0028, interior M error 0.020-0.047, exterior median 0.038-0.058 on six meshes
+           iterations), stopped by a 300 s wall budget (pools included; --time-budget 560 for longer):
+           300 s of LBFGS gave sdf_mae_near 0.0023-0.0031, interior M error 0.022-0.050, exterior median
+           0.044-0.069 on six 20k-face meshes
            (`python -m benchmarks.train_quality --preset default --models out/models`).
   paper    445,766 params (the release's net: 64 Fourier features at sigma 16, 6 x 256, two 64-wide head
            layers) and loss weights (self-supervised medial terms, no M supervision); 2000 ArmijoSGD steps at

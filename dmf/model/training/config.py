@@ -68,7 +68,7 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
     quick: a tiny net (3934 params in 3D), 200 ArmijoSGD steps then 400 LBFGS iterations: a recognisable
       shape in about 70 s of CPU time (`dmf demo`, a first look; tests train shortened runs of it).
     default: the CPU quality preset — exact volume-SDF supervision and direct M supervision from the exact
-      medial field, pools precomputed once, LBFGS within a 560 s wall budget.
+      medial field, pools precomputed once, LBFGS within a 300 s wall budget (issue 13; 560 s before).
     paper: the release's architecture and loss weights (self-supervised medial terms, no M supervision).
     """
     if name == "quick":
@@ -97,8 +97,10 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
         # iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k (BUILD_NOTES).
         # M⁺ is supervised in log space with its targets clipped at 1, and the SDF batches are half the
         # medial one: of the variants measured on bunny_20k in 240 s (BUILD_NOTES), this gave the lowest
-        # SDF and exterior errors. The wall-time budget keeps the command under 10 minutes; lbfgs_steps
-        # is only a ceiling.
+        # SDF and exterior errors. The wall-time budget (300 s: issue 13's budget; 560 s before) keeps the command
+        # near 5 minutes; lbfgs_steps is only a ceiling. Each line search starts from a unit step ("max"):
+        # at 500 iterations on bunny_20k it was better on all four errors than "increase" and ran fewer
+        # evaluations per iteration (BUILD_NOTES, issue 13).
         return TrainConfig(
             network=NetworkConfig(dim=dim, fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0,
                                   width=128, depth=4, head_width=64, head_depth=1),
@@ -110,7 +112,8 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
             surface_batch=1024, volume_batch=1024, medial_batch=2048,
             pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
             noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
-            checkpoint_every=100, time_budget_s=560.0,
+            lbfgs_linesearch_init="max",
+            checkpoint_every=100, time_budget_s=300.0,
         )
     if name == "paper":
         return TrainConfig(
