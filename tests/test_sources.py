@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dmf import source_options
-from dmf.apps.ambient_occlusion import medial_field_ao
+from dmf.apps.ambient_occlusion import DEFAULT_CONSTANTS, medial_field_ao
 from dmf.apps.sources import MODEL_BOUNDS, FieldSource, framed_orbit, load_field_source, render_metadata, render_source
 from dmf.errors import DmfInputError
 from dmf.render.camera import framing_distance
@@ -21,7 +21,7 @@ def test_a_scene_source_is_a_typed_pytree():
     assert source.description == {"kind": "scene", "name": "sphere"}
     x = np.array([[0.1, 0.2, 0.3]])
     np.testing.assert_array_equal(source.to_source(source.to_field(x)), x)
-    assert source.ao_constants().a == 2.5  # no model: the release's constants
+    assert source.ao_constants() == DEFAULT_CONSTANTS  # no model: the defaults fitted across the shared meshes
 
 
 @pytest.mark.parametrize("kwargs, message", [
