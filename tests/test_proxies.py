@@ -166,10 +166,7 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     assert np.all(s[:, 3] <= 0.15 / scale + 1e-6) and np.all(s[:, 3] > 0.2)
     exact = ExactMesh(load_mesh(tmp_path / "capsule.ply"))
     assert np.max(s[:, 3] + exact.signed_distance(s[:, :3])[0]) <= 1e-6
-    # Six spheres for a capsule: 1.37 % of the diagonal on the sixth session's AMD EPYC VM, at the session's
-    # first commit as at its last (below 1 % on the machines before): the furthest-sphere choice is sensitive to
-    # float rounding, and a different sixth sphere moves the MAE by tenths of a per cent.
-    assert result["error"]["mae_percent"] < 1.5 and result["error"]["iou"] > 0.9
+    assert result["error"]["mae_percent"] < 1.0 and result["error"]["iou"] > 0.9
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "0", "--out", str(out)]) == 2
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--inside", "exact"]) == 2
     assert main(["proxies", str(tmp_path / "nope"), "--spheres", "4", "--out", str(tmp_path / "t.json")]) == 2
