@@ -30,20 +30,28 @@ from dmf.model.model_io import load_model, load_normalization
 DEFAULT_KS = (8, 16, 32, 64, 128, 256, 512)
 
 
-def sphere_errors(points, centers, radii, ks, q, phi, diag, inside_sdf, seeds, epsilons):
+def sphere_errors(points, centers, radii, ks, q, phi, diag, inside_sdf, seeds, epsilons, separations=("points",)):
     rows = []
     for k in ks:
-        row = {"K": int(k), "floats": 4 * int(k), "furthest_by_epsilon": {}}
-        for eps in epsilons:
-            s = proxies.select_proxies(points, centers, radii, k, "furthest", inside_sdf=inside_sdf, epsilon=eps)
-            row["furthest_by_epsilon"][str(eps)] = proxies.proxy_error(
-                proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)
+        row = {"K": int(k), "floats": 4 * int(k), "furthest_by_epsilon": {}, "furthest_by_separation": {}}
+        for sep in separations:
+            for eps in epsilons:
+                s = proxies.select_proxies(points, centers, radii, k, "furthest", inside_sdf=inside_sdf, epsilon=eps,
+                                           separation=sep)
+                err = proxies.proxy_error(proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)
+                if sep == separations[0]:
+                    row["furthest_by_epsilon"][str(eps)] = err
+                if eps == epsilons[0]:
+                    row["furthest_by_separation"][sep] = err
         row["furthest"] = row["furthest_by_epsilon"][str(epsilons[0])]
         rand = [proxies.proxy_error(proxies.union_of_spheres_sdf(*proxies.select_proxies(
             points, centers, radii, k, "random", seed=sd, inside_sdf=inside_sdf), q), phi, diag) for sd in seeds]
         row["random"] = {m: float(np.median([r[m] for r in rand])) for m in ("mae_percent", "iou")}
         rows.append(row)
         eps_txt = "  ".join(f"eps {e}: {v['mae_percent']:.3f}%" for e, v in row["furthest_by_epsilon"].items())
+        if len(separations) > 1:
+            eps_txt += "  " + "  ".join(f"{sep}: {v['mae_percent']:.3f}% (IoU {v['iou']:.3f})"
+                                        for sep, v in row["furthest_by_separation"].items())
         print(f"  K={k:4d}  furthest {eps_txt}  random {row['random']['mae_percent']:.3f}%", flush=True)
     return rows
 
@@ -89,6 +97,8 @@ def main(argv=None):
     ap.add_argument("--random-seeds", type=int, default=3)
     ap.add_argument("--epsilons", type=float, nargs="+", default=[proxies.SEPARATION_EPSILON, 1e-3],
                     help="ε of eq. 12 to evaluate; the first is the plotted one (default 0.3 1e-3)")
+    ap.add_argument("--separations", nargs="+", choices=proxies.SEPARATIONS, default=[proxies.SEPARATION],
+                    help="what eq. 12's x_n are: the sample points or the sphere centres (the first is plotted)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/proxies_error")
     args = ap.parse_args(argv)
@@ -120,7 +130,8 @@ def main(argv=None):
     pts = proxies.interior_points(exact_sdf, args.points, lo - margin, hi + margin, args.seed)
     c, r = proxies.exact_candidates(exact, pts)
     results["ground_truth_candidates_s"] = time.perf_counter() - t0
-    results["ground_truth"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, None, seeds, args.epsilons)
+    results["ground_truth"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, None, seeds, args.epsilons,
+                                            args.separations)
 
     if params is not None:
         print("learned: emcee on the learned Φ, learned medial spheres, shrunk into the mesh", flush=True)
@@ -130,7 +141,8 @@ def main(argv=None):
         c, r = proxies.learned_candidates(net_field, params, pts.astype(np.float32))
         results["learned_candidates_s"] = time.perf_counter() - t0
         results["learned_inside_violation_before_shrink"] = float(np.max(r + exact_sdf(c)))
-        results["learned"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, exact_sdf, seeds, args.epsilons)
+        results["learned"] = sphere_errors(pts, c, r, args.ks, q, phi, diag, exact_sdf, seeds, args.epsilons,
+                                       args.separations)
         unshrunk = proxies.select_proxies(pts, c, r, 64 if 64 in args.ks else args.ks[0], "furthest",
                                           epsilon=args.epsilons[0])
         results["learned_unshrunk_furthest"] = {"K": len(unshrunk.radii), **proxies.proxy_error(

@@ -95,6 +95,12 @@ def test_inside_constraint_shrinks_spheres_into_the_solid(key):
     assert np.max(rand.radii + sdf(rand.centers)) <= 1e-6
     with pytest.raises(proxies.DmfInputError):
         proxies.select_proxies(pts, c, r, 1000, "furthest")
+    with pytest.raises(proxies.DmfInputError):
+        proxies.select_proxies(pts, c, r, 8, "furthest", separation="nearest")
+    # Between the centres, eq. 12 runs on the centres: the same picks as the sampler called on them.
+    by_centres = proxies.select_proxies(pts, c, r, 8, "furthest", separation="centers")
+    idx = np.asarray(proxies.furthest_sphere_sampling(jnp.asarray(c, jnp.float32), jnp.asarray(r, jnp.float32), 8))
+    np.testing.assert_array_equal(by_centres.centers, np.asarray(c, np.float64)[idx])
 
 
 def test_proxy_distances_match_closed_forms(key):
@@ -156,9 +162,16 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     mesh.apply_translation(center)
     mesh.export(tmp_path / "capsule.ply")
     out = tmp_path / "s.json"
+    # The capsule's spheres all share one radius, so eq. 12 between the *points* spends picks on points
+    # across the axis from each other, which map to one sphere; six picks then cover it well or badly
+    # depending on the sample (MAE 0.28–1.37 %, IoU 0.76–0.93 over emcee seeds 0–5). Between the centres
+    # (on the axis) six picks spread along it for every seed (0.23–0.34 %, IoU ≥ 0.93), so the end-to-end
+    # quality bound is checked there; BUILD_NOTES has both separations on bunny and armadillo.
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "6", "--out", str(out), "--mesh",
-                 str(tmp_path / "capsule.ply"), "--points", "512", "--eval-points", "20000"]) == 0
+                 str(tmp_path / "capsule.ply"), "--points", "512", "--eval-points", "20000",
+                 "--separation", "centers"]) == 0
     result = json.loads(out.read_text())
+    assert result["separation"] == "centers"
     s = np.asarray(result["spheres"])
     assert s.shape == (6, 4) and result["K"] == 6 and result["N"] == 512 and "exact" in result["inside"]
     # Mesh coordinates: centres on the capsule's axis through `center`; radii ≤ 0.15/scale (shrunk into the mesh).

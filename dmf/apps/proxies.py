@@ -11,7 +11,10 @@ baselines (voxel grid, convex hull, oriented box) and the metrics against exact 
 Eq. 12 measures the separation between the *sample points* x_n (each carries its medial sphere's radius
 r_n), not between the sphere centres: many points on one spoke share a centre, and the centres crowd
 onto the branches of a faceted mesh's medial axis that run into every convex corner with r → 0, which
-the separation ‖c_n − c_m‖/(r_n + r_m) then favours. Its first pick is undefined (the min over an empty
+the separation ‖c_n − c_m‖/(r_n + r_m) then favours (measured on bunny_20k and armadillo_20k, exact and learned M, K = 16–256:
+the points' separation gave 2–21 % lower MAE in 11 of 12 cases; BUILD_NOTES). ``separation="centers"`` is kept for shapes
+whose spheres all have one radius (a capsule), where the points' separation spends picks on points across
+the axis from each other, which map to one sphere. Its first pick is undefined (the min over an empty
 set); we start from the largest sphere, the one a physics engine would miss most, and break every tie by
 the lowest index (jnp.argmax).
 """
@@ -38,6 +41,9 @@ from dmf.model.samplers import emcee_inside_uniform
 # N = 8192, K = 16/64/256 (BUILD_NOTES.md): ε = 1e-3 gives 3.09/1.41/0.18% MAE on spot, 4.93/1.27/0.52
 # on armadillo, 3.57/1.59/0.63 on bunny; ε = 0.3 gives 2.29/1.22/0.45 (armadillo), 2.76/1.01/0.42 (bunny).
 SEPARATION_EPSILON = 0.3
+# What eq. 12's x_n are: the sample points or their spheres' centres (module docstring; BUILD_NOTES).
+SEPARATIONS = ("points", "centers")
+SEPARATION = "points"
 # Proxy-error points are uniform in the shape's bounding box padded by this fraction of its largest extent.
 BOX_PAD = 0.1
 # Spheres shrunk below this radius (normalised units) by the inside constraint are dropped as candidates.
@@ -281,10 +287,11 @@ def exact_candidates(exact, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 def select_proxies(points, centers, radii, k: int, selection: str = "furthest", seed: int = 0,
                    inside_sdf: Callable[[np.ndarray], np.ndarray] | None = None,
-                   epsilon: float = SEPARATION_EPSILON) -> Spheres:
+                   epsilon: float = SEPARATION_EPSILON, separation: str = SEPARATION) -> Spheres:
     """K spheres from the candidates (sample points, their medial centres and radii), by eq. 12
     ('furthest') or at random ('random'); with `inside_sdf`, each candidate is first shrunk to lie inside
-    that field (r ≤ −Φ(c)) and the empty ones are dropped. The selection sees the shrunk radii."""
+    that field (r ≤ −Φ(c)) and the empty ones are dropped. The selection sees the shrunk radii, and eq. 12's
+    x_n are the sample points (``separation="points"``) or the sphere centres (``"centers"``)."""
     points = np.asarray(points, np.float64)
     centers, radii = np.asarray(centers, np.float64), np.asarray(radii, np.float64)
     valid = radii > MIN_RADIUS
@@ -293,8 +300,11 @@ def select_proxies(points, centers, radii, k: int, selection: str = "furthest", 
         valid &= inside
     if int(valid.sum()) < k:
         raise DmfInputError(f"only {int(valid.sum())} usable medial spheres for {k} proxies; sample more points")
+    if separation not in SEPARATIONS:
+        raise DmfInputError(f"unknown separation {separation!r} (expected one of {', '.join(SEPARATIONS)})")
     if selection == "furthest":
-        idx = furthest_sphere_sampling(jnp.asarray(points, jnp.float32), jnp.asarray(radii, jnp.float32), k,
+        between = centers if separation == "centers" else points
+        idx = furthest_sphere_sampling(jnp.asarray(between, jnp.float32), jnp.asarray(radii, jnp.float32), k,
                                        epsilon=epsilon, valid=jnp.asarray(valid))
     elif selection == "random":
         idx = random_sphere_selection(jax.random.PRNGKey(seed), len(radii), k, valid=jnp.asarray(valid))

@@ -35,6 +35,9 @@ def register(sub) -> None:
                         "with --mesh, else learned)")
     p.add_argument("--epsilon", type=float, default=None,
                    help="ε of eq. 12 in normalised units (default 0.3, proxies.SEPARATION_EPSILON)")
+    p.add_argument("--separation", choices=("points", "centers"), default="points",
+                   help="eq. 12's distance: between the sample points (default; best on meshes) or the sphere "
+                        "centres (better where all spheres share one radius, e.g. a capsule)")
     p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
     p.set_defaults(func=run)
 
@@ -87,7 +90,7 @@ def run(args) -> int:
     inside_fn = {"exact": shape.signed_distance if shape else None, "learned": sdf_fn, "none": None}[inside]
     epsilon = proxies.SEPARATION_EPSILON if args.epsilon is None else float(args.epsilon)
     spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn,
-                                     epsilon=epsilon)
+                                     epsilon=epsilon, separation=args.separation)
 
     result = {
         "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
@@ -95,6 +98,7 @@ def run(args) -> int:
         "model": str(pathlib.Path(args.model).resolve()),
         "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
         "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
+        "separation": args.separation,
         "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside],
         "units": "mesh", "dmf_version": __version__,
     }
