@@ -56,6 +56,18 @@ def test_model_config_records_the_network_that_trained_not_the_shapes_default(tm
                               geometry=_Geometry(), seed=0)
 
 
+def test_model_config_accepts_constants_that_float32_rounds(key):
+    # The paper preset's Fourier amplitude 1e-3 is 0.0010000000474974513 in float32: `dmf train --preset paper`
+    # failed at its end on that before the constants were compared as the params store them.
+    config = training.preset("paper")
+    params = network.init(key, config.network)
+    assert network.config_from_params(params).fourier_amplitude == 1e-3
+    d = training.model_config(params, config, preset="paper", source="torus", geometry=_Geometry(), seed=0)
+    assert d["network"]["fourier_amplitude"] == 1e-3
+    odd = dataclasses.replace(config.network, fourier_amplitude=0.1, exterior_cap=2.7)
+    assert network.config_from_params(network.init(key, odd)) == dataclasses.replace(odd, fourier_sigma=16.0)
+
+
 def test_existing_run_compares_the_model_or_the_checkpoint_with_the_run(tmp_path, key):
     params, config, config_dict = _model(tmp_path, key)
     run = training.run_record(tmp_path / "src.ply", config, 3)

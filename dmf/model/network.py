@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dmf.errors import reject_unknown_keys
 
@@ -182,6 +183,22 @@ def grid_encode(grid: dict[str, jax.Array], x: jax.Array, extent: jax.Array) -> 
     return jnp.concatenate(feats, axis=-1)
 
 
+# The config fields that the params carry as float32 scalars in params["constants"].
+_FLOAT32_CONSTANTS = ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness", "grid_extent")
+
+
+def _float32_value(x) -> float:
+    """A float32 constant as the shortest decimal that rounds to it: 0.001, not 0.0010000000474974513, so that
+    the recovered config equals the one the params were made from."""
+    return float(np.format_float_positional(np.float32(x), unique=True, trim="0"))
+
+
+def float32_constants(config: NetworkConfig) -> NetworkConfig:
+    """The config with its float constants rounded as the params store them (float32); two configs that
+    agree after this describe the same params."""
+    return dataclasses.replace(config, **{f: _float32_value(getattr(config, f)) for f in _FLOAT32_CONSTANTS})
+
+
 def config_from_params(params: Params) -> NetworkConfig:
     """Recover the architecture from the param shapes (used by model loading and checks)."""
     backbone = params["backbone"]
@@ -198,10 +215,10 @@ def config_from_params(params: Params) -> NetworkConfig:
         depth=n,
         head_width=int(head["layer_0"]["w"].shape[1]),
         head_depth=len(head) - 1,
-        softplus_beta=float(c["softplus_beta"]),
-        exterior_cap=float(c["exterior_cap"]),
-        fourier_amplitude=float(c["fourier_amplitude"]),
-        medial_sharpness=float(c["medial_sharpness"]),
+        softplus_beta=_float32_value(c["softplus_beta"]),
+        exterior_cap=_float32_value(c["exterior_cap"]),
+        fourier_amplitude=_float32_value(c["fourier_amplitude"]),
+        medial_sharpness=_float32_value(c["medial_sharpness"]),
         **_grid_config_from_params(params, dim),
     )
 
@@ -212,7 +229,7 @@ def _grid_config_from_params(params: Params, dim: int) -> dict[str, Any]:
         return {}
     first = grid["level_0"]
     return {"grid_levels": len(grid), "grid_base": int(first.shape[0]) - 1, "grid_features": int(first.shape[-1]),
-            "grid_extent": float(params["constants"]["grid_extent"])}
+            "grid_extent": _float32_value(params["constants"]["grid_extent"])}
 
 
 def _softplus_beta(z: jax.Array, beta: jax.Array) -> jax.Array:

@@ -149,7 +149,38 @@ def train(
         template = init_state(checkpoint_phase(checkpoint_path), trainable, config.steps)
         loaded, state, step, _, phase = load_checkpoint(checkpoint_path, template)
         trainable, _ = split_constants({**loaded, "constants": constants})
-    log[:] = [row for row in log if row["step"] <= step]  # rows logged after the checkpoint are redone
+
+    def save(trainable, state, step, phase, logs):
+        _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, logs[0], run)
+
+    program = _Program(init_state=init_state,
+                       sgd_update=lambda tr, st, step: sgd_update(tr, st, jnp.asarray(step, jnp.int32)),
+                       lbfgs_update=lambda tr, st, step: lbfgs_update(tr, st, lbfgs_batch_key(step)),
+                       log_rows=lambda step, state, seconds: [_log_row(step, state, seconds)],
+                       save=save if checkpoint_path is not None else None)
+    trainable, state, step, steps_done = run_loop(program, config, trainable, state, step, phase, [log], t0,
+                                                  total_steps, stop_after, time_budget_s, show_progress, on_checkpoint)
+    return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
+
+
+class _Program(NamedTuple):
+    """What `run_loop` needs of a run, one shape or many (`dmf.model.training.shapes`): the solver state of a
+    phase, the two updates, the log rows of a step (one per shape) and the checkpoint writer (None: none)."""
+
+    init_state: Callable  # (phase, trainable, step) -> state
+    sgd_update: Callable  # (trainable, state, step) -> (trainable, state)
+    lbfgs_update: Callable  # (trainable, state, step) -> (trainable, state)
+    log_rows: Callable  # (step, state, loop seconds) -> list of rows, one per shape
+    save: Callable | None  # (trainable, state, step, phase, logs) -> None
+
+
+def run_loop(program: _Program, config: TrainConfig, trainable, state, step: int, phase: str,
+             logs: list[list[dict]], t0: float, total_steps: int, stop_after: int | None,
+             time_budget_s: float | None, show_progress: bool, on_checkpoint) -> tuple:
+    """The steps from `step` (resumed or 0) to the end, the budget or `stop_after`, with the log and
+    checkpoints; (trainable, state, step, steps_done). ``logs`` holds one log per shape, extended in place."""
+    for log in logs:
+        log[:] = [row for row in log if row["step"] <= step]  # rows logged after the checkpoint are redone
 
     end = total_steps if stop_after is None else min(total_steps, stop_after)
     bar = tqdm(total=total_steps, initial=step, disable=not show_progress, desc="train", unit="step",
@@ -158,10 +189,21 @@ def train(
     steps_done = 0
     last_saved = step
     budget = config.time_budget_s if time_budget_s is None else time_budget_s
-    elapsed_before = log[-1]["seconds"] if log else 0.0
+    elapsed_before = logs[0][-1]["seconds"] if logs[0] else 0.0
 
     def loop_seconds():
         return elapsed_before + time.perf_counter() - t_loop
+
+    def log_step(step, state):
+        for log, row in zip(logs, program.log_rows(step, state, loop_seconds())):
+            log.append(row)
+        return row
+
+    def save(trainable, state, step, phase):
+        if program.save is not None:
+            program.save(trainable, state, step, phase, logs)
+            if on_checkpoint is not None:
+                on_checkpoint(step)
 
     # What an interrupt saves: one tuple, stored once per step after the step has completed, so that an
     # interrupt landing anywhere (between the update and the step count, or between a phase switch and its
@@ -174,55 +216,53 @@ def train(
                 break  # out of time (the last state is checkpointed below)
             if phase == "sgd" and step >= config.steps:
                 phase = "lbfgs"
-                state = init_state(phase, trainable, step)
+                state = program.init_state(phase, trainable, step)
             elif phase == "lbfgs" and step > config.steps and (step - config.steps) % max(config.lbfgs_rotate, 1) == 0:
-                state = init_state(phase, trainable, step)
+                state = program.init_state(phase, trainable, step)
             if phase == "sgd":
-                trainable, state = sgd_update(trainable, state, jnp.asarray(step, jnp.int32))
+                trainable, state = program.sgd_update(trainable, state, step)
             else:
-                trainable, state = lbfgs_update(trainable, state, lbfgs_batch_key(step))
+                trainable, state = program.lbfgs_update(trainable, state, step)
             done = (step + 1, trainable, state, phase)
             step += 1
             steps_done += 1
             bar.update(1)
             if step % config.log_every == 0 or step == end:
-                row = _log_row(step, state, loop_seconds())
-                log.append(row)
-                terms = {k: v for k, v in row.items() if k not in ("step", "loss", "seconds")}
+                rows = program.log_rows(step, state, loop_seconds())
+                for log, row in zip(logs, rows):
+                    log.append(row)
+                terms = {k: v for k, v in rows[0].items() if k not in ("step", "loss", "seconds")}
                 bar.set_postfix({k: f"{v:.2e}" for k, v in list(terms.items())[:4]}, refresh=False)
-                if not np.isfinite(row["loss"]):
-                    raise FloatingPointError(f"loss became {row['loss']} at step {step}")
-            if checkpoint_path is not None and (step % config.checkpoint_every == 0 or step == end):
-                _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
+                bad = [i for i, row in enumerate(rows) if not np.isfinite(row["loss"])]
+                if bad:
+                    which = f" (shape {bad[0]})" if len(rows) > 1 else ""
+                    raise FloatingPointError(f"loss became {rows[bad[0]]['loss']} at step {step}{which}")
+            if step % config.checkpoint_every == 0 or step == end:
+                save(trainable, state, step, phase)
                 last_saved = step
-                if on_checkpoint is not None:
-                    on_checkpoint(step)
         # A run stopped by its budget ends between log and checkpoint steps: record where it stopped.
-        if steps_done and (not log or log[-1]["step"] != step):
-            log.append(_log_row(step, state, loop_seconds()))
-        if steps_done and checkpoint_path is not None and last_saved != step:
-            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
-            if on_checkpoint is not None:
-                on_checkpoint(step)
+        if steps_done and (not logs[0] or logs[0][-1]["step"] != step):
+            log_step(step, state)
+        if steps_done and last_saved != step:
+            save(trainable, state, step, phase)
     except KeyboardInterrupt as interrupt:
         if isinstance(interrupt, TrainInterrupted):
             raise
         step, trainable, state, phase = done
-        saved = checkpoint_path is not None and step != last_saved
+        saved = program.save is not None and step != last_saved
         if saved:
             # Only the rows an uninterrupted run has: a log step whose row the interrupt pre-empted gets it
             # (from the same state, so the same values), rows past the step are dropped; no off-grid row, so
             # that the resumed run's log is the uninterrupted one's.
-            log[:] = [row for row in log if row["step"] <= step]
-            if (step % config.log_every == 0 or step == end) and (not log or log[-1]["step"] != step):
-                log.append(_log_row(step, state, loop_seconds()))
-            _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, log, run)
-            if on_checkpoint is not None:
-                on_checkpoint(step)
+            for log in logs:
+                log[:] = [row for row in log if row["step"] <= step]
+            if (step % config.log_every == 0 or step == end) and (not logs[0] or logs[0][-1]["step"] != step):
+                log_step(step, state)
+            save(trainable, state, step, phase)
         raise TrainInterrupted(step, total_steps, saved) from interrupt
     finally:
         bar.close()
-    return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
+    return trainable, state, step, steps_done
 
 
 def write_log(path, log: list[dict]) -> None:

@@ -29,7 +29,7 @@ def model_config(params, config: TrainConfig, *, preset: str, source, geometry, 
     # the one that trained them; the rest of it must agree with their shapes and constants.
     trained = dataclasses.replace(config.network, dim=geometry.dim)
     recovered = network.config_from_params(params)
-    if dataclasses.replace(trained, fourier_sigma=recovered.fourier_sigma) != recovered:
+    if network.float32_constants(dataclasses.replace(trained, fourier_sigma=recovered.fourier_sigma)) != recovered:
         raise ValueError(f"the params are not those of the train config's network ({recovered} vs {trained})")
     identity = source_identity(source)
     lo, hi = geometry.bounds(0.0)
