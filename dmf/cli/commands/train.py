@@ -68,7 +68,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a deep medial field on a mesh or a PNG silhouette",
                               description=__doc__, epilog=PRESETS_HELP,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("source", help="mesh file (.ply/.obj/.off/.stl), PNG silhouette (dark = inside) or analytic scene name")
+    p.add_argument("source", nargs="*", metavar="SOURCE",
+                   help="mesh file (.ply/.obj/.off/.stl), PNG silhouette (dark = inside) or analytic scene name; "
+                        "several (or --list) train together, one model directory each under --out")
+    p.add_argument("--list", default=None, metavar="FILE",
+                   help="a text file of sources, one per line (blank lines and # comments skipped), trained "
+                        "together with any given as arguments")
     p.add_argument("--out", default=None,
                    help="model directory (default runs/<stem>-<first 8 hex of the file's sha256>_<preset>, "
                         "runs/<scene>_<preset> for a scene)")
@@ -213,15 +218,11 @@ def interrupted_line(interrupt: KeyboardInterrupt, total: int) -> str:
     return "dmf train: interrupted; nothing to save since the last checkpoint, rerun the same command to go on"
 
 
-def run(args) -> int:
-    check_arguments(args)
-    # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
-    from dmf import atomic
-    from dmf.geometry import load_geometry
+def config_of(args, dim: int):
+    """(TrainConfig, total steps): the preset for the dimension with the command's overrides."""
     from dmf.model import training
 
-    geometry = load_geometry(args.source)
-    config = training.preset(args.preset, geometry.dim)
+    config = training.preset(args.preset, dim)
     changes = {}
     if args.steps is not None:
         changes["steps"] = args.steps
@@ -238,14 +239,37 @@ def run(args) -> int:
         raise DmfInputError(f"--steps {config.steps} and --lbfgs-steps {config.lbfgs_steps} train nothing "
                             f"(the {args.preset} preset runs {training.preset(args.preset).steps} + "
                             f"{training.preset(args.preset).lbfgs_steps}): give one of them >= 1")
-    run_record = training.run_record(args.source, config, args.seed)
-    out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
-    # --out may be new and nested (it is made with its parents): what must be writable is the folder that
-    # its first missing part goes into. Checked before the pools, so a long run cannot die at its first checkpoint.
+    return config, total
+
+
+def check_out(out: pathlib.Path) -> None:
+    """--out may be new and nested (it is made with its parents): what must be writable is the folder that its
+    first missing part goes into. Checked before the pools, so a long run cannot die at its first checkpoint."""
+    from dmf import atomic
+
     first_missing = out
     while not first_missing.exists() and not first_missing.parent.exists():
         first_missing = first_missing.parent
     atomic.check_output_dir(first_missing, "--out")
+
+
+def run(args) -> int:
+    check_arguments(args)
+    from dmf.cli import train_group
+
+    sources = train_group.sources_of(args)
+    if len(sources) != 1 or args.list is not None:
+        return train_group.run_group(args, sources)
+    args.source = sources[0]
+    # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
+    from dmf.geometry import load_geometry
+    from dmf.model import training
+
+    geometry = load_geometry(args.source)
+    config, total = config_of(args, geometry.dim)
+    run_record = training.run_record(args.source, config, args.seed)
+    out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
+    check_out(out)
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:

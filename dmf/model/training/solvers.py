@@ -25,12 +25,22 @@ def split_constants(params):
     return trainable, params["constants"]
 
 
-def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1):
-    """fun(trainable, key, progress) -> (total, terms): the objective a jaxopt solver minimises."""
-    def fun(trainable, key, progress):
+def make_pool_objective(config: TrainConfig, constants, scale: int = 1):
+    """fun(trainable, key, progress, pools) -> (total, terms): the objective with the pools an argument, so
+    that a vmap over shapes (dmf.model.training.shapes) gives each shape its own."""
+    def fun(trainable, key, progress, pools):
         params = {**trainable, "constants": constants}
         batch = sample_batch(pools, key, config, scale)
         return losses.total_loss(params, batch, config.weights, progress)
+    return fun
+
+
+def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1):
+    """fun(trainable, key, progress) -> (total, terms): the objective a jaxopt solver minimises."""
+    pool_fun = make_pool_objective(config, constants, scale)
+
+    def fun(trainable, key, progress):
+        return pool_fun(trainable, key, progress, pools)
     return fun
 
 
