@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -128,6 +129,50 @@ def build_pools_parallel(geometries, config: TrainConfig, seed: int, source_ids:
         return list(ex.map(one, range(n)))
 
 
+# The group's jitted steps live at module level with the config static, so that every group of the same
+# config, shape count and device layout reuses one compilation (a closure per call would compile again).
+# The objective is `train`'s with the pools an argument: vmap gives each shape its own pools while the batch
+# key, a function of the step only, is shared, as it is between separate runs.
+
+def _progress(config: TrainConfig, step):
+    return jnp.asarray(step, jnp.float32) / jnp.float32(max(config.steps + config.lbfgs_steps, 1))
+
+
+def _sgd_solver(config, constants):
+    return make_solver(config, make_pool_objective(config, constants))
+
+
+def _lbfgs_solver(config, constants):
+    return make_lbfgs(make_pool_objective(config, constants, scale=config.lbfgs_batch_scale),
+                      config.lbfgs_linesearch, config.lbfgs_linesearch_init)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _sgd_init(config, trainable, constants, pools, k_data):
+    solver = _sgd_solver(config, constants)
+    return jax.vmap(lambda tr, p: solver.init_state(tr, jax.random.fold_in(k_data, 0), _progress(config, 0), p))(
+        trainable, pools)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _sgd_update(config, trainable, state, constants, pools, k_data, step):
+    solver = _sgd_solver(config, constants)
+    key, progress = jax.random.fold_in(k_data, step), _progress(config, step)
+    return jax.vmap(lambda tr, st, p: solver.update(tr, st, key, progress, p))(trainable, state, pools)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _lbfgs_init(config, trainable, constants, pools, batch_key):
+    solver = _lbfgs_solver(config, constants)
+    return jax.vmap(lambda tr, p: solver.init_state(tr, batch_key, jnp.float32(1.0), p))(trainable, pools)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _lbfgs_update(config, trainable, state, constants, pools, batch_key):
+    solver = _lbfgs_solver(config, constants)
+    return jax.vmap(lambda tr, st, p: solver.update(tr, st, batch_key, jnp.float32(1.0), p))(trainable, state, pools)
+
+
 def train_shapes(
     geometries: Sequence,
     config: TrainConfig,
@@ -184,32 +229,13 @@ def train_shapes(
     total_steps = config.steps + config.lbfgs_steps
     lbfgs_key = jax.random.fold_in(k_data, 2**30)
 
-    def progress_of(step):
-        return jnp.asarray(step, jnp.float32) / jnp.float32(max(total_steps, 1))
-
     def lbfgs_batch_key(step):
         return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
 
-    # `train`'s objective with the pools as an argument, so that vmap gives each shape its own pools while
-    # the batch key (a function of the step only) is shared, as it is between separate runs.
-    solver = make_solver(config, make_pool_objective(config, constants))
-    lbfgs = make_lbfgs(make_pool_objective(config, constants, scale=config.lbfgs_batch_scale),
-                       config.lbfgs_linesearch, config.lbfgs_linesearch_init) if config.lbfgs_steps else None
-
-    sgd_init = jax.jit(jax.vmap(lambda tr, p: solver.init_state(tr, jax.random.fold_in(k_data, 0), progress_of(0), p)))
-    sgd_update = jax.jit(jax.vmap(
-        lambda tr, st, p, step: solver.update(tr, st, jax.random.fold_in(k_data, step), progress_of(step), p),
-        in_axes=(0, 0, 0, None)))
-    if lbfgs is not None:
-        lbfgs_init = jax.jit(jax.vmap(lambda tr, p, bk: lbfgs.init_state(tr, bk, jnp.float32(1.0), p),
-                                      in_axes=(0, 0, None)))
-        lbfgs_update = jax.jit(jax.vmap(lambda tr, st, p, bk: lbfgs.update(tr, st, bk, jnp.float32(1.0), p),
-                                        in_axes=(0, 0, 0, None)))
-
     def init_state(phase, trainable, step=0):
         if phase == "sgd":
-            return sgd_init(trainable, jpools)
-        return lbfgs_init(trainable, jpools, lbfgs_batch_key(step))
+            return _sgd_init(config, trainable, constants, jpools, k_data)
+        return _lbfgs_init(config, trainable, constants, jpools, lbfgs_batch_key(step))
 
     def unpadded(tree):
         return jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], tree)
@@ -255,8 +281,10 @@ def train_shapes(
         save_checkpoint(checkpoint_path, stacked_params, unpadded(state), step, np.asarray(k_data), phase, run)
 
     program = _Program(init_state=init_state,
-                       sgd_update=lambda tr, st, step: sgd_update(tr, st, jpools, jnp.asarray(step, jnp.int32)),
-                       lbfgs_update=lambda tr, st, step: lbfgs_update(tr, st, jpools, lbfgs_batch_key(step)),
+                       sgd_update=lambda tr, st, step: _sgd_update(config, tr, st, constants, jpools, k_data,
+                                                                   jnp.asarray(step, jnp.int32)),
+                       lbfgs_update=lambda tr, st, step: _lbfgs_update(config, tr, st, constants, jpools,
+                                                                       lbfgs_batch_key(step)),
                        log_rows=log_rows, save=save if checkpoint_path is not None else None)
     trainable, state, step, steps_done = run_loop(program, config, trainable, state, step, phase, logs, t0,
                                                   total_steps, stop_after, time_budget_s, show_progress, on_checkpoint)
