@@ -59,8 +59,12 @@ presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near t
            (`python -m benchmarks.train_quality --preset default --models out/models`).
   paper    445,766 params (the release's net: 64 Fourier features at sigma 16, 6 x 256, two 64-wide head
            layers) and loss weights (self-supervised medial terms, no M supervision); 2000 ArmijoSGD steps at
-           batches of 8192, no budget. GPU-sized: on this CPU (loaded; BUILD_NOTES, first session) a 300 s
-           budget ran 20 steps in 392 s, essentially untrained (sdf_mae_near 0.084); not timed on a GPU.
+           batches of 8192, no budget. GPU-sized: on this CPU a 300 s budget runs 20-30 steps, essentially
+           untrained (sdf_mae_near 0.016-0.148 on six 20k-face meshes,
+           `python -m benchmarks.train_quality --preset paper --budget-s 300`); not timed on a GPU.
+
+several sources (or --list) train together in one program, one model directory each under --out
+(DIR/<stem>/); a source that cannot be loaded is skipped with one line.
 """
 
 
