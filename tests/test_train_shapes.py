@@ -71,6 +71,15 @@ def test_a_group_trains_each_shape_as_it_trains_alone(alone, one_device_group, d
     assert _max_sdf_difference(group[0].params, group[1].params) > 0.01
 
 
+def test_data_parallel_training_of_one_shape_matches_one_device(alone):
+    config, geometries, pools, results = alone
+    mesh = training.data_parallel_mesh(jax.devices()[:2])
+    assert mesh.devices.size == 2
+    parallel = training.train(geometries[0], config, seed=0, show_progress=False, pools=pools[0], mesh=mesh)
+    assert _max_sdf_difference(parallel.params, results[0].params) <= 1e-3
+    np.testing.assert_allclose([r["loss"] for r in parallel.log], [r["loss"] for r in results[0].log], rtol=1e-3)
+
+
 def test_a_stopped_group_resumes_bitwise(alone, one_device_group, tmp_path):
     config, geometries, pools, _ = alone
     run = shapes.group_run_record([training.run_record(s, config, 0) for s in SCENES], list(SCENES))
@@ -131,4 +140,5 @@ def test_train_command_with_several_meshes(tmp_path, capsys):
     assert main(argv) == 0 and "nothing to do" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "ball.ply"), str(tmp_path / "box.ply")]) == 2
     assert main(["train", "--list", str(tmp_path / "nope.txt"), "--out", str(tmp_path / "x")]) == 2
+    assert main(argv + ["--data-parallel"]) == 2
     assert not (tmp_path / "x").exists()

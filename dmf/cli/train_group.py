@@ -69,6 +69,9 @@ def run_group(args, sources: list[str]) -> int:
 
     if args.out is None:
         raise DmfInputError("several sources need --out DIR (each shape's model goes to DIR/<stem>/)")
+    if getattr(args, "data_parallel", False):
+        raise DmfInputError("--data-parallel trains one source on all devices; a group shards its shapes over "
+                            "them already")
     out = pathlib.Path(args.out)
     check_out(out)
     geometries, kept = [], []

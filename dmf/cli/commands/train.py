@@ -92,6 +92,9 @@ def register(subparsers) -> None:
                         "removed once the new run has written its first checkpoint")
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds of wall time for the main phase (pools included); then LBFGS, if any")
+    p.add_argument("--data-parallel", action="store_true",
+                   help="one source on all devices: each batch split over them, the parameters replicated (a "
+                        "group of sources shards its shapes instead)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-ao-calibration", dest="ao_calibration", action="store_false",
                    help="do not fit the MFAO constants (MODEL_DIR/ao.json) on the mesh after training; the model "
@@ -325,7 +328,8 @@ def _train(args, geometry, config, total: int, run_record: dict, out: pathlib.Pa
     result = training.train(geometry, config, seed=args.seed, checkpoint_path=checkpoint,
                             resume=resume, show_progress=not args.quiet, pools=pools, log=log,
                             time_budget_s=_remaining(config.time_budget_s, t0), run=run_record,
-                            on_checkpoint=on_checkpoint)
+                            on_checkpoint=on_checkpoint,
+                            mesh=training.data_parallel_mesh() if getattr(args, "data_parallel", False) else None)
     if not result.log:
         raise DmfInputError(f"--time-budget {config.time_budget_s:g} s ran out before the first step "
                             f"(the sample pools took {time.perf_counter() - t0:.1f} s); nothing written")

@@ -17,6 +17,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from dmf import atomic
@@ -82,6 +83,7 @@ def train(
     time_budget_s: float | None = None,
     run: dict | None = None,
     on_checkpoint: Callable[[int], None] | None = None,
+    mesh=None,
 ) -> TrainResult:
     """Train a medial field on the geometry. Resumes from ``checkpoint_path`` if it exists and ``resume``.
 
@@ -92,7 +94,12 @@ def train(
     records the same run (DmfInputError otherwise). ``on_checkpoint(step)`` is called after each checkpoint
     is on disk (`dmf train --overwrite` removes the previous model there, not before). A KeyboardInterrupt
     (and its subclasses, such as the SIGTERM of `dmf train`) checkpoints the last completed step, with the
-    log rows an uninterrupted run has by then, and is raised again as TrainInterrupted."""
+    log rows an uninterrupted run has by then, and is raised again as TrainInterrupted.
+
+    ``mesh`` (a `jax.sharding.Mesh`, e.g. `data_parallel_mesh()`) trains data-parallel: the pools and the
+    parameters are replicated on its devices, every batch is sharded along its first axis, and the compiler
+    reduces the gradients; the same run as on one device up to float reordering. The checkpoint is the same,
+    so a run resumes on any number of devices."""
     resuming = checkpoint_path is not None and resume and pathlib.Path(checkpoint_path).exists()
     if resuming and run is not None:
         differences = run_differences(checkpoint_info(checkpoint_path)[1], run)
@@ -103,21 +110,29 @@ def train(
         pools = build_pools(geometry, config, seed)
     pool_seconds = time.perf_counter() - t0
     jpools = Pools(*map(jnp.asarray, pools))
+    batch_sharding = None
+    if mesh is not None:
+        replicated = NamedSharding(mesh, PartitionSpec())
+        batch_sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+        jpools = jax.device_put(jpools, replicated)
 
     key = jax.random.PRNGKey(seed)
     k_init, k_data = jax.random.split(key)
     params0 = network.init(k_init, dataclasses.replace(config.network, dim=geometry.dim))
+    if mesh is not None:
+        params0 = jax.device_put(params0, replicated)
     trainable, constants = split_constants(params0)
     total_steps = config.steps + config.lbfgs_steps
 
-    fun = make_objective(config, jpools, constants)
+    fun = make_objective(config, jpools, constants, batch_sharding=batch_sharding)
     solver = make_solver(config, fun)
     lbfgs_key = jax.random.fold_in(k_data, 2**30)
 
     def lbfgs_batch_key(step):
         # One fixed batch per block of lbfgs_rotate iterations: LBFGS needs a deterministic objective.
         return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
-    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale),
+    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale,
+                                      batch_sharding=batch_sharding),
                        config.lbfgs_linesearch, config.lbfgs_linesearch_init) if config.lbfgs_steps else None
 
     def progress_of(step):
@@ -161,6 +176,11 @@ def train(
     trainable, state, step, steps_done = run_loop(program, config, trainable, state, step, phase, [log], t0,
                                                   total_steps, stop_after, time_budget_s, show_progress, on_checkpoint)
     return TrainResult(params_of(trainable), log, time.perf_counter() - t0, pool_seconds, steps_done)
+
+
+def data_parallel_mesh(devices=None) -> Mesh:
+    """A one-axis ("batch") mesh over the devices (default all) for `train(..., mesh=...)`."""
+    return Mesh(np.asarray(list(jax.devices() if devices is None else devices)), ("batch",))
 
 
 class _Program(NamedTuple):

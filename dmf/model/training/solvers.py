@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import warnings
 
+import jax
+
 from dmf.errors import DmfInputError
 from dmf.model import losses
 from dmf.model.training.config import TrainConfig
@@ -25,19 +27,22 @@ def split_constants(params):
     return trainable, params["constants"]
 
 
-def make_pool_objective(config: TrainConfig, constants, scale: int = 1):
+def make_pool_objective(config: TrainConfig, constants, scale: int = 1, batch_sharding=None):
     """fun(trainable, key, progress, pools) -> (total, terms): the objective with the pools an argument, so
-    that a vmap over shapes (dmf.model.training.shapes) gives each shape its own."""
+    that a vmap over shapes (dmf.model.training.shapes) gives each shape its own. With ``batch_sharding``
+    every batch array is constrained to it (data parallelism: the points split over the devices)."""
     def fun(trainable, key, progress, pools):
         params = {**trainable, "constants": constants}
         batch = sample_batch(pools, key, config, scale)
+        if batch_sharding is not None:
+            batch = jax.tree_util.tree_map(lambda a: jax.lax.with_sharding_constraint(a, batch_sharding), batch)
         return losses.total_loss(params, batch, config.weights, progress)
     return fun
 
 
-def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1):
+def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1, batch_sharding=None):
     """fun(trainable, key, progress) -> (total, terms): the objective a jaxopt solver minimises."""
-    pool_fun = make_pool_objective(config, constants, scale)
+    pool_fun = make_pool_objective(config, constants, scale, batch_sharding)
 
     def fun(trainable, key, progress):
         return pool_fun(trainable, key, progress, pools)
