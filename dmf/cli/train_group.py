@@ -10,12 +10,10 @@ hash, so a resumed group does not rebuild them.
 from __future__ import annotations
 
 import pathlib
-import signal
 import sys
 import time
 
-from dmf.cli.commands.train import (AO_FILE, EXIT_CODES, Terminated, _remaining, calibrate_ao, check_out, config_of,
-                                    interrupted_line, out_lock, sigterm_raises)
+from dmf.cli.commands.train import AO_FILE, _remaining, calibrate_ao, check_out, config_of, run_in_out
 from dmf.errors import DmfInputError
 
 POOL_CACHE = ".pools"
@@ -93,18 +91,7 @@ def run_group(args, sources: list[str]) -> int:
     names = shape_names(kept)
     runs = [training.run_record(src, config, args.seed) for src in kept]
     group = shapes.group_run_record(runs, names)
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-    try:
-        with out_lock(out), sigterm_raises():
-            return _train_group(args, geometries, kept, names, runs, group, config, total, out)
-    except KeyboardInterrupt as interrupt:
-        print(interrupted_line(interrupt, total), file=sys.stderr)
-        return EXIT_CODES[signal.SIGTERM if isinstance(interrupt.__cause__ or interrupt, Terminated)
-                          else signal.SIGINT]
-    finally:
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
+    return run_in_out(out, total, lambda: _train_group(args, geometries, kept, names, runs, group, config, total, out))
 
 
 def _train_group(args, geometries, sources, names, runs, group, config, total: int, out: pathlib.Path) -> int:

@@ -277,11 +277,17 @@ def run(args) -> int:
     run_record = training.run_record(args.source, config, args.seed)
     out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
     check_out(out)
+    return run_in_out(out, total, lambda: _train(args, geometry, config, total, run_record, out))
+
+
+def run_in_out(out: pathlib.Path, total: int, body) -> int:
+    """body() with --out made and locked and SIGTERM raising, so that an interrupt checkpoints; the
+    interrupt's one line and exit code."""
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
         with out_lock(out), sigterm_raises():
-            return _train(args, geometry, config, total, run_record, out)
+            return body()
     except KeyboardInterrupt as interrupt:
         print(interrupted_line(interrupt, total), file=sys.stderr)
         return EXIT_CODES[signal.SIGTERM if isinstance(interrupt.__cause__ or interrupt, Terminated)
