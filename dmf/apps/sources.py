@@ -131,12 +131,13 @@ def framed_orbit(source: FieldSource, azimuth: float, elevation: float, distance
 
 
 def render_source(source: FieldSource, camera: Camera, tracer, chunk: int, shadows: bool = False,
-                  mfao: bool = False, desc: str = "render") -> SourceView:
-    """The source seen by the camera through `trace_in_chunks`, lit by `default_light(camera)`."""
+                  mfao: bool = False, desc: str = "render", mesh=None) -> SourceView:
+    """The source seen by the camera through `trace_in_chunks` (its rays split over ``mesh``'s devices if
+    given), lit by `default_light(camera)`."""
     height, width = camera.height, camera.width
     origins, directions = (np.asarray(a) for a in camera_rays(camera))
     rays, timings = trace_in_chunks(source.field, source.params, tracer, origins, directions, chunk,
-                                    default_light(camera), shadows, desc=desc)
+                                    default_light(camera), shadows, desc=desc, mesh=mesh)
     images = images_from_rays(rays, height, width)
     hit = images.hit
     ao = None

@@ -16,12 +16,13 @@ from dmf.render.renderer import (
                                  images_from_rays,
                                  iteration_stats,
                                  render,
+                                 ray_mesh,
                                  render_rays,
                                  shade,
                                  trace_in_chunks,
 )
 from dmf.render.tracers import TRACERS, Tracer, trace
 
-__all__ = ["render", "render_rays", "trace_in_chunks", "images_from_rays", "iteration_stats", "shade",
+__all__ = ["render", "render_rays", "ray_mesh", "trace_in_chunks", "images_from_rays", "iteration_stats", "shade",
            "default_light", "RayOutputs", "Images", "ALBEDO", "AMBIENT", "OVERHEAD_LIGHT", "Tracer", "TRACERS",
            "trace", "Camera", "look_at", "orbit", "orbit_views", "framing_distance", "camera_rays"]

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from dmf.fields import Field, unit
@@ -116,17 +117,36 @@ def render(field: Field, params: Any, camera: Camera, tracer: "Tracer | str" = "
     return images_from_rays(rays, camera.height, camera.width)
 
 
+def ray_mesh(devices=None) -> Mesh:
+    """A one-axis ("rays") mesh over the devices (default all) for `trace_in_chunks(..., mesh=...)`."""
+    return Mesh(np.asarray(list(jax.devices() if devices is None else devices)), ("rays",))
+
+
 def trace_in_chunks(field: Field, params: Any, tracer: Tracer, origins: np.ndarray, directions: np.ndarray,
                     chunk: int, light=None, shadows: bool = False,
-                    desc: str = "tracing") -> tuple[RayOutputs, dict[str, float]]:
+                    desc: str = "tracing", mesh: Mesh | None = None) -> tuple[RayOutputs, dict[str, float]]:
     """`render_rays` over host-side chunks of exactly `chunk` rays (the last one padded), so one compile
     serves any number of rays and memory stays bounded; numpy (outputs, {"compile_s", "run_s"}), with a
-    progress bar on stderr. `light` defaults to OVERHEAD_LIGHT."""
+    progress bar on stderr. `light` defaults to OVERHEAD_LIGHT.
+
+    With ``mesh`` (`ray_mesh()`), each chunk's rays are split over its devices and the field's params are
+    replicated: rays are independent, so the compiler runs each device's share without communication. The
+    chunk is rounded up to a multiple of the device count."""
     n = len(origins)
     chunk = int(min(chunk, max(n, 1)))
     fn = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
     light = jnp.asarray(OVERHEAD_LIGHT if light is None else light, jnp.float32)
-    example = (jnp.zeros((chunk, 3), jnp.float32), jnp.tile(jnp.asarray([[0.0, 0.0, 1.0]]), (chunk, 1)))
+    put = jnp.asarray
+    if mesh is not None:
+        devices = mesh.devices.size
+        chunk = -(-chunk // devices) * devices
+        rays = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+        # Everything else on every device: a compiled call takes no array committed to one device only.
+        field, params, light = jax.device_put((field, params, light), NamedSharding(mesh, PartitionSpec()))
+
+        def put(a, dtype=jnp.float32):
+            return jax.device_put(np.asarray(a, dtype), rays)
+    example = (put(np.zeros((chunk, 3), np.float32)), put(np.tile(np.asarray([[0.0, 0.0, 1.0]], np.float32), (chunk, 1))))
     t0 = time.perf_counter()
     compiled = fn.lower(field, params, *example, tracer, light, shadows=shadows, chunk_size=chunk).compile()
     compile_s = time.perf_counter() - t0
@@ -140,8 +160,7 @@ def trace_in_chunks(field: Field, params: Any, tracer: Tracer, origins: np.ndarr
             if pad:
                 o = np.concatenate([o, np.broadcast_to(o[:1], (pad, 3))])
                 d = np.concatenate([d, np.broadcast_to(d[:1], (pad, 3))])
-            out = jax.device_get(compiled(field, params, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32),
-                                          tracer, light))
+            out = jax.device_get(compiled(field, params, put(o, jnp.float32), put(d, jnp.float32), tracer, light))
             for name, values in out._asdict().items():
                 if values is not None:
                     getattr(outputs, name)[s:s + chunk - pad] = values[:chunk - pad]

@@ -37,6 +37,7 @@ def run(args) -> int:
     from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
     from dmf.atomic import atomic_outputs, check_output_file, save_json
     from dmf.render.exr import render_channels, write_exr, write_preview_png
+    from dmf.render import ray_mesh
     from dmf.render.tracers import Tracer
 
     # Every output is checked before the render, so that an unwritable one fails at once, and never after the
@@ -68,7 +69,8 @@ def run(args) -> int:
     tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
                     max_iterations=int(args.max_iterations), understep=float(args.understep))
     rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",
-                             desc=f"render {width}x{height} {args.tracer}")
+                             desc=f"render {width}x{height} {args.tracer}",
+                             mesh=ray_mesh() if args.all_devices else None)
     stats = rendered.stats
     metadata = render_metadata(source, camera, tracer, args.shadows)
     channels = render_channels(rendered.images, rendered.ao)

@@ -33,7 +33,7 @@ def run(args) -> int:
     from dmf.apps.sources import load_field_source
     from dmf.atomic import check_output_file, save_npz
     from dmf.inputs import load_rays
-    from dmf.render import trace_in_chunks
+    from dmf.render import ray_mesh, trace_in_chunks
     from dmf.render.tracers import Tracer
 
     check_output_file(args.out, "--out", (".npz",))
@@ -57,7 +57,7 @@ def run(args) -> int:
     tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
                     max_iterations=int(args.max_iterations), understep=float(args.understep))
     out, timings = trace_in_chunks(source.field, source.params, tracer, o, directions, args.chunk,
-                                   desc=f"trace {args.tracer}")
+                                   desc=f"trace {args.tracer}", mesh=ray_mesh() if args.all_devices else None)
     hit = out.hit
     result = {
         "t": np.where(hit, source.length_to_source(out.depth), np.inf),
