@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from dmf.cli import main
-from dmf.cli.train_group import shape_names, sources_of
+from dmf.cli.commands.train import shape_names, sources_of
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import model_io, network, training

@@ -168,7 +168,7 @@ def train(
     def save(trainable, state, step, phase, logs):
         _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, logs[0], run)
 
-    program = _Program(init_state=init_state,
+    program = LoopProgram(init_state=init_state,
                        sgd_update=lambda tr, st, step: sgd_update(tr, st, jnp.asarray(step, jnp.int32)),
                        lbfgs_update=lambda tr, st, step: lbfgs_update(tr, st, lbfgs_batch_key(step)),
                        log_rows=lambda step, state, seconds: [_log_row(step, state, seconds)],
@@ -183,7 +183,7 @@ def data_parallel_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(list(jax.devices() if devices is None else devices)), ("batch",))
 
 
-class _Program(NamedTuple):
+class LoopProgram(NamedTuple):
     """What `run_loop` needs of a run, one shape or many (`dmf.model.training.shapes`): the solver state of a
     phase, the two updates, the log rows of a step (one per shape) and the checkpoint writer (None: none)."""
 
@@ -194,7 +194,7 @@ class _Program(NamedTuple):
     save: Callable | None  # (trainable, state, step, phase, logs) -> None
 
 
-def run_loop(program: _Program, config: TrainConfig, trainable, state, step: int, phase: str,
+def run_loop(program: LoopProgram, config: TrainConfig, trainable, state, step: int, phase: str,
              logs: list[list[dict]], t0: float, total_steps: int, stop_after: int | None,
              time_budget_s: float | None, show_progress: bool, on_checkpoint) -> tuple:
     """The steps from `step` (resumed or 0) to the end, the budget or `stop_after`, with the log and

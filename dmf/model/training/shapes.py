@@ -33,7 +33,7 @@ from dmf.errors import DmfInputError
 from dmf.model import network
 from dmf.model.training.checkpoints import checkpoint_info, checkpoint_phase, load_checkpoint, save_checkpoint
 from dmf.model.training.config import TrainConfig
-from dmf.model.training.loop import LOG, TrainResult, _Program, run_loop, write_log
+from dmf.model.training.loop import LOG, TrainResult, LoopProgram, run_loop, write_log
 from dmf.model.training.pools import Pools, build_pools
 from dmf.model.training.solvers import make_lbfgs, make_pool_objective, make_solver, split_constants
 
@@ -280,7 +280,7 @@ def train_shapes(
         stacked_params = {**unpadded(trainable), "constants": constants}
         save_checkpoint(checkpoint_path, stacked_params, unpadded(state), step, np.asarray(k_data), phase, run)
 
-    program = _Program(init_state=init_state,
+    program = LoopProgram(init_state=init_state,
                        sgd_update=lambda tr, st, step: _sgd_update(config, tr, st, constants, jpools, k_data,
                                                                    jnp.asarray(step, jnp.int32)),
                        lbfgs_update=lambda tr, st, step: _lbfgs_update(config, tr, st, constants, jpools,
