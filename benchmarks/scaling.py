@@ -81,18 +81,19 @@ def drift(entries) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--ks", type=int, nargs="*", default=[1, 2, 4, 8], help="group sizes (none: skip the throughput)")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--devices", type=int, default=1, help="devices of the group's mesh (host devices on a CPU)")
     ap.add_argument("--drift-steps", nargs="*", default=["4", "40", "30+30"],
                     help='SGD steps, or "SGD+LBFGS", per drift row (none: skip the drift)')
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} CPUs, {len(jax.devices())} devices; load before: {os.getloadavg()}", flush=True)
-    rows = throughput(args.ks, args.steps, args.devices)
-    print("| K | shape-steps/s | × sequential |")
-    print("|---|---|---|")
-    for r in rows:
-        print(f"| {r['K']} | {r['shape_steps_per_s']:.2f} | {r['ratio']:.2f} |")
+    if args.ks:
+        rows = throughput(args.ks, args.steps, args.devices)
+        print("| K | shape-steps/s | × sequential |")
+        print("|---|---|---|")
+        for r in rows:
+            print(f"| {r['K']} | {r['shape_steps_per_s']:.2f} | {r['ratio']:.2f} |")
     if args.drift_steps:
         drift(args.drift_steps)
     print(f"load after: {os.getloadavg()}")

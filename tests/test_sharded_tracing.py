@@ -21,7 +21,7 @@ def _rays(n=1001, seed=0):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-@pytest.mark.parametrize("tracer", ["medial"])  # sphere tracing is the medial tracer's subset of steps
+@pytest.mark.parametrize("tracer", ["medial"])  # the split is the caller's, the same for every tracer
 def test_rays_over_two_devices_match_one(tracer, tmp_path):
     assert len(jax.devices()) >= 2
     mesh = ray_mesh(jax.devices()[:2])
