@@ -3,11 +3,18 @@
 - Two host CPU devices, so sharding/pmap-style code paths are exercised on a laptop.
 - Strict dtype promotion: silent float64/int promotions are bugs in a float32 codebase.
 - The one jaxopt deprecation warning on import is filtered (pyproject.toml), nothing else.
+- One persistent XLA compilation cache for the whole run (.pytest_cache/jax-compilation-cache), shared by
+  both xdist workers and every `dmf` subprocess a test starts (they inherit the environment): many tests
+  compile the same training step or tracer, and compilation is most of their time on a CPU. The cache is
+  keyed by the program, the flags and the JAX version, so a hit runs the same executable.
 """
 import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__))), ".pytest_cache", "jax-compilation-cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pathlib  # noqa: E402
 

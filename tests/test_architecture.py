@@ -175,7 +175,8 @@ def _layer(module: str) -> int:
 
 def test_every_module_is_in_a_layer_or_the_small_base():
     base = sorted(m for m in SOURCES if m.startswith("dmf") and _layer(m) == 0)
-    assert base == ["dmf", "dmf.atomic", "dmf.chunking", "dmf.errors", "dmf.inputs", "dmf.source_options"]
+    assert base == ["dmf", "dmf.atomic", "dmf.chunking", "dmf.distributed", "dmf.errors", "dmf.inputs",
+                    "dmf.source_options"]
 
 
 def test_dmf_modules_import_only_their_own_layer_or_lower_ones():

@@ -245,11 +245,13 @@ def load_normalization(config_dict: dict) -> Normalization:
     return Normalization.from_dict(config_dict["normalization"])
 
 
-def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str, np.ndarray]:
+def fields_at(params, config_dict: dict, points, chunk: int = 16384, mesh=None) -> dict[str, np.ndarray]:
     """The trained field at points in *mesh* coordinates, in mesh units (for `dmf fields MODEL_DIR`).
 
     Keys: sdf, grad (autodiff ∇Φ, unit-free), grad_head (the g head), medial (M), medial_inner,
-    medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates)."""
+    medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates).
+    With ``mesh`` (a jax.sharding.Mesh of this process's devices), each chunk's points are split over its
+    devices (the chunk rounded up to a multiple of them), the params replicated."""
     from dmf.chunking import iter_chunked
 
     norm = load_normalization(config_dict)
@@ -262,13 +264,23 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384) -> dict[str
     for s in range(0, n, chunk):
         x[s:s + chunk] = norm.to_normalized(np.asarray(points[s:s + chunk], np.float64))
 
-    @jax.jit
-    def fn(p):
+    def fields(params, p):
         out = network.apply(params, p)
         phi, grad = network.sdf_and_gradient(params, p)
         m = network.signed_medial(out)
         return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
                 "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
+
+    if mesh is not None and mesh.size > 1:
+        from jax.sharding import PartitionSpec
+
+        chunk = -(-chunk // mesh.size) * mesh.size
+        split = PartitionSpec(tuple(mesh.axis_names))
+        # Points are independent: each device evaluates its block, with no communication.
+        fn = jax.jit(lambda p: jax.shard_map(fields, mesh=mesh, in_specs=(PartitionSpec(), split), out_specs=split)(
+            params, p))
+    else:
+        fn = jax.jit(lambda p: fields(params, p))
 
     lengths = ("sdf", "medial", "medial_inner", "medial_outer")
     to_mesh = {k: norm.length_to_mesh for k in lengths} | {"medial_center": norm.to_mesh}

@@ -22,6 +22,9 @@ def register(sub) -> None:
     p.add_argument("--points", required=True, help="(N, 3) float .npy in the source's coordinates")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--cap", type=float, default=np.inf, help="value of M where a spoke never meets the medial axis (default inf)")
+    p.add_argument("--all-devices", action="store_true",
+                   help="a model's points split over all devices (GPUs, or host devices with XLA_FLAGS="
+                        "--xla_force_host_platform_device_count=N)")
     p.set_defaults(func=run)
 
 
@@ -49,12 +52,19 @@ def mesh_fields(mesh_path: str, points: np.ndarray, cap: float, progress: bool =
     }
 
 
-def model_fields(directory, points: np.ndarray) -> dict[str, np.ndarray]:
-    """A trained model's fields at mesh-coordinate points: the mesh keys (no bdf: networks have none) plus grad."""
+def model_fields(directory, points: np.ndarray, all_devices: bool = False) -> dict[str, np.ndarray]:
+    """A trained model's fields at mesh-coordinate points: the mesh keys (no bdf: networks have none) plus grad;
+    with all_devices, the points split over every device of this process."""
     from dmf.model.model_io import fields_at, load_model
 
     params, config = load_model(directory)
-    out = fields_at(params, config, points)
+    mesh = None
+    if all_devices:
+        import jax
+        from jax.sharding import Mesh
+
+        mesh = Mesh(np.asarray(jax.local_devices()), ("points",))
+    out = fields_at(params, config, points, mesh=mesh)
     # One Newton step onto the learned zero set, in slices into one array so that 10⁷ points never hold the
     # whole-array temporaries (the same values, row by row).
     closest = np.empty(np.broadcast_shapes(points.shape, out["grad"].shape), np.result_type(points, out["sdf"], out["grad"]))
@@ -109,7 +119,10 @@ def run(args) -> int:
     points = load_points(args.points)
     src = pathlib.Path(args.source)
     if src.is_dir():
-        out = model_fields(src, points)
+        out = model_fields(src, points, all_devices=args.all_devices)
+    elif args.all_devices:
+        raise DmfInputError("--all-devices applies to a trained model directory (mesh and scene fields are exact, "
+                            "computed on the host)")
     elif src.suffix.lower() in MESH_SUFFIXES or src.exists():
         out = mesh_fields(str(src), points, args.cap)
     else:

@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 
+from dmf import distributed
 from dmf.errors import DmfInputError
 from dmf.source_options import add_source_arguments, check_tracer_arguments
 
@@ -29,6 +30,7 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output .exr")
     p.add_argument("--stats", default=None, help="write iteration statistics and timings to this .json")
     p.add_argument("--preview", default=None, help="also write a tone-mapped preview to this .png")
+    distributed.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -40,37 +42,48 @@ def run(args) -> int:
     from dmf.render import ray_mesh
     from dmf.render.tracers import Tracer
 
-    # Every output is checked before the render, so that an unwritable one fails at once, and never after the
-    # EXR is already on disk without its stats or preview.
-    check_output_file(args.out, "--out", (".exr",))
-    if args.stats:
-        check_output_file(args.stats, "--stats", (".json",))
-    if args.preview:
-        check_output_file(args.preview, "--preview", (".png",))
-    if len(args.res) not in (1, 2) or min(args.res) < 1 or max(args.res) > 16384:
-        raise DmfInputError("--res takes W [H], each between 1 and 16384")
-    width = args.res[0]
-    height = args.res[1] if len(args.res) == 2 else width
-    view = args.view if args.view is not None else [30.0, 20.0]
-    if len(view) not in (2, 3):
-        raise DmfInputError("--view takes AZIMUTH ELEVATION [DISTANCE]")
-    if not all(math.isfinite(v) for v in view) or (len(view) == 3 and not view[2] > 0):
-        raise DmfInputError(f"--view takes finite angles and a positive distance, got {' '.join(map(str, view))}")
-    if not 0 < args.fov < 180:
-        raise DmfInputError(f"--fov must be between 0 and 180 degrees (exclusive), got {args.fov}")
-    check_tracer_arguments(args)
-    source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
-                               need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
-                               subdivisions=args.grid_subdivisions)
-    if args.tracer == "medial" or args.ao == "mfao":
-        source.field.require("medial")
-    camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
-                                 width, height)
-    tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
-                    max_iterations=int(args.max_iterations), understep=float(args.understep))
+    processes = distributed.initialize(args)
+    distributed.agree_on_arguments(args, processes)
+
+    def prepare():
+        # Every output is checked before the render, so that an unwritable one fails at once, and never after the
+        # EXR is already on disk without its stats or preview.
+        check_output_file(args.out, "--out", (".exr",))
+        if args.stats:
+            check_output_file(args.stats, "--stats", (".json",))
+        if args.preview:
+            check_output_file(args.preview, "--preview", (".png",))
+        if len(args.res) not in (1, 2) or min(args.res) < 1 or max(args.res) > 16384:
+            raise DmfInputError("--res takes W [H], each between 1 and 16384")
+        width = args.res[0]
+        height = args.res[1] if len(args.res) == 2 else width
+        view = args.view if args.view is not None else [30.0, 20.0]
+        if len(view) not in (2, 3):
+            raise DmfInputError("--view takes AZIMUTH ELEVATION [DISTANCE]")
+        if not all(math.isfinite(v) for v in view) or (len(view) == 3 and not view[2] > 0):
+            raise DmfInputError(f"--view takes finite angles and a positive distance, got {' '.join(map(str, view))}")
+        if not 0 < args.fov < 180:
+            raise DmfInputError(f"--fov must be between 0 and 180 degrees (exclusive), got {args.fov}")
+        check_tracer_arguments(args)
+        source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
+                                   need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
+                                   subdivisions=args.grid_subdivisions)
+        if args.tracer == "medial" or args.ao == "mfao":
+            source.field.require("medial")
+        camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
+                                     width, height)
+        tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
+                        max_iterations=int(args.max_iterations), understep=float(args.understep))
+        return source, camera, tracer, width, height
+
+    # Several processes share one image: each traces its devices' blocks of rays, all of them get the image,
+    # and process 0 alone writes it. A user error on any process stops every one (one line each).
+    source, camera, tracer, width, height = distributed.checked_together(prepare, processes)
     rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",
                              desc=f"render {width}x{height} {args.tracer}",
-                             mesh=ray_mesh() if args.all_devices else None)
+                             mesh=ray_mesh() if args.all_devices or processes.many else None)
+    if processes.index != 0:
+        return 0
     stats = rendered.stats
     metadata = render_metadata(source, camera, tracer, args.shadows)
     channels = render_channels(rendered.images, rendered.ao)

@@ -33,6 +33,7 @@ import socket
 import sys
 import time
 
+from dmf import distributed
 from dmf.errors import DmfInputError
 from dmf.source_options import PRESET_NAMES
 
@@ -104,6 +105,7 @@ def register(subparsers) -> None:
                    help="one source on all devices: each batch split over them, the parameters replicated (a "
                         "group of sources shards its shapes instead)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    distributed.add_arguments(p)
     p.add_argument("--no-ao-calibration", dest="ao_calibration", action="store_false",
                    help="do not fit the MFAO constants (MODEL_DIR/ao.json) on the mesh after training; the model "
                         "then uses the defaults (`dmf ao calibrate` fits them later)")
@@ -158,10 +160,10 @@ def _lock_owner(path: pathlib.Path) -> tuple[int, str] | None:
 
 
 @contextlib.contextmanager
-def out_lock(out: pathlib.Path):
-    """Hold `out/LOCK` (created with O_EXCL, holding "pid host") for the block, removing it afterwards, also
+def out_lock(out: pathlib.Path, name: str = LOCK):
+    """Hold `out/name` (default LOCK, created with O_EXCL, holding "pid host") for the block, removing it afterwards, also
     on an error or an interrupt. A lock whose pid is gone on this host is reported and taken over."""
-    path = out / LOCK
+    path = out / name
     host = socket.gethostname()
     for _ in range(3):  # a stale lock is removed and creation retried; a racing run may win the retry
         try:
@@ -270,9 +272,15 @@ def check_out(out: pathlib.Path) -> None:
 
 def run(args) -> int:
     check_arguments(args)
+    distributed.check_arguments(args)
     sources = sources_of(args)
+    processes = distributed.initialize(args)
     if len(sources) != 1 or args.list is not None:
-        return run_group(args, sources)
+        return run_group(args, sources, processes)
+    if processes.many:
+        raise DmfInputError(f"one source cannot be shared by {processes.count} processes: each process trains "
+                            f"its own shapes of a group (give several sources or --list); --data-parallel "
+                            f"spreads one source over one process's devices")
     args.source = sources[0]
     # The library (jax, jaxopt) is imported here, not at the top, so that `dmf --help` stays instant.
     from dmf.geometry import load_geometry
@@ -286,13 +294,13 @@ def run(args) -> int:
     return run_in_out(out, total, lambda: _train(args, geometry, config, total, run_record, out))
 
 
-def run_in_out(out: pathlib.Path, total: int, body) -> int:
-    """body() with --out made and locked and SIGTERM raising, so that an interrupt checkpoints; the
-    interrupt's one line and exit code."""
+def run_in_out(out: pathlib.Path, total: int, body, lock: str = LOCK) -> int:
+    """body() with --out made and locked (out/lock) and SIGTERM raising, so that an interrupt checkpoints;
+    the interrupt's one line and exit code."""
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        with out_lock(out), sigterm_raises():
+        with out_lock(out, lock), sigterm_raises():
             return body()
     except KeyboardInterrupt as interrupt:
         print(interrupted_line(interrupt, total), file=sys.stderr)
@@ -301,7 +309,8 @@ def run_in_out(out: pathlib.Path, total: int, body) -> int:
     finally:
         # A run that wrote nothing (refused, or stopped before its first checkpoint) leaves no empty --out.
         if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
+            with contextlib.suppress(OSError):  # another process of a group may have just written into it
+                out.rmdir()
 
 
 def _train(args, geometry, config, total: int, run_record: dict, out: pathlib.Path) -> int:
@@ -442,47 +451,92 @@ def shape_names(sources) -> list[str]:
     return names
 
 
-def run_group(args, sources: list[str]) -> int:
+def group_checkpoint_name(processes: distributed.Processes) -> str:
+    """One process: group-checkpoint.npz; process I of N: group-checkpoint-I-of-N.npz (its own shapes only)."""
+    from dmf.model.training import shapes
+
+    if not processes.many:
+        return shapes.GROUP_CHECKPOINT
+    stem = shapes.GROUP_CHECKPOINT.removesuffix(".npz")
+    return f"{stem}-{processes.index}-of-{processes.count}.npz"
+
+
+def lock_name(processes: distributed.Processes) -> str:
+    return LOCK if not processes.many else f"{LOCK.removesuffix('.lock')}-{processes.index}-of-{processes.count}.lock"
+
+
+def _group_arguments(args, sources) -> str:
+    """What every process of a group must have been given alike (all but --process-id)."""
+    import json
+
+    keys = ("out", "preset", "steps", "lbfgs_steps", "seed", "checkpoint_every", "overwrite", "time_budget",
+            "coordinator", "num_processes")
+    return json.dumps({"sources": list(sources), **{k: getattr(args, k, None) for k in keys}}, sort_keys=True)
+
+
+def run_group(args, sources: list[str], processes: distributed.Processes = distributed.ONE_PROCESS) -> int:
     from dmf.geometry import load_geometry
     from dmf.model import training
     from dmf.model.training import shapes
 
-    if args.out is None:
-        raise DmfInputError("several sources need --out DIR (each shape's model goes to DIR/<stem>/)")
-    if getattr(args, "data_parallel", False):
-        raise DmfInputError("--data-parallel trains one source on all devices; a group shards its shapes over "
-                            "them already")
+    error = None
+    try:
+        if args.out is None:
+            raise DmfInputError("several sources need --out DIR (each shape's model goes to DIR/<stem>/)")
+        if getattr(args, "data_parallel", False):
+            raise DmfInputError("--data-parallel trains one source on all devices; a group shards its shapes over "
+                                "them already")
+        if len(sources) < processes.count:
+            raise DmfInputError(f"{len(sources)} sources for {processes.count} processes: each process trains at "
+                                f"least one shape (give more sources or fewer processes)")
+        check_out(pathlib.Path(args.out))
+    except DmfInputError as e:
+        error = e
+    distributed.agree(_group_arguments(args, sources), "sources or options", processes)
+    distributed.all_succeed(error, processes)
+    # From here on each process trains its own shapes and needs nothing from the others.
+    distributed.leave(processes)
     out = pathlib.Path(args.out)
-    check_out(out)
-    geometries, kept = [], []
-    for src in sources:
+    # Names come from the whole list, so that a shape's directory is the same whichever process trains it and
+    # whichever other source fails to load.
+    all_names = shape_names(sources)
+    mine = distributed.owned(len(sources), processes)
+    where = f" ({processes.label})" if processes.many else ""
+    geometries, kept, names = [], [], []
+    for i in mine:
+        src = sources[i]
         try:
             geometry = load_geometry(src)
         except DmfInputError as e:
-            print(f"dmf train: skipping {src}: {e}", file=sys.stderr)
+            print(f"dmf train{where}: skipping {src}: {e}", file=sys.stderr)
             continue
         if geometries and geometry.dim != geometries[0].dim:
-            print(f"dmf train: skipping {src}: a {geometry.dim}D source in a group of {geometries[0].dim}D ones",
-                  file=sys.stderr)
+            print(f"dmf train{where}: skipping {src}: a {geometry.dim}D source in a group of "
+                  f"{geometries[0].dim}D ones", file=sys.stderr)
             continue
         geometries.append(geometry)
         kept.append(src)
+        names.append(all_names[i])
     if not geometries:
-        raise DmfInputError(f"none of the {len(sources)} sources could be loaded; nothing trained")
+        raise DmfInputError(f"none of the {len(mine)} sources{where} could be loaded; nothing trained")
     config, total = config_of(args, geometries[0].dim)
-    names = shape_names(kept)
     runs = [training.run_record(src, config, args.seed) for src in kept]
     group = shapes.group_run_record(runs, names)
-    return run_in_out(out, total, lambda: _train_group(args, geometries, kept, names, runs, group, config, total, out))
+    return run_in_out(out, total, lambda: _train_group(args, geometries, kept, names, runs, group, config, total,
+                                                       out, processes), lock=lock_name(processes))
 
 
-def _train_group(args, geometries, sources, names, runs, group, config, total: int, out: pathlib.Path) -> int:
+def _train_group(args, geometries, sources, names, runs, group, config, total: int, out: pathlib.Path,
+                 processes: distributed.Processes = distributed.ONE_PROCESS) -> int:
     import jax
 
     from dmf.model import network, training
     from dmf.model.training import shapes
 
-    checkpoint = out / shapes.GROUP_CHECKPOINT
+    checkpoint = out / group_checkpoint_name(processes)
+    where = f" ({processes.label})" if processes.many else ""
+    others = sorted(p.name for p in out.glob(shapes.GROUP_CHECKPOINT.removesuffix(".npz") + "*.npz")
+                    if p.name != checkpoint.name)
     dirs = [out / n for n in names]
     resume = False
     if not args.overwrite:
@@ -491,8 +545,8 @@ def _train_group(args, geometries, sources, names, runs, group, config, total: i
         except DmfInputError as e:
             raise DmfInputError(f"--out {out}: {e}; --overwrite starts over") from None
         if all(e.holds == "a finished model" and not e.differences for e in existing):
-            print(f"dmf train: {out} already holds the finished models of these {len(dirs)} runs; nothing to do "
-                  f"(--overwrite trains them again)", file=sys.stderr)
+            print(f"dmf train{where}: {out} already holds the finished models of these {len(dirs)} runs; nothing to "
+                  f"do (--overwrite trains them again)", file=sys.stderr)
             return 0
         if checkpoint.is_file():
             step, recorded = training.checkpoint_info(checkpoint)
@@ -501,18 +555,22 @@ def _train_group(args, geometries, sources, names, runs, group, config, total: i
                 raise DmfInputError(f"--out {out} holds a checkpoint of another group ({'; '.join(differences[:3])}); "
                                     f"--overwrite starts over there (or give another --out)")
             resume = True
-            print(f"dmf train: resuming step {step} of {total} for {len(dirs)} shapes from {checkpoint}",
+            print(f"dmf train{where}: resuming step {step} of {total} for {len(dirs)} shapes from {checkpoint}",
                   file=sys.stderr)
         else:
             for d, e in zip(dirs, existing):
                 if e.holds != "nothing" and e.differences:
                     raise DmfInputError(f"--out {d} holds {e.holds} of another run, differing in "
                                         f"{', '.join(e.differences)}; --overwrite starts over there")
+            if others:
+                raise DmfInputError(f"--out {out} holds {', '.join(others)}, the checkpoint of a run with another "
+                                    f"number of processes; rerun it with that layout, or --overwrite starts over")
 
     logs = [training.read_log(d / training.LOG) for d in dirs] if resume else [[] for _ in dirs]
     t0 = time.perf_counter()
-    mesh = shapes.shape_mesh()
-    print(f"dmf train: {len(dirs)} shapes on {mesh.devices.size} device(s) "
+    # A process trains its shapes on its own devices: shapes share nothing, so no step waits on another process.
+    mesh = shapes.shape_mesh(distributed.local_devices())
+    print(f"dmf train{where}: {len(dirs)} shapes on {mesh.devices.size} device(s) "
           f"({shapes.padded_count(len(dirs), mesh)} slots); building sample pools", file=sys.stderr)
     pools = shapes.build_pools_parallel(geometries, config, args.seed, source_ids=[r["source"] for r in runs],
                                         cache_dir=out / POOL_CACHE)
@@ -520,6 +578,8 @@ def _train_group(args, geometries, sources, names, runs, group, config, total: i
     def discard_old_models(step):
         for d in dirs:
             training.discard_model(d)
+        for name in others:  # another layout's checkpoints would refuse the next run
+            (out / name).unlink(missing_ok=True)
     result = shapes.train_shapes(geometries, config, seed=args.seed, checkpoint_path=checkpoint, resume=resume,
                                  show_progress=not args.quiet, pools=pools, logs=logs,
                                  time_budget_s=_remaining(config.time_budget_s, t0), run=group, log_dirs=dirs,
@@ -534,10 +594,10 @@ def _train_group(args, geometries, sources, names, runs, group, config, total: i
         metrics = {"steps": total, "steps_done": res.steps_done, "param_count": network.param_count(res.params),
                    "wall_s": wall, "pool_s": round(res.pool_seconds, 3), "final": res.log[-1] if res.log else {},
                    "group": {"shapes": len(dirs), "devices": int(mesh.devices.size), "name": name,
-                             "processes": jax.process_count()}}
+                             "processes": jax.process_count(), "process": jax.process_index()}}
         (d / AO_FILE).unlink(missing_ok=True)
         training.save_trained_model(d, res.params, config_dict, res.log, metrics)
-        print(f"dmf train: wrote {d}", file=sys.stderr)
+        print(f"dmf train{where}: wrote {d}", file=sys.stderr)
     if getattr(args, "ao_calibration", True):
         for d, geometry, res in zip(dirs, geometries, result):
             calibrate_ao(d, res.params, geometry, args.seed)

@@ -1,0 +1,210 @@
+"""Several processes on JAX's distributed runtime: start-up from flags or from the launcher's environment,
+which shapes of a group a process owns, and the few collectives the commands need (agreement, gathering).
+
+    dmf train a.ply b.ply c.ply --out DIR --coordinator host0:12355 --num-processes 2 --process-id 0  # host0
+    dmf train a.ply b.ply c.ply --out DIR --coordinator host0:12355 --num-processes 2 --process-id 1  # host1
+    srun -n 8 dmf train --list shapes.txt --out DIR     # SLURM: JAX reads rank, size and coordinator from srun
+    mpirun -n 8 dmf train --list shapes.txt --out DIR   # Open MPI likewise
+
+Shapes are independent, so a group's processes share no state while they train: process I trains shapes
+I, I + N, I + 2N, ... of the group on its own devices and writes only their model directories and its own
+checkpoint. The runtime's collectives are used where the processes must agree (the same sources, config and
+seed on all of them, checked before anything is written) and, for a render, to gather the image. Without
+flags and outside srun/mpirun, nothing starts and a command runs as one process.
+
+This module imports no JAX at the top, so that `dmf --help` stays instant.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import re
+from typing import NamedTuple, Sequence
+
+from dmf.errors import DmfInputError
+
+# Set by srun and by mpirun for every task they start; one task is an ordinary single-process run. An
+# salloc shell has SLURM_NTASKS but no step, so a command typed there does not wait for peers that never come.
+LAUNCHER_SIZES = (("SLURM_STEP_NUM_TASKS", "srun"), ("OMPI_COMM_WORLD_SIZE", "mpirun"))
+MESSAGE_BYTES = 480  # one error line per process, gathered as fixed-size bytes (collectives need static shapes)
+
+
+class Processes(NamedTuple):
+    """This process's place among the command's processes."""
+    index: int
+    count: int
+
+    @property
+    def many(self) -> bool:
+        return self.count > 1
+
+    @property
+    def label(self) -> str:
+        return f"process {self.index + 1}/{self.count}" if self.many else ""
+
+
+ONE_PROCESS = Processes(0, 1)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("several processes (jax.distributed; srun and mpirun are detected without flags)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service (the same on every process)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="how many processes take part")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0 to N-1")
+
+
+def check_arguments(args) -> None:
+    """One-line errors for the flags, before anything is started."""
+    given = [getattr(args, n, None) is not None for n in ("coordinator", "num_processes", "process_id")]
+    if any(given) and not all(given):
+        raise DmfInputError("--coordinator, --num-processes and --process-id go together: give all three")
+    if not all(given):
+        return
+    if not re.fullmatch(r"[^\s:]+:\d{1,5}", args.coordinator) or not 0 < int(args.coordinator.rsplit(":", 1)[1]) < 65536:
+        raise DmfInputError(f"--coordinator takes HOST:PORT with a port in 1-65535, got {args.coordinator!r}")
+    if args.num_processes < 1:
+        raise DmfInputError(f"--num-processes must be >= 1, got {args.num_processes}")
+    if not 0 <= args.process_id < args.num_processes:
+        raise DmfInputError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+
+
+def launcher_size(environ=os.environ) -> tuple[int, str | None]:
+    """(tasks, launcher) when this process was started by srun or mpirun with more than one task, else (1, None)."""
+    for name, launcher in LAUNCHER_SIZES:
+        value = environ.get(name, "")
+        if value.isdigit() and int(value) > 1:
+            return int(value), launcher
+    return 1, None
+
+
+def initialize(args, timeout_s: int = 300) -> Processes:
+    """Start jax.distributed from the flags, or from srun's / mpirun's environment, before any JAX
+    computation; the single process otherwise. On CPU the collectives are gloo's (XLA's CPU default has none
+    across processes)."""
+    check_arguments(args)
+    flags = getattr(args, "coordinator", None) is not None
+    tasks, launcher = launcher_size()
+    if not flags and launcher is None:
+        return ONE_PROCESS
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        if flags:
+            if args.num_processes == 1:
+                return ONE_PROCESS
+            jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                       process_id=args.process_id, initialization_timeout=timeout_s)
+        else:
+            jax.distributed.initialize(initialization_timeout=timeout_s)
+    except (RuntimeError, ValueError) as e:
+        where = f"--coordinator {args.coordinator}" if flags else f"{launcher}'s environment ({tasks} tasks)"
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise DmfInputError(f"could not start {where} as one of several processes: {reason}") from None
+    return Processes(jax.process_index(), jax.process_count())
+
+
+def owned(count: int, processes: Processes) -> list[int]:
+    """The group members process I trains: I, I + N, ... (dealt in turn, so that sizes sorted in a list
+    spread evenly)."""
+    return list(range(processes.index, count, processes.count))
+
+
+def _gather_bytes(data: bytes, size: int):
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    buf = np.zeros(size, np.uint8)
+    raw = data[:size]
+    buf[:len(raw)] = np.frombuffer(raw, np.uint8)
+    return np.asarray(multihost_utils.process_allgather(buf))  # (processes, size)
+
+
+def agree(text: str, what: str, processes: Processes) -> None:
+    """Every process must have been given the same `text` (its arguments, say): a hash of it is gathered,
+    and a difference is one error line on every process."""
+    if not processes.many:
+        return
+    digests = _gather_bytes(hashlib.sha256(text.encode()).digest(), 32)
+    differ = [i for i in range(len(digests)) if bytes(digests[i]) != bytes(digests[0])]
+    if differ:
+        raise DmfInputError(f"the processes were given different {what}: process{'es' if len(differ) > 1 else ''} "
+                            f"{', '.join(str(i) for i in differ)} differ from process 0 (start every process with "
+                            f"the same command, apart from --process-id)")
+
+
+def agree_on_arguments(args, processes: Processes) -> None:
+    """`agree` on a command's parsed arguments, all but --process-id."""
+    import json
+
+    given = {k: v for k, v in sorted(vars(args).items()) if k not in ("process_id", "func")}
+    agree(json.dumps(given, sort_keys=True, default=repr), "arguments", processes)
+
+
+def all_succeed(error: DmfInputError | None, processes: Processes) -> None:
+    """A collective check point: if any process met a user error, every process raises it (the first one's
+    line, naming the process), so that no process waits in a collective for a peer that has stopped."""
+    if not processes.many:
+        if error is not None:
+            raise error
+        return
+    lines = _gather_bytes(str(error).encode()[:MESSAGE_BYTES - 1] + b"\0" if error is not None else b"", MESSAGE_BYTES)
+    for i, row in enumerate(lines):
+        message = bytes(row).split(b"\0")[0].decode(errors="replace")
+        if message:
+            raise DmfInputError(message if i == processes.index else f"process {i}: {message}")
+
+
+def checked_together(prepare, processes: Processes):
+    """prepare()'s result; a user error (DmfInputError) in it on any process is raised on every process
+    (`all_succeed`), so that none goes on to a collective that its stopped peer will never join."""
+    try:
+        result, error = prepare(), None
+    except DmfInputError as e:
+        result, error = None, e
+    all_succeed(error, processes)
+    return result
+
+
+def leave(processes: Processes) -> None:
+    """Leave the runtime (jax.distributed.shutdown, a barrier of every process): for work that needs no
+    collective after its start, such as a group's training. Process 0 hosts the coordination service, and a
+    peer that misses its heartbeats aborts the others, so a process that stayed would be stopped by a
+    killed peer and would stop every peer when it finished first; once out, each process runs on its own
+    devices alone, and a killed one resumes from its own checkpoint."""
+    if processes.many:
+        import jax
+
+        jax.distributed.shutdown()
+
+
+def barrier(name: str, processes: Processes) -> None:
+    """Wait for every process to get here."""
+    if processes.many:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def host_arrays(tree):
+    """A pytree of jax.Arrays on the host as numpy, the shards of other processes gathered (an all-gather)
+    where an array is not fully addressable here."""
+    import jax
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    def one(a):
+        if a is None:
+            return None
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+        return np.asarray(jax.device_get(a))
+    return jax.tree_util.tree_map(one, tree, is_leaf=lambda x: x is None)
+
+
+def local_devices() -> Sequence:
+    import jax
+
+    return jax.local_devices()

@@ -1,0 +1,156 @@
+"""Two processes on localhost (jax.distributed, gloo collectives, free ports): a group's shapes dealt to the
+processes, each process's models bitwise those of its shapes trained as a group in one process, a killed
+process resumed without its peer stopping, and a render shared by two processes equal to one process's."""
+import dataclasses
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from dmf import atomic, distributed
+from dmf.errors import DmfInputError
+from dmf.geometry import load_geometry
+from dmf.model import model_io, network, training
+from dmf.model.training import shapes
+
+SCENES = ("torus", "capsule", "sphere")
+STEPS, EVERY = 30, 5
+TIMEOUT_S = 600  # generous: a loaded CI machine compiles slowly
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(args, port, count=2):
+    """`dmf ARGS` as processes 0..count-1 of one run, each with one CPU device."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    return [subprocess.Popen([sys.executable, "-m", "dmf.cli", *map(str, args), "--coordinator", f"127.0.0.1:{port}",
+                              "--num-processes", str(count), "--process-id", str(i)],
+                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in range(count)]
+
+
+def _finish(procs):
+    """(return codes, stderr texts); every process is killed on the way out, whatever happens."""
+    try:
+        errs = [p.communicate(timeout=TIMEOUT_S)[1].decode() for p in procs]
+        return [p.returncode for p in procs], errs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _train_args(out):
+    return ["train", *SCENES, "--out", out, "--preset", "quick", "--steps", STEPS, "--lbfgs-steps", 0,
+            "--checkpoint-every", EVERY, "--quiet", "--no-ao-calibration"]
+
+
+def test_owned_shapes_are_dealt_in_turn():
+    assert distributed.owned(5, distributed.Processes(0, 2)) == [0, 2, 4]
+    assert distributed.owned(5, distributed.Processes(1, 2)) == [1, 3]
+    assert distributed.owned(1, distributed.ONE_PROCESS) == [0]
+
+
+def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
+    out = tmp_path / "group"
+    procs = _launch(_train_args(out), _free_port())
+    try:
+        victim_checkpoint = out / "group-checkpoint-1-of-2.npz"
+        deadline = time.monotonic() + TIMEOUT_S
+        while not victim_checkpoint.exists() and procs[1].poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        procs[1].send_signal(signal.SIGKILL)
+        codes, errs = _finish(procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert victim_checkpoint.exists(), f"no checkpoint before the kill: {errs[1][-2000:]}"
+    assert not (out / "capsule" / model_io.PARAMS).exists(), "process 1 finished before it was killed"
+    killed_at = int(atomic.load_npz(victim_checkpoint)["step"])
+    assert 0 < killed_at < STEPS
+    # The peer of the killed process trains on to its end: its shapes need nothing from process 1.
+    assert codes[0] == 0, errs[0][-2000:]
+    assert (out / "torus" / model_io.PARAMS).exists() and (out / "sphere" / model_io.PARAMS).exists()
+
+    codes, errs = _finish(_launch(_train_args(out), _free_port()))
+    assert codes == [0, 0], errs
+    assert "nothing to do" in errs[0]
+    assert f"resuming step {killed_at} of {STEPS} for 1 shapes" in errs[1]
+
+    # Process 0 trained torus and sphere as a group of two, process 1 the capsule: the same programs in this
+    # process give the same bits, so the kill and the resume changed nothing.
+    config = dataclasses.replace(training.preset("quick", 3), steps=STEPS, lbfgs_steps=0, checkpoint_every=EVERY)
+    geometries = {s: load_geometry(s) for s in SCENES}
+    one_device = shapes.shape_mesh(jax.devices()[:1])
+    for members in (("torus", "sphere"), ("capsule",)):
+        group = shapes.train_shapes([geometries[s] for s in members], config, seed=0, show_progress=False,
+                                    mesh=one_device)
+        for name, result in zip(members, group):
+            params, saved = model_io.load_model(out / name)
+            assert saved["source"] == name
+            want = model_io.flatten_params(result.params)
+            got = model_io.flatten_params(params)
+            assert set(want) == set(got)
+            for k in want:
+                np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name} {k}")
+    # Different shapes, different fields: a run that trained one shape three times would pass the above.
+    x = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
+    torus, capsule = (model_io.load_model(out / s)[0] for s in ("torus", "capsule"))
+    assert float(np.max(np.abs(network.sdf(torus, x) - network.sdf(capsule, x)))) > 0.01
+
+
+def test_two_processes_render_one_image(tmp_path):
+    base = ["render", "--scene", "torus", "--tracer", "medial", "--res", "40", "32", "--shadows"]
+    codes, errs = _finish(_launch(base + ["--out", tmp_path / "two.exr"], _free_port()))
+    assert codes == [0, 0], errs
+    from dmf.cli import main
+
+    assert main(base + ["--out", str(tmp_path / "one.exr")]) == 0
+    a, b = (oiio.ImageBuf(str(tmp_path / f"{n}.exr")) for n in ("one", "two"))
+    assert list(a.spec().channelnames) == list(b.spec().channelnames)
+    pa, pb = a.get_pixels(oiio.FLOAT), b.get_pixels(oiio.FLOAT)
+    np.testing.assert_array_equal(np.isfinite(pa), np.isfinite(pb))
+    np.testing.assert_allclose(pa[np.isfinite(pa)], pb[np.isfinite(pb)], atol=1e-5)
+
+
+def test_processes_given_different_arguments_stop_with_one_line(tmp_path):
+    port = _free_port()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [subprocess.Popen([sys.executable, "-m", "dmf.cli", "render", "--scene", scene, "--tracer", "sphere",
+                               "--res", "8", "--out", str(tmp_path / f"{scene}.exr"), "--coordinator",
+                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for i, scene in enumerate(("torus", "sphere"))]
+    codes, errs = _finish(procs)
+    assert codes == [2, 2], errs
+    for e in errs:
+        assert "different arguments" in e and "Traceback" not in e
+    assert not list(tmp_path.glob("*.exr"))
+
+
+def test_distributed_flags_are_checked_before_anything_starts():
+    class Args:
+        coordinator, num_processes, process_id = "host:12", 2, None
+    with pytest.raises(DmfInputError, match="go together"):
+        distributed.check_arguments(Args())
+    Args.process_id = 2
+    with pytest.raises(DmfInputError, match="process-id"):
+        distributed.check_arguments(Args())
+    Args.process_id, Args.coordinator = 0, "host"
+    with pytest.raises(DmfInputError, match="HOST:PORT"):
+        distributed.check_arguments(Args())
+    assert distributed.launcher_size({"SLURM_STEP_NUM_TASKS": "4"}) == (4, "srun")
+    assert distributed.launcher_size({"SLURM_NTASKS": "4"}) == (1, None)  # an salloc shell: one process
+    assert distributed.launcher_size({"OMPI_COMM_WORLD_SIZE": "1"}) == (1, None)
