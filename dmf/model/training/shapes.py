@@ -97,6 +97,14 @@ def _load_cached_pools(path: pathlib.Path) -> Pools | None:
         return None
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (taskset, a cgroup's cpuset), not the machine's."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no sched_getaffinity (macOS)
+        return os.cpu_count() or 1
+
+
 def build_pools_parallel(geometries, config: TrainConfig, seed: int, source_ids: Sequence[dict] | None = None,
                          cache_dir=None, workers: int | None = None,
                          progress: Callable[[str], None] | None = None) -> list[Pools]:
@@ -122,7 +130,7 @@ def build_pools_parallel(geometries, config: TrainConfig, seed: int, source_ids:
         return pools
 
     n = len(geometries)
-    workers = max(1, min(n, workers or os.cpu_count() or 1))
+    workers = max(1, min(n, workers or _usable_cores()))
     if workers == 1:
         return [one(i) for i in range(n)]
     with concurrent.futures.ThreadPoolExecutor(workers) as ex:
