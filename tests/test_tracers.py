@@ -270,7 +270,7 @@ def test_backface_step_back_that_leaves_by_rounding_is_a_hit():
     np.testing.assert_allclose(np.asarray(res.t, np.float64), t_exact, atol=1e-3)
 
 
-@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("backface"),
+@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("auto_relaxed"), Tracer("backface"),
                                     Tracer("medial"), Tracer("medial", medial_check=1.0)], ids=lambda t: t.kind)
 def test_lane_pool_matches_per_ray_loops(tracer, key):
     """The lane pool (refills from the ray queue, then shrinks 600 → 75 lanes) against one vmapped while loop
@@ -601,3 +601,31 @@ def test_fast_path_equals_previous_path_on_a_scene(kind, key):
         fast = trace_chunked(field, None, o, d, tr, chunk_size=256)
         slow = trace_chunked(field, None, o, d, tr.replace(fast=False), chunk_size=256)
         _assert_same_trace(fast, slow)
+
+
+def test_auto_relaxed_keeps_sphere_tracings_hits_in_fewer_steps(key):
+    """Auto-relaxed tracing (Bán & Valasek 2023) on the analytic scenes: every ray that sphere tracing hits,
+    it hits at the same depth, and it misses no more; along a ray grazing a plane, where sphere tracing
+    crawls (each step shrinks by the sine of the angle), its slope estimate lengthens the steps towards 2×."""
+    for name in ("torus", "spheres"):  # (every scene's exact intersections: test_tracers_match_exact_intersections)
+        scene = scenes.get_scene(name)
+        field = field_from_scene(scene)
+        o, d = random_rays(key, 256, scene.bounds, inside_fraction=0.1)
+        o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+        kw = dict(epsilon=1e-5, t_max=10.0, max_iterations=3000)
+        plain = trace(field, None, o, d, Tracer("sphere", **kw))
+        auto = trace(field, None, o, d, Tracer("auto_relaxed", **kw))
+        h = np.asarray(plain.hit)
+        assert h.any(), name
+        np.testing.assert_array_equal(np.asarray(auto.hit)[h], True, err_msg=name)
+        np.testing.assert_allclose(np.asarray(auto.t)[h], np.asarray(plain.t)[h], atol=1e-3, err_msg=name)
+        assert np.asarray(auto.iterations).mean() < np.asarray(plain.iterations).mean(), name
+    plane = field_from_functions("plane", lambda x: x[..., 1])  # y = 0
+    o = jnp.asarray([[0.0, 1.0, 0.0]], jnp.float32)
+    d = jnp.asarray([[np.cos(0.1), -np.sin(0.1), 0.0]], jnp.float32)  # 0.1 rad below the horizon
+    kw = dict(epsilon=1e-4, t_max=20.0, max_iterations=3000)
+    st = trace(plane, None, o, d, Tracer("sphere", **kw))
+    ar = trace(plane, None, o, d, Tracer("auto_relaxed", **kw))
+    assert bool(st.hit[0]) and bool(ar.hit[0])
+    assert abs(float(ar.t[0]) - 1.0 / np.sin(0.1)) < 1e-3
+    assert int(ar.iterations[0]) < 0.6 * int(st.iterations[0])

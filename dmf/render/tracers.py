@@ -25,6 +25,11 @@ Tracers (docs/algorithms.md §2–3):
 - ``relaxed``  try ω·r (ω = 1.6); evaluate r′ there; reject if ω·r > r + |r′|, then take the plain step r.
 - ``enhanced`` Bálint & Valasek: d_i = r_i + ω r_i (d_{i−1} − r_{i−1} + r_i)/max(d_{i−1} + r_{i−1} − r_i, 1e-5),
                ω = 0.88, with the same reject rule.
+- ``auto_relaxed`` Bán & Valasek 2023: the step is ω·r with ω = max(1, 2/(1 − m)), where m is a running
+               estimate of the slope of f along the ray (m ← m + β(M − m) after each accepted step, M the
+               last step's (r′ − r)/step, β = 0.3; m = −1 at the start and after a rejection); at least ε.
+               Under a locally planar surface f(t + z) = r + m·z, ω·r is the longest step whose two
+               spheres still touch, so the reject rule is relaxed's: z > r + |r′| stays and steps ω = 1 next.
 - ``medial``   DMF algorithm 2: step to the exit of the medial sphere (centre x + (M − |Φ|)·sign(Φ)·ĝ,
                radius M), at least |Φ|, times ``understep`` (0.95, as the release); back by Φ once across.
                ``medial_check`` > 0 (ours, off by default): a step is kept only if the landing point's own
@@ -55,8 +60,10 @@ import jax.numpy as jnp
 from dmf.errors import DmfInputError
 from dmf.fields import Field, unit
 
-TRACERS = ("sphere", "relaxed", "enhanced", "medial", "backface")
-DEFAULT_OMEGA = {"relaxed": 1.6, "enhanced": 0.88}
+TRACERS = ("sphere", "relaxed", "enhanced", "auto_relaxed", "medial", "backface")
+# auto_relaxed's parameter is not a step factor but the weight β of its running slope estimate (the
+# authors' default, autoParam = 0.3 in their renderer).
+DEFAULT_OMEGA = {"relaxed": 1.6, "enhanced": 0.88, "auto_relaxed": 0.3}
 
 
 @jax.tree_util.register_static
@@ -186,6 +193,46 @@ def _relaxed_body(field: Field, tr: Tracer, enhanced: bool):
     return _zeros(2), body
 
 
+def _auto_relaxed_body(field: Field, tr: Tracer):
+    """Auto-relaxed sphere tracing (Bán & Valasek 2023, "Automatic Step Size Relaxation in Sphere Tracing").
+
+    State: t (the last accepted point), r = s·f(t), z the step tried next and m the slope estimate. The
+    first evaluation (z = 0) is at the origin; then every evaluation is at t + z. A step whose spheres
+    do not touch (z > r + |r′|) is rejected: the ray stays, m resets to −1 (ω = 1, the plain step r
+    next). An accepted step that lands inside (r′ < 0, a relaxed step can cross the surface) is followed
+    by plain steps back, as relaxed's are, and the slope estimate restarts.
+
+    Why it never skips a surface that sphere tracing finds: an accepted step satisfies z ≤ r + |r′|, so the
+    segment [t, t + z] lies in the union of the two unbounding balls (radius r at t, |r′| at t + z), which
+    hold no surface point of a 1-Lipschitz f; a rejected step moves nothing."""
+    beta = tr.relaxation
+    big = 4.0 * tr.t_max
+
+    def body(params, o, d, state):
+        t, i, hit, s, r, z, m = state
+        f = _finite(field.sdf(params, o + (t + z) * d), big)
+        s = _side(i, f, s)
+        r_new = s * f
+        first = i == 0
+        reject = ~first & (z > r + jnp.abs(r_new))
+        accept = ~reject
+        slope = (r_new - r) / jnp.maximum(z, 1e-5)
+        crossed = r_new < 0  # inside after an accepted step: step back plainly, the estimate restarts
+        m_new = jnp.where(first | reject | crossed | (r < 0), -1.0, m + beta * (slope - m))
+        t_new = jnp.where(accept, t + z, t)
+        r_out = jnp.where(accept, r_new, r)
+        omega = jnp.maximum(1.0, 2.0 / (1.0 - jnp.minimum(m_new, 0.0)))
+        forward = jnp.maximum(tr.epsilon, jnp.minimum(r_out * omega, big))
+        hit = accept & (jnp.abs(f) < tr.epsilon + tr.cone * (t + z))
+        # After a rejection the plain step r (ω = 1 as m = −1); inside, the step back r < 0.
+        z_new = jnp.where(hit, 0.0, jnp.where(r_out < 0, r_out, jnp.where(reject, r, forward)))
+        return t_new, i + 1, hit, s, r_out, z_new, m_new
+
+    init = (jnp.float32(0), jnp.int32(0), jnp.bool_(False), jnp.float32(1), jnp.float32(0), jnp.float32(0),
+            jnp.float32(-1))
+    return init, body
+
+
 def medial_step(phi, g, m, d, cap, scale=1.0):
     """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
     (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
@@ -278,6 +325,8 @@ def tracer_parts(field: Field, tracer: Tracer):
     if tr.kind == "medial":
         field.require("medial")
         return _medial_body(field, tr)
+    if tr.kind == "auto_relaxed":
+        return _auto_relaxed_body(field, tr)
     return _relaxed_body(field, tr, enhanced=tr.kind == "enhanced")
 
 
