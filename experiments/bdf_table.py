@@ -7,7 +7,8 @@ Scenes: Spheres, Gears, Mountain (analytic `dmf.geometry.scenes`, their exact or
 Skull mesh (discrete N³ SDF grid and the conservatively corrected BDF grid, `dmf.fields.grids.mesh_grids`, from
 bunny_20k and skull_20k; grids are cached under --models/grids). Any mesh path also works.
 
-Tracers: ST (sphere), RT (relaxed, ω = 1.6), ET (enhanced, ω = 0.88), BDF (backface), ε = 1e-4. Each
+Tracers: ST (sphere), RT (relaxed, ω = 1.6), ET (enhanced, ω = 0.88), ART (auto-relaxed, Bán & Valasek 2023,
+β = 0.3; not in the paper's table), BDF (backface), ε = 1e-4. Each
 (scene, tracer, cap, shadows) is compiled once (`jax.jit` of `dmf.render.render_rays`, the full per-pixel
 render: marching, Newton refinement, normal, shading, and with shadows a second trace towards the light),
 then timed over --repeats frames at a fixed resolution, the four tracers of a (cap, shadows) group in
@@ -44,7 +45,8 @@ ANALYTIC = ("spheres", "gears", "mountain")
 MESH_SCENES = {"bunny": "bunny_20k.ply", "skull": "skull_20k.ply"}
 QUICK_MESH_SCENES = {"bunny": "bunny_2k.ply"}
 LABELS = {"spheres": "Spheres", "gears": "Gears", "mountain": "Mountain", "bunny": "Bunny mesh", "skull": "Skull mesh"}
-TRACERS = {"ST": "sphere", "RT": "relaxed", "ET": "enhanced", "BDF": "backface"}
+TRACERS = {"ST": "sphere", "RT": "relaxed", "ET": "enhanced", "ART": "auto_relaxed", "BDF": "backface"}
+COMPARED = ("RT", "ET", "ART", "BDF")  # each as % of ST
 CAPS = (32, 1000)
 EPSILON = 1e-4
 # docs/algorithms.md §6: (ST s, RT %, ET %, BDF %) without and with shadows.
@@ -164,7 +166,7 @@ def run_scene(spec, cfg, args) -> dict:
             st = rows[(cap, shadows, "ST")]
             entry = {"ST": {"seconds": st["seconds"], "iterations": st["iterations"], "compile_s": st["compile_s"],
                             "hit_fraction": st["hit_fraction"]}}
-            for label in ("RT", "ET", "BDF"):
+            for label in COMPARED:
                 r = rows[(cap, shadows, label)]
                 entry[label] = {"seconds": r["seconds"], "iterations": r["iterations"], "compile_s": r["compile_s"],
                                 "time_percent": 100 * r["seconds"] / st["seconds"],
@@ -190,10 +192,10 @@ def _table_rows(results: dict, cfg: dict, st_cell, percent_key: str, last_cell) 
             for shadows in ("noshadows", "shadows"):
                 e = r["table"].get(f"cap{cap}_{shadows}")
                 if e is None:
-                    cells += ["–"] * 4
+                    cells += ["–"] * (1 + len(COMPARED))
                     continue
                 cells.append(st_cell(e["ST"]))
-                cells += [f"{e[k][percent_key]:.0f}%" for k in ("RT", "ET", "BDF")]
+                cells += [f"{e[k][percent_key]:.0f}%" for k in COMPARED]
             cells.append(last_cell(name, cap, r))
             rows.append(cells)
     return rows
@@ -208,16 +210,16 @@ def markdown(results: dict, cfg: dict) -> str:
 
     def agreement_cell(name, cap, r):
         e = r["table"][f"cap{cap}_noshadows"]
-        return " ".join(f"{e[k]['agreement']:.4f}" for k in ("RT", "ET", "BDF"))
+        return " ".join(f"{e[k]['agreement']:.4f}" for k in COMPARED)
 
     rows = _table_rows(results, cfg, lambda st: f"{st['seconds']:.4f}", "time_percent", paper_cell)
-    out.append("### Time per frame: ST (s) and RT, ET, BDF as % of ST\n\n")
-    out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
+    out.append("### Time per frame: ST (s) and RT, ET, ART (auto-relaxed), BDF as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", *COMPARED, "ST (shadows)", *COMPARED,
                                 "paper ST RT ET BDF (no shadows / shadows)"], rows))
     rows = _table_rows(results, cfg, lambda st: f"{st['iterations']:.2f}", "iterations_percent", agreement_cell)
-    out.append("\n### Mean iterations per pixel: ST and RT, ET, BDF as % of ST\n\n")
-    out.append(common.md_table(["scene", "cap", "ST", "RT", "ET", "BDF", "ST (shadows)", "RT", "ET", "BDF",
-                                "agreement with ST (RT ET BDF)"], rows))
+    out.append("\n### Mean iterations per pixel: ST and RT, ET, ART, BDF as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", *COMPARED, "ST (shadows)", *COMPARED,
+                                f"agreement with ST ({' '.join(COMPARED)})"], rows))
     met = {r["label"]: targets_met(r) for r in results["scenes"].values()}
     out.append(f"\nMedian over {cfg['repeats']} warm frames at {cfg['resolution']}² (one orbit view, azimuth 30°, "
                f"elevation 20°), ε = {EPSILON}; mesh scenes use {cfg['grid']}³ grids (BDF: conservatively corrected). "
@@ -233,11 +235,11 @@ def plot(results: dict, out) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
     for ax, cap in zip(axes, results["settings"]["caps"]):
         x = np.arange(len(names))
-        for k, label in enumerate(("RT", "ET", "BDF")):
+        for k, label in enumerate(COMPARED):
             vals = [results["scenes"][n]["table"][f"cap{cap}_noshadows"][label]["time_percent"] for n in names]
-            ax.bar(x + (k - 1) * 0.26, vals, 0.24, label=f"ours {label}")
+            ax.bar(x + (k - 1.5) * 0.2, vals, 0.19, label=f"ours {label}")
         paper = [PAPER[(n, cap)][0][3] if (n, cap) in PAPER else np.nan for n in names]
-        ax.scatter(x + 0.26, paper, marker="_", s=250, color="k", zorder=3, label="paper BDF")
+        ax.scatter(x + 0.3, paper, marker="_", s=250, color="k", zorder=3, label="paper BDF")
         ax.axhline(100, color="grey", lw=0.8)
         ax.axhline(80, color="tab:red", lw=0.8, ls="--", label="target BDF 80%")
         ax.set_xticks(x, [results["scenes"][n]["label"] for n in names], rotation=15)

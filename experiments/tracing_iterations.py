@@ -63,17 +63,23 @@ def settings(args) -> dict:
     return cfg
 
 
-def checked_summary(views: list) -> dict | None:
-    """medial tracing with the back-check (`Tracer.medial_check`): its iterations over views and its ratio,
-    depth agreement and tunnelling, as for the release's medial tracer."""
-    if not views or "checked" not in views[0]:
+# The sphere-tracing accelerations that need no medial field, on the same networks and rays (the BDF
+# authors' baselines; not in the DMF paper's table).
+BASELINES = ("relaxed", "enhanced", "auto_relaxed")
+
+
+def checked_summary(views: list, key: str = "checked") -> dict | None:
+    """Another tracer against sphere tracing, from the views' view_metrics under `key` (default: medial
+    tracing with the back-check, `Tracer.medial_check`): its iterations over views and its ratio, depth
+    agreement and tunnelling, as for the release's medial tracer."""
+    if not views or key not in views[0]:
         return None
-    v = np.asarray([w["checked"]["medial_mean"] for w in views])
+    v = np.asarray([w[key]["medial_mean"] for w in views])
     sphere = float(np.mean([w["sphere_mean"] for w in views]))
     return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max()),
             "ratio": float(v.mean()) / sphere if sphere > 0 else None,
-            "depth_agreement": float(np.mean([w["checked"]["depth_agreement"] for w in views])),
-            "tunnelling": float(np.mean([w["checked"]["tunnelling"] for w in views]))}
+            "depth_agreement": float(np.mean([w[key]["depth_agreement"] for w in views])),
+            "tunnelling": float(np.mean([w[key]["tunnelling"] for w in views]))}
 
 
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
@@ -89,6 +95,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                for k in ("sphere", "medial")}
     if cfg["medial_check"] > 0:
         tracers["medial_checked"] = tracers["medial"].replace(medial_check=cfg["medial_check"])
+    for kind in BASELINES:
+        tracers[kind] = tracers["sphere"].replace(kind=kind)
     views, first_images = [], {}
     t_render = 0.0
     for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
@@ -99,8 +107,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
             t0 = time.perf_counter()
             outs[kind] = render_rays_np(field, model.params, start, d, tr)
             t_render += time.perf_counter() - t0
-            if kind == "medial_checked":
-                continue  # measured, not written: its images differ from medial's only where it tunnels less
+            if kind == "medial_checked" or kind in BASELINES:
+                continue  # measured, not written: their images differ from sphere's or medial's only in rare pixels
             images = images_of(outs[kind], cam)
             images["hit"] = images["hit"] & entered.reshape(cam.shape)
             images["iterations"] = np.where(entered.reshape(cam.shape), images["iterations"], 0)
@@ -118,6 +126,9 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
         if "medial_checked" in outs:
             views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered,
                                                 max_iterations=MAX_ITERATIONS)
+        for kind in BASELINES:
+            views[-1][kind] = view_metrics(outs["sphere"], outs[kind], exact_hit, entered,
+                                           max_iterations=MAX_ITERATIONS)
 
     def summary(key):
         v = np.asarray([w[key] for w in views])
@@ -134,6 +145,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
            "sphere_hit": summary("sphere_mean_hit") if all(w["sphere_mean_hit"] is not None for w in views) else None,
            "medial_hit": summary("medial_mean_hit") if all(w["medial_mean_hit"] is not None for w in views) else None,
            "medial_checked": checked_summary(views),
+           "baselines": {kind: checked_summary(views, kind) for kind in BASELINES},
            "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
     return row, first_images
@@ -167,6 +179,14 @@ def markdown(results: dict, cfg: dict) -> str:
                                    [[n, f"{c['mean']:.2f} ({c['min']:.2f}–{c['max']:.2f})", common.fmt(c["ratio"]),
                                      f"{c['depth_agreement']:.4f}", f"{100 * c['tunnelling']:.3f}%",
                                      "yes" if targets_met(c) else "no"] for n, c in checked]))
+    baselines = [(n, r["baselines"]) for n, r in results["scenes"].items() if r.get("baselines")]
+    if baselines:
+        text += ("\nSphere-tracing accelerations on the same networks and rays (relaxed ω = 1.6, enhanced ω = 0.88, "
+                 "auto-relaxed β = 0.3; iterations per pixel, ratio to ST, depth agreement with ST, tunnelling):\n\n"
+                 + common.md_table(["scene"] + [f"{k} ({c})" for k in BASELINES for c in ("iters", "ratio", "agree", "tunnel")],
+                                   [[n] + [cell for k in BASELINES for cell in (
+                                       f"{b[k]['mean']:.2f}", common.fmt(b[k]["ratio"]), f"{b[k]['depth_agreement']:.4f}",
+                                       f"{100 * b[k]['tunnelling']:.3f}%")] for n, b in baselines]))
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
             f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "

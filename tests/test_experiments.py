@@ -81,7 +81,13 @@ def test_tracing_iterations_quick(tmp_path, models):
     assert len(row["views"]) >= 8
     checked = row["medial_checked"]
     assert checked["min"] <= checked["mean"] <= checked["max"] and 0.0 <= checked["tunnelling"] <= 1.0
-    assert (out / "results.md").read_text().count("| bunny") == 2  # the release's table and the back-check's
+    for kind in tracing_iterations.BASELINES:  # the accelerations of sphere tracing, on the same rays
+        b = row["baselines"][kind]
+        # A learned field is not 1-Lipschitz, so the relaxed tracers' over-steps disagree on some pixels (0.85
+        # for relaxed on this crude quick network); a broken tracer would agree on next to none.
+        assert b["min"] <= b["mean"] <= b["max"] and b["depth_agreement"] >= 0.5, kind
+    # the release's table, the back-check's and the baselines'
+    assert (out / "results.md").read_text().count("| bunny") == 3
     assert (out / "tracing_iterations.png").is_file()
     # The EXR's iteration channel is the image the table was computed from.
     for kind in ("sphere", "medial"):
