@@ -27,6 +27,7 @@ from dmf.errors import DmfInputError
 # Set by srun and by mpirun for every task they start; one task is an ordinary single-process run. An
 # salloc shell has SLURM_NTASKS but no step, so a command typed there does not wait for peers that never come.
 LAUNCHER_SIZES = (("SLURM_STEP_NUM_TASKS", "srun"), ("OMPI_COMM_WORLD_SIZE", "mpirun"))
+JOIN_TIMEOUT_S = 300.0
 MESSAGE_BYTES = 480  # one error line per process, gathered as fixed-size bytes (collectives need static shapes)
 
 
@@ -53,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="address of process 0's coordination service (the same on every process)")
     g.add_argument("--num-processes", type=int, default=None, metavar="N", help="how many processes take part")
     g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0 to N-1")
+    g.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT_S, metavar="S",
+                   help=f"seconds to wait for the other processes at the start (default {JOIN_TIMEOUT_S:g})")
 
 
 def check_arguments(args) -> None:
@@ -60,6 +63,9 @@ def check_arguments(args) -> None:
     given = [getattr(args, n, None) is not None for n in ("coordinator", "num_processes", "process_id")]
     if any(given) and not all(given):
         raise DmfInputError("--coordinator, --num-processes and --process-id go together: give all three")
+    timeout = getattr(args, "join_timeout", JOIN_TIMEOUT_S)
+    if not (timeout > 0 and timeout < 1e6):
+        raise DmfInputError(f"--join-timeout must be a positive number of seconds, got {timeout}")
     if not all(given):
         return
     if not re.fullmatch(r"[^\s:]+:\d{1,5}", args.coordinator) or not 0 < int(args.coordinator.rsplit(":", 1)[1]) < 65536:
@@ -79,31 +85,70 @@ def launcher_size(environ=os.environ) -> tuple[int, str | None]:
     return 1, None
 
 
-def initialize(args, timeout_s: int = 300) -> Processes:
+def initialize(args, timeout_s: float | None = None) -> Processes:
     """Start jax.distributed from the flags, or from srun's / mpirun's environment, before any JAX
     computation; the single process otherwise. On CPU the collectives are gloo's (XLA's CPU default has none
     across processes)."""
     check_arguments(args)
+    timeout_s = float(getattr(args, "join_timeout", JOIN_TIMEOUT_S) if timeout_s is None else timeout_s)
     flags = getattr(args, "coordinator", None) is not None
     tasks, launcher = launcher_size()
     if not flags and launcher is None:
         return ONE_PROCESS
+    if flags and args.num_processes == 1:
+        return ONE_PROCESS
+    import sys
+
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # A peer that never comes shows as a silent wait until the timeout: say what is being waited for.
+    print(f"dmf: joining {f'{args.num_processes} processes at {args.coordinator}' if flags else f'{launcher} ({tasks} tasks)'}"
+          f"{f' as process {args.process_id}' if flags else ''} (waiting up to {timeout_s:g} s for the others)",
+          file=sys.stderr, flush=True)
+    if flags:
+        _reach_coordinator(args.coordinator, args.process_id, timeout_s)
     try:
         if flags:
-            if args.num_processes == 1:
-                return ONE_PROCESS
             jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                       process_id=args.process_id, initialization_timeout=timeout_s)
+                                       process_id=args.process_id, initialization_timeout=max(1, int(timeout_s)))
         else:
-            jax.distributed.initialize(initialization_timeout=timeout_s)
+            jax.distributed.initialize(initialization_timeout=max(1, int(timeout_s)))
     except (RuntimeError, ValueError) as e:
         where = f"--coordinator {args.coordinator}" if flags else f"{launcher}'s environment ({tasks} tasks)"
         reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
         raise DmfInputError(f"could not start {where} as one of several processes: {reason}") from None
     return Processes(jax.process_index(), jax.process_count())
+
+
+def _reach_coordinator(address: str, process_id: int, timeout_s: float) -> None:
+    """JAX's client aborts the interpreter (a C++ check, no exception) when the coordinator cannot be reached
+    in time or its port is taken, so both are checked first, as one-line errors: process 0 that the port is
+    free here, the others that something listens there, retried until the timeout."""
+    import socket
+    import time
+
+    host, port = address.rsplit(":", 1)
+    port = int(port)
+    if process_id == 0:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("", port))
+            except OSError as e:
+                raise DmfInputError(f"--coordinator {address}: process 0 cannot listen on port {port} here "
+                                    f"({e.strerror or e}); choose a free port") from None
+        return
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=2.0):
+                return
+        except OSError as e:
+            if time.monotonic() > deadline:
+                raise DmfInputError(f"--coordinator {address}: nothing listens there after {timeout_s:g} s "
+                                    f"({e.strerror or e}); start process 0 with the same --coordinator") from None
+            time.sleep(0.5)
 
 
 def owned(count: int, processes: Processes) -> list[int]:

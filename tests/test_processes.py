@@ -154,3 +154,16 @@ def test_distributed_flags_are_checked_before_anything_starts():
     assert distributed.launcher_size({"SLURM_STEP_NUM_TASKS": "4"}) == (4, "srun")
     assert distributed.launcher_size({"SLURM_NTASKS": "4"}) == (1, None)  # an salloc shell: one process
     assert distributed.launcher_size({"OMPI_COMM_WORLD_SIZE": "1"}) == (1, None)
+
+
+def test_a_coordinator_nobody_runs_is_one_line_after_the_join_timeout(tmp_path):
+    from dmf.cli import main
+
+    port = _free_port()
+    start = time.monotonic()
+    assert main(["render", "--scene", "torus", "--tracer", "sphere", "--res", "8", "--out", str(tmp_path / "a.exr"),
+                 "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1",
+                 "--join-timeout", "1"]) == 2
+    assert time.monotonic() - start < 60 and not (tmp_path / "a.exr").exists()
+    assert main(["render", "--scene", "torus", "--tracer", "sphere", "--out", str(tmp_path / "a.exr"),
+                 "--join-timeout", "0"]) == 2
