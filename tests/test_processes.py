@@ -1,6 +1,6 @@
 """Two processes on localhost (jax.distributed, gloo collectives, free ports): a group's shapes dealt to the
-processes, each process's models bitwise those of its shapes trained as a group in one process, a killed
-process resumed without its peer stopping, and a render shared by two processes equal to one process's."""
+processes, each process's model bitwise that of its shape trained in this process, a killed process resumed
+without its peer stopping, and a render shared by two processes equal to one process's."""
 import dataclasses
 import os
 import signal
@@ -20,7 +20,10 @@ from dmf.geometry import load_geometry
 from dmf.model import model_io, network, training
 from dmf.model.training import shapes
 
-SCENES = ("torus", "capsule", "sphere")
+# One shape per process: every process then runs the same one-shape program, which this process compiles
+# once for both references (the dealing of more shapes than processes: test_owned_shapes_are_dealt_in_turn,
+# and K > 1 in one process: tests/test_train_shapes.py).
+SCENES = ("torus", "capsule")
 STEPS, EVERY = 30, 5
 TIMEOUT_S = 600  # generous: a loaded CI machine compiles slowly
 
@@ -80,24 +83,22 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     assert not (out / "capsule" / model_io.PARAMS).exists(), "process 1 finished before it was killed"
     killed_at = int(atomic.load_npz(victim_checkpoint)["step"])
     assert 0 < killed_at < STEPS
-    # The peer of the killed process trains on to its end: its shapes need nothing from process 1.
+    # The peer of the killed process trains on to its end: its shape needs nothing from process 1.
     assert codes[0] == 0, errs[0][-2000:]
-    assert (out / "torus" / model_io.PARAMS).exists() and (out / "sphere" / model_io.PARAMS).exists()
+    assert (out / "torus" / model_io.PARAMS).exists()
 
     codes, errs = _finish(_launch(_train_args(out), _free_port()))
     assert codes == [0, 0], errs
     assert "nothing to do" in errs[0]
     assert f"resuming step {killed_at} of {STEPS} for 1 shapes" in errs[1]
+    assert (out / "capsule" / model_io.PARAMS).exists()
 
-    # Process 0 trained torus and sphere as a group of two, process 1 the capsule: the same programs in this
-    # process give the same bits, so the kill and the resume changed nothing.
+    # Process 0 trained the torus, process 1 the capsule (killed and resumed): the same program in this
+    # process gives the same bits, so the kill and the resume changed nothing.
     config = dataclasses.replace(training.preset("quick", 3), steps=STEPS, lbfgs_steps=0, checkpoint_every=EVERY)
-    geometries = {s: load_geometry(s) for s in SCENES}
     one_device = shapes.shape_mesh(jax.devices()[:1])
-    for members in (("torus", "sphere"), ("capsule",)):
-        group = shapes.train_shapes([geometries[s] for s in members], config, seed=0, show_progress=False,
-                                    mesh=one_device)
-        for name, result in zip(members, group):
+    for name in SCENES:
+        for result in shapes.train_shapes([load_geometry(name)], config, seed=0, show_progress=False, mesh=one_device):
             params, saved = model_io.load_model(out / name)
             assert saved["source"] == name
             want = model_io.flatten_params(result.params)
@@ -105,7 +106,7 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
             assert set(want) == set(got)
             for k in want:
                 np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name} {k}")
-    # Different shapes, different fields: a run that trained one shape three times would pass the above.
+    # Different shapes, different fields: a run that trained one shape twice would pass the above.
     x = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
     torus, capsule = (model_io.load_model(out / s)[0] for s in ("torus", "capsule"))
     assert float(np.max(np.abs(network.sdf(torus, x) - network.sdf(capsule, x)))) > 0.01

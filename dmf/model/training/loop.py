@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import pathlib
 import time
@@ -61,6 +62,51 @@ def _log_row(step: int, state, seconds: float) -> dict:
     return {"step": step, "loss": float(getattr(state, "value", np.nan)), **terms, "seconds": round(seconds, 3)}
 
 
+# The jitted steps are module-level with the config and the data-parallel mesh static and the pools, constants
+# and data key arguments, so that every run of one config, pool size and layout reuses one compilation (in a
+# process, and across processes through a persistent compilation cache); pools closed over would be baked
+# into each program as constants and compiled again for every shape.
+
+def _batch_sharding(mesh):
+    return None if mesh is None else NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+
+
+def _progress(config: TrainConfig, step):
+    return jnp.asarray(step, jnp.float32) / jnp.float32(max(config.steps + config.lbfgs_steps, 1))
+
+
+def _sgd_solver(config, mesh, constants, pools):
+    return make_solver(config, make_objective(config, pools, constants, batch_sharding=_batch_sharding(mesh)))
+
+
+def _lbfgs_solver(config, mesh, constants, pools):
+    return make_lbfgs(make_objective(config, pools, constants, scale=config.lbfgs_batch_scale,
+                                     batch_sharding=_batch_sharding(mesh)),
+                      config.lbfgs_linesearch, config.lbfgs_linesearch_init)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
+def _sgd_init(config, mesh, trainable, constants, pools, k_data):
+    return _sgd_solver(config, mesh, constants, pools).init_state(trainable, jax.random.fold_in(k_data, 0),
+                                                                  _progress(config, 0))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
+def _sgd_update(config, mesh, trainable, state, constants, pools, k_data, step):
+    return _sgd_solver(config, mesh, constants, pools).update(trainable, state, jax.random.fold_in(k_data, step),
+                                                              _progress(config, step))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
+def _lbfgs_init(config, mesh, trainable, constants, pools, batch_key):
+    return _lbfgs_solver(config, mesh, constants, pools).init_state(trainable, batch_key, jnp.float32(1.0))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
+def _lbfgs_update(config, mesh, trainable, state, constants, pools, batch_key):
+    return _lbfgs_solver(config, mesh, constants, pools).update(trainable, state, batch_key, jnp.float32(1.0))
+
+
 def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict],
                    run: dict | None) -> None:
     """The log beside the checkpoint, then the checkpoint, so that a resumed run continues both. In this
@@ -110,10 +156,8 @@ def train(
         pools = build_pools(geometry, config, seed)
     pool_seconds = time.perf_counter() - t0
     jpools = Pools(*map(jnp.asarray, pools))
-    batch_sharding = None
     if mesh is not None:
         replicated = NamedSharding(mesh, PartitionSpec())
-        batch_sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
         jpools = jax.device_put(jpools, replicated)
 
     key = jax.random.PRNGKey(seed)
@@ -124,34 +168,16 @@ def train(
     trainable, constants = split_constants(params0)
     total_steps = config.steps + config.lbfgs_steps
 
-    fun = make_objective(config, jpools, constants, batch_sharding=batch_sharding)
-    solver = make_solver(config, fun)
     lbfgs_key = jax.random.fold_in(k_data, 2**30)
 
     def lbfgs_batch_key(step):
         # One fixed batch per block of lbfgs_rotate iterations: LBFGS needs a deterministic objective.
         return jax.random.fold_in(lbfgs_key, (step - config.steps) // max(config.lbfgs_rotate, 1))
-    lbfgs = make_lbfgs(make_objective(config, jpools, constants, scale=config.lbfgs_batch_scale,
-                                      batch_sharding=batch_sharding),
-                       config.lbfgs_linesearch, config.lbfgs_linesearch_init) if config.lbfgs_steps else None
-
-    def progress_of(step):
-        return jnp.asarray(step, jnp.float32) / jnp.float32(max(total_steps, 1))
-
-    @jax.jit
-    def sgd_update(trainable, state, step):
-        return solver.update(trainable, state, jax.random.fold_in(k_data, step), progress_of(step))
-
-    @jax.jit
-    def lbfgs_update(trainable, state, batch_key):
-        return lbfgs.update(trainable, state, batch_key, jnp.float32(1.0))
-
-    lbfgs_init = jax.jit(lambda trainable, batch_key: lbfgs.init_state(trainable, batch_key, jnp.float32(1.0))) if lbfgs else None
 
     def init_state(phase, trainable, step=0):
         if phase == "sgd":
-            return solver.init_state(trainable, jax.random.fold_in(k_data, 0), progress_of(0))
-        return lbfgs_init(trainable, lbfgs_batch_key(step))
+            return _sgd_init(config, mesh, trainable, constants, jpools, k_data)
+        return _lbfgs_init(config, mesh, trainable, constants, jpools, lbfgs_batch_key(step))
 
     def params_of(trainable):
         return {**trainable, "constants": constants}
@@ -169,8 +195,10 @@ def train(
         _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, logs[0], run)
 
     program = LoopProgram(init_state=init_state,
-                       sgd_update=lambda tr, st, step: sgd_update(tr, st, jnp.asarray(step, jnp.int32)),
-                       lbfgs_update=lambda tr, st, step: lbfgs_update(tr, st, lbfgs_batch_key(step)),
+                       sgd_update=lambda tr, st, step: _sgd_update(config, mesh, tr, st, constants, jpools, k_data,
+                                                                   jnp.asarray(step, jnp.int32)),
+                       lbfgs_update=lambda tr, st, step: _lbfgs_update(config, mesh, tr, st, constants, jpools,
+                                                                       lbfgs_batch_key(step)),
                        log_rows=lambda step, state, seconds: [_log_row(step, state, seconds)],
                        save=save if checkpoint_path is not None else None)
     trainable, state, step, steps_done = run_loop(program, config, trainable, state, step, phase, [log], t0,
