@@ -39,11 +39,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dmf.cli.commands.train import shape_names  # noqa: E402
 from dmf.geometry import load_geometry
 from dmf.model import network, training
 from dmf.model.training import shapes
 
-SCENES = ("torus", "capsule", "sphere", "box", "gears", "mountain", "spheres")
+SCENES = ("torus", "capsule", "sphere", "spheres")  # the scenes with a closed-form medial field (trainable)
 
 
 def _config(steps: int, lbfgs: int = 0, log_every: int = 5):
@@ -120,8 +121,8 @@ def _group_rate(out: pathlib.Path, names) -> float:
 
 def _train_processes(k: int, count: int, steps: int, work: pathlib.Path) -> float:
     """Shape-steps per second of `dmf train` of k scenes over `count` processes, process i pinned to core i."""
-    names = [SCENES[i % len(SCENES)] for i in range(k)]
-    sources = names  # distinct scene names: one directory each
+    sources = [SCENES[i % len(SCENES)] for i in range(k)]
+    names = shape_names(sources)  # the directories dmf train gives them (torus, torus-2, ... for repeats)
     out = work / f"k{k}-p{count}-{time.monotonic_ns()}"
     argv = [sys.executable, "-m", "dmf.cli", "train", *sources, "--out", str(out), "--preset", "quick", "--steps",
             str(steps), "--lbfgs-steps", "0", "--quiet", "--no-ao-calibration", "--checkpoint-every", str(10 * steps)]

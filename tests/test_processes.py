@@ -97,8 +97,15 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     # process gives the same bits, so the kill and the resume changed nothing.
     config = dataclasses.replace(training.preset("quick", 3), steps=STEPS, lbfgs_steps=0, checkpoint_every=EVERY)
     one_device = shapes.shape_mesh(jax.devices()[:1])
+    x = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
     for name in SCENES:
-        for result in shapes.train_shapes([load_geometry(name)], config, seed=0, show_progress=False, mesh=one_device):
+        geometry = load_geometry(name)
+        # And each is the shape trained alone with the same seed, up to the batched kernels' float reordering
+        # (issue 14: within 1e-3 of the size; scenes are normalised to a largest extent of 1).
+        alone = training.train(geometry, config, seed=0, show_progress=False)
+        assert float(np.max(np.abs(network.sdf(model_io.load_model(out / name)[0], x)
+                                   - network.sdf(alone.params, x)))) <= 1e-3, name
+        for result in shapes.train_shapes([geometry], config, seed=0, show_progress=False, mesh=one_device):
             params, saved = model_io.load_model(out / name)
             assert saved["source"] == name
             want = model_io.flatten_params(result.params)
@@ -107,7 +114,6 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
             for k in want:
                 np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name} {k}")
     # Different shapes, different fields: a run that trained one shape twice would pass the above.
-    x = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
     torus, capsule = (model_io.load_model(out / s)[0] for s in ("torus", "capsule"))
     assert float(np.max(np.abs(network.sdf(torus, x) - network.sdf(capsule, x)))) > 0.01
 

@@ -73,7 +73,9 @@ presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near t
            `python -m benchmarks.train_quality --preset paper --budget-s 300`); not timed on a GPU.
 
 several sources (or --list) train together in one program, one model directory each under --out
-(DIR/<stem>/); a source that cannot be loaded is skipped with one line.
+(DIR/<stem>/); a source that cannot be loaded is skipped with one line. Over several processes (the same
+command with --coordinator/--num-processes/--process-id, or under srun/mpirun) process I trains sources
+I, I+N, ... on its own devices and writes DIR/group-checkpoint-I-of-N.npz; --out must be shared.
 """
 
 
