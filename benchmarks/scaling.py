@@ -39,7 +39,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dmf.cli.commands.train import shape_names  # noqa: E402
 from dmf.geometry import load_geometry
 from dmf.model import network, training
 from dmf.model.training import shapes
@@ -103,6 +102,17 @@ ONE_THREAD = ("--xla_force_host_platform_device_count=1 --xla_cpu_multi_thread_e
               "intra_op_parallelism_threads=1")
 
 
+def _directory_names(sources) -> list[str]:
+    """The directories `dmf train` gives repeated scene names: torus, torus-2, ... (its shape_names, for the
+    plain names used here)."""
+    seen: dict[str, int] = {}
+    out = []
+    for s in sources:
+        seen[s] = seen.get(s, 0) + 1
+        out.append(s if seen[s] == 1 else f"{s}-{seen[s]}")
+    return out
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -122,7 +132,7 @@ def _group_rate(out: pathlib.Path, names) -> float:
 def _train_processes(k: int, count: int, steps: int, work: pathlib.Path) -> float:
     """Shape-steps per second of `dmf train` of k scenes over `count` processes, process i pinned to core i."""
     sources = [SCENES[i % len(SCENES)] for i in range(k)]
-    names = shape_names(sources)  # the directories dmf train gives them (torus, torus-2, ... for repeats)
+    names = _directory_names(sources)
     out = work / f"k{k}-p{count}-{time.monotonic_ns()}"
     argv = [sys.executable, "-m", "dmf.cli", "train", *sources, "--out", str(out), "--preset", "quick", "--steps",
             str(steps), "--lbfgs-steps", "0", "--quiet", "--no-ao-calibration", "--checkpoint-every", str(10 * steps)]
