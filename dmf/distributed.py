@@ -225,14 +225,6 @@ def leave(processes: Processes) -> None:
         jax.distributed.shutdown()
 
 
-def barrier(name: str, processes: Processes) -> None:
-    """Wait for every process to get here."""
-    if processes.many:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
-
-
 def host_arrays(tree):
     """A pytree of jax.Arrays on the host as numpy, the shards of other processes gathered (an all-gather)
     where an array is not fully addressable here."""
