@@ -1,5 +1,5 @@
 """Two processes on localhost (jax.distributed, gloo collectives, free ports): a group's shapes dealt to the
-processes, each process's model bitwise that of its shape trained in this process, a killed process resumed
+processes, each process's model bitwise that of its shape trained alone in this process, a killed process resumed
 without its peer stopping, and a render shared by two processes equal to one process's."""
 import dataclasses
 import os
@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 
-import jax
 import numpy as np
 import OpenImageIO as oiio
 import pytest
@@ -18,10 +17,9 @@ from dmf import atomic, distributed
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import model_io, network, training
-from dmf.model.training import shapes
 
 # One shape per process: every process then runs the same one-shape program, which this process compiles
-# once for both references (the dealing of more shapes than processes: test_owned_shapes_are_dealt_in_turn,
+# once for its references (the dealing of more shapes than processes: test_owned_shapes_are_dealt_in_turn,
 # and K > 1 in one process: tests/test_train_shapes.py).
 SCENES = ("torus", "capsule")
 STEPS, EVERY = 30, 5
@@ -93,26 +91,20 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     assert f"resuming step {killed_at} of {STEPS} for 1 shapes" in errs[1]
     assert (out / "capsule" / model_io.PARAMS).exists()
 
-    # Process 0 trained the torus, process 1 the capsule (killed and resumed): the same program in this
-    # process gives the same bits, so the kill and the resume changed nothing.
+    # Process 0 trained the torus, process 1 the capsule (killed and resumed). On a CPU a group runs each of
+    # its shapes through the one-shape program (dmf.model.training.steps, "map"), so each model is bitwise
+    # the shape trained alone in this process with the same seed: the dealing, the kill and the resume
+    # changed nothing (issue 14 asks for 1e-3 of the size; scenes are normalised to a largest extent of 1).
     config = dataclasses.replace(training.preset("quick", 3), steps=STEPS, lbfgs_steps=0, checkpoint_every=EVERY)
-    one_device = shapes.shape_mesh(jax.devices()[:1])
     x = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
     for name in SCENES:
-        geometry = load_geometry(name)
-        # And each is the shape trained alone with the same seed, up to the batched kernels' float reordering
-        # (issue 14: within 1e-3 of the size; scenes are normalised to a largest extent of 1).
-        alone = training.train(geometry, config, seed=0, show_progress=False)
-        assert float(np.max(np.abs(network.sdf(model_io.load_model(out / name)[0], x)
-                                   - network.sdf(alone.params, x)))) <= 1e-3, name
-        for result in shapes.train_shapes([geometry], config, seed=0, show_progress=False, mesh=one_device):
-            params, saved = model_io.load_model(out / name)
-            assert saved["source"] == name
-            want = model_io.flatten_params(result.params)
-            got = model_io.flatten_params(params)
-            assert set(want) == set(got)
-            for k in want:
-                np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name} {k}")
+        alone = training.train(load_geometry(name), config, seed=0, show_progress=False)
+        params, saved = model_io.load_model(out / name)
+        assert saved["source"] == name
+        want, got = model_io.flatten_params(alone.params), model_io.flatten_params(params)
+        assert set(want) == set(got)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name} {k}")
     # Different shapes, different fields: a run that trained one shape twice would pass the above.
     torus, capsule = (model_io.load_model(out / s)[0] for s in ("torus", "capsule"))
     assert float(np.max(np.abs(network.sdf(torus, x) - network.sdf(capsule, x)))) > 0.01

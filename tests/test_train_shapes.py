@@ -15,7 +15,7 @@ from dmf.cli.commands.train import shape_names, sources_of
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import model_io, network, training
-from dmf.model.training import shapes
+from dmf.model.training import shapes, steps
 
 SCENES = ("torus", "capsule")
 
@@ -48,18 +48,30 @@ def _max_sdf_difference(a, b):
     return float(jnp.max(jnp.abs(network.sdf(a, x) - network.sdf(b, x))))
 
 
+def _bitwise_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(u), np.asarray(v))
+               for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
 @pytest.mark.parametrize("devices", [1, 2])
 def test_a_group_trains_each_shape_as_it_trains_alone(alone, one_device_group, devices):
     config, geometries, pools, results = alone
     assert len(jax.devices()) >= devices
     if devices == 1:
+        # On a CPU the group maps its shapes through the one-shape program (steps.resolve_batching), so each
+        # shape is bitwise the shape trained alone.
+        assert steps.resolve_batching("auto", shapes.shape_mesh(jax.devices()[:1])) == "map"
         group = one_device_group
+        for g, a in zip(group, results):
+            assert _bitwise_equal(g.params, a.params)
+            assert [r["loss"] for r in g.log] == [r["loss"] for r in a.log]
     else:
-        # Three shapes on two devices: the last fills the fourth slot, and its copy is dropped.
+        # Three shapes on two devices, vmapped (the batching a GPU gets): the last fills the fourth slot, and
+        # its copy is dropped.
         mesh = shapes.shape_mesh(jax.devices()[:devices])
         assert shapes.padded_count(3, mesh) == 4 and shapes.padded_count(2, mesh) == 2
         group = shapes.train_shapes(geometries + geometries[:1], config, seed=0, show_progress=False,
-                                    pools=pools + pools[:1], mesh=mesh)
+                                    pools=pools + pools[:1], mesh=mesh, batching="vmap")
         assert len(group) == 3
     for g, a in zip(group, results + results[:1]):
         # The same start and batches, so only float reordering in the batched kernels separates them
@@ -69,6 +81,11 @@ def test_a_group_trains_each_shape_as_it_trains_alone(alone, one_device_group, d
         np.testing.assert_allclose([r["loss"] for r in g.log], [r["loss"] for r in a.log], rtol=1e-3)
     # Different shapes give different fields: the test would see a group that trained one shape K times.
     assert _max_sdf_difference(group[0].params, group[1].params) > 0.01
+
+
+def test_an_unknown_batching_is_an_input_error():
+    with pytest.raises(DmfInputError, match="unknown batching"):
+        steps.resolve_batching("pmap", shapes.shape_mesh(jax.devices()[:1]))
 
 
 def test_data_parallel_training_of_one_shape_matches_one_device(alone):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import io
 import pathlib
 import time
@@ -28,7 +27,8 @@ from dmf.model.training.checkpoints import (checkpoint_info, checkpoint_phase, l
                                             save_checkpoint)
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.pools import Pools, build_pools
-from dmf.model.training.solvers import make_lbfgs, make_objective, make_solver, split_constants
+from dmf.model.training import steps
+from dmf.model.training.solvers import split_constants
 
 LOG = "train_log.csv"
 LOG_COLUMNS = ("step", "loss") + losses.TERMS + ("seconds",)
@@ -60,51 +60,6 @@ def _state_terms(state) -> dict:
 def _log_row(step: int, state, seconds: float) -> dict:
     terms = {k: float(v) for k, v in _state_terms(state).items()}
     return {"step": step, "loss": float(getattr(state, "value", np.nan)), **terms, "seconds": round(seconds, 3)}
-
-
-# The jitted steps are module-level with the config and the data-parallel mesh static and the pools, constants
-# and data key arguments, so that every run of one config, pool size and layout reuses one compilation (in a
-# process, and across processes through a persistent compilation cache); pools closed over would be baked
-# into each program as constants and compiled again for every shape.
-
-def _batch_sharding(mesh):
-    return None if mesh is None else NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
-
-
-def _progress(config: TrainConfig, step):
-    return jnp.asarray(step, jnp.float32) / jnp.float32(max(config.steps + config.lbfgs_steps, 1))
-
-
-def _sgd_solver(config, mesh, constants, pools):
-    return make_solver(config, make_objective(config, pools, constants, batch_sharding=_batch_sharding(mesh)))
-
-
-def _lbfgs_solver(config, mesh, constants, pools):
-    return make_lbfgs(make_objective(config, pools, constants, scale=config.lbfgs_batch_scale,
-                                     batch_sharding=_batch_sharding(mesh)),
-                      config.lbfgs_linesearch, config.lbfgs_linesearch_init)
-
-
-@functools.partial(jax.jit, static_argnames=("config", "mesh"))
-def _sgd_init(config, mesh, trainable, constants, pools, k_data):
-    return _sgd_solver(config, mesh, constants, pools).init_state(trainable, jax.random.fold_in(k_data, 0),
-                                                                  _progress(config, 0))
-
-
-@functools.partial(jax.jit, static_argnames=("config", "mesh"))
-def _sgd_update(config, mesh, trainable, state, constants, pools, k_data, step):
-    return _sgd_solver(config, mesh, constants, pools).update(trainable, state, jax.random.fold_in(k_data, step),
-                                                              _progress(config, step))
-
-
-@functools.partial(jax.jit, static_argnames=("config", "mesh"))
-def _lbfgs_init(config, mesh, trainable, constants, pools, batch_key):
-    return _lbfgs_solver(config, mesh, constants, pools).init_state(trainable, batch_key, jnp.float32(1.0))
-
-
-@functools.partial(jax.jit, static_argnames=("config", "mesh"))
-def _lbfgs_update(config, mesh, trainable, state, constants, pools, batch_key):
-    return _lbfgs_solver(config, mesh, constants, pools).update(trainable, state, batch_key, jnp.float32(1.0))
 
 
 def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict],
@@ -176,8 +131,8 @@ def train(
 
     def init_state(phase, trainable, step=0):
         if phase == "sgd":
-            return _sgd_init(config, mesh, trainable, constants, jpools, k_data)
-        return _lbfgs_init(config, mesh, trainable, constants, jpools, lbfgs_batch_key(step))
+            return steps.sgd_init(config, mesh, trainable, constants, jpools, k_data)
+        return steps.lbfgs_init(config, mesh, trainable, constants, jpools, lbfgs_batch_key(step))
 
     def params_of(trainable):
         return {**trainable, "constants": constants}
@@ -195,9 +150,9 @@ def train(
         _save_progress(checkpoint_path, params_of(trainable), state, step, k_data, phase, logs[0], run)
 
     program = LoopProgram(init_state=init_state,
-                       sgd_update=lambda tr, st, step: _sgd_update(config, mesh, tr, st, constants, jpools, k_data,
+                       sgd_update=lambda tr, st, step: steps.sgd_update(config, mesh, tr, st, constants, jpools, k_data,
                                                                    jnp.asarray(step, jnp.int32)),
-                       lbfgs_update=lambda tr, st, step: _lbfgs_update(config, mesh, tr, st, constants, jpools,
+                       lbfgs_update=lambda tr, st, step: steps.lbfgs_update(config, mesh, tr, st, constants, jpools,
                                                                        lbfgs_batch_key(step)),
                        log_rows=lambda step, state, seconds: [_log_row(step, state, seconds)],
                        save=save if checkpoint_path is not None else None)

@@ -2,9 +2,10 @@
 
     results = train_shapes(geometries, config, seed=0, checkpoint_path=out / GROUP_CHECKPOINT)
 
-The K shapes' parameters and solver states are stacked on a leading shape axis and advanced by one vmapped,
-jitted step; the shape axis is sharded over a `jax.sharding.Mesh` of the devices (``shape_mesh``), padded to
-a multiple of the device count by repeating the last shape (its copies are dropped). Every shape starts from
+The K shapes' parameters and solver states are stacked on a leading shape axis and advanced by one jitted
+step (`dmf.model.training.steps`: vmapped, or mapped shape by shape on CPU); the shape axis is sharded over a
+`jax.sharding.Mesh` of the devices (``shape_mesh``), padded to a multiple of the device count by repeating
+the last shape (its copies are dropped). Every shape starts from
 the same initial parameters and draws the same batch indices at each step as a run of `train` with the same
 seed, so shape k of a group and a run of shape k alone differ only by float reordering.
 
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import functools
 import json
 import os
 import pathlib
@@ -35,7 +35,8 @@ from dmf.model.training.checkpoints import checkpoint_info, checkpoint_phase, lo
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.loop import LOG, TrainResult, LoopProgram, run_loop, write_log
 from dmf.model.training.pools import Pools, build_pools
-from dmf.model.training.solvers import make_lbfgs, make_pool_objective, make_solver, split_constants
+from dmf.model.training import steps
+from dmf.model.training.solvers import split_constants
 
 SHAPE_AXIS = "shape"
 GROUP_CHECKPOINT = "group-checkpoint.npz"
@@ -137,50 +138,6 @@ def build_pools_parallel(geometries, config: TrainConfig, seed: int, source_ids:
         return list(ex.map(one, range(n)))
 
 
-# The group's jitted steps live at module level with the config static, so that every group of the same
-# config, shape count and device layout reuses one compilation (a closure per call would compile again).
-# The objective is `train`'s with the pools an argument: vmap gives each shape its own pools while the batch
-# key, a function of the step only, is shared, as it is between separate runs.
-
-def _progress(config: TrainConfig, step):
-    return jnp.asarray(step, jnp.float32) / jnp.float32(max(config.steps + config.lbfgs_steps, 1))
-
-
-def _sgd_solver(config, constants):
-    return make_solver(config, make_pool_objective(config, constants))
-
-
-def _lbfgs_solver(config, constants):
-    return make_lbfgs(make_pool_objective(config, constants, scale=config.lbfgs_batch_scale),
-                      config.lbfgs_linesearch, config.lbfgs_linesearch_init)
-
-
-@functools.partial(jax.jit, static_argnames="config")
-def _sgd_init(config, trainable, constants, pools, k_data):
-    solver = _sgd_solver(config, constants)
-    return jax.vmap(lambda tr, p: solver.init_state(tr, jax.random.fold_in(k_data, 0), _progress(config, 0), p))(
-        trainable, pools)
-
-
-@functools.partial(jax.jit, static_argnames="config")
-def _sgd_update(config, trainable, state, constants, pools, k_data, step):
-    solver = _sgd_solver(config, constants)
-    key, progress = jax.random.fold_in(k_data, step), _progress(config, step)
-    return jax.vmap(lambda tr, st, p: solver.update(tr, st, key, progress, p))(trainable, state, pools)
-
-
-@functools.partial(jax.jit, static_argnames="config")
-def _lbfgs_init(config, trainable, constants, pools, batch_key):
-    solver = _lbfgs_solver(config, constants)
-    return jax.vmap(lambda tr, p: solver.init_state(tr, batch_key, jnp.float32(1.0), p))(trainable, pools)
-
-
-@functools.partial(jax.jit, static_argnames="config")
-def _lbfgs_update(config, trainable, state, constants, pools, batch_key):
-    solver = _lbfgs_solver(config, constants)
-    return jax.vmap(lambda tr, st, p: solver.update(tr, st, batch_key, jnp.float32(1.0), p))(trainable, state, pools)
-
-
 def train_shapes(
     geometries: Sequence,
     config: TrainConfig,
@@ -196,6 +153,7 @@ def train_shapes(
     log_dirs: Sequence | None = None,
     on_checkpoint: Callable[[int], None] | None = None,
     mesh: Mesh | None = None,
+    batching: str = "auto",
 ) -> list[TrainResult]:
     """Train the K geometries together (one vmapped step, the shape axis sharded over ``mesh``, default all
     devices); one TrainResult per geometry, in order.
@@ -203,7 +161,8 @@ def train_shapes(
     The arguments are `train`'s, for the group: ``checkpoint_path`` holds the group's stacked state and
     ``run`` its record (group_run_record; a checkpoint of another group is refused); ``logs`` one log per
     shape, resumed and extended in place; ``log_dirs`` where each shape's train_log.csv is written with every
-    checkpoint. The budget and ``stop_after`` stop every shape at the same step."""
+    checkpoint. The budget and ``stop_after`` stop every shape at the same step. ``batching`` is how each
+    device runs its shapes (`dmf.model.training.steps`: "vmap", "map" or "auto", the default)."""
     k = len(geometries)
     if k == 0:
         raise DmfInputError("no shapes to train")
@@ -212,6 +171,7 @@ def train_shapes(
         raise DmfInputError(f"the shapes of one group must have one dimension, got {dims}")
     dim = dims[0]
     mesh = shape_mesh() if mesh is None else mesh
+    batching = steps.resolve_batching(batching, mesh)
     kp = padded_count(k, mesh)
     along = NamedSharding(mesh, PartitionSpec(SHAPE_AXIS))
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -242,8 +202,9 @@ def train_shapes(
 
     def init_state(phase, trainable, step=0):
         if phase == "sgd":
-            return _sgd_init(config, trainable, constants, jpools, k_data)
-        return _lbfgs_init(config, trainable, constants, jpools, lbfgs_batch_key(step))
+            return steps.group_sgd_init(config, mesh, batching, trainable, constants, jpools, k_data)
+        return steps.group_lbfgs_init(config, mesh, batching, trainable, constants, jpools,
+                                      lbfgs_batch_key(step))
 
     def unpadded(tree):
         return jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], tree)
@@ -288,12 +249,15 @@ def train_shapes(
         stacked_params = {**unpadded(trainable), "constants": constants}
         save_checkpoint(checkpoint_path, stacked_params, unpadded(state), step, np.asarray(k_data), phase, run)
 
-    program = LoopProgram(init_state=init_state,
-                       sgd_update=lambda tr, st, step: _sgd_update(config, tr, st, constants, jpools, k_data,
-                                                                   jnp.asarray(step, jnp.int32)),
-                       lbfgs_update=lambda tr, st, step: _lbfgs_update(config, tr, st, constants, jpools,
-                                                                       lbfgs_batch_key(step)),
-                       log_rows=log_rows, save=save if checkpoint_path is not None else None)
+    def sgd_update(tr, st, step):
+        return steps.group_sgd_update(config, mesh, batching, tr, st, constants, jpools, k_data,
+                                      jnp.asarray(step, jnp.int32))
+
+    def lbfgs_update(tr, st, step):
+        return steps.group_lbfgs_update(config, mesh, batching, tr, st, constants, jpools, lbfgs_batch_key(step))
+
+    program = LoopProgram(init_state=init_state, sgd_update=sgd_update, lbfgs_update=lbfgs_update,
+                          log_rows=log_rows, save=save if checkpoint_path is not None else None)
     trainable, state, step, steps_done = run_loop(program, config, trainable, state, step, phase, logs, t0,
                                                   total_steps, stop_after, time_budget_s, show_progress, on_checkpoint)
     seconds = time.perf_counter() - t0
