@@ -9,6 +9,7 @@ import subprocess
 import threading
 import time
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from training_testing import dmf_command, icosphere_ply
@@ -18,7 +19,7 @@ from dmf.cli import main as cli_main
 from dmf.cli.commands.train import LOCK
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
-from dmf.model import training
+from dmf.model import losses, training
 from dmf.model.model_io import flatten_params
 
 
@@ -184,3 +185,19 @@ def test_log_round_trip_keeps_the_known_columns(tmp_path):
     assert training.read_log(tmp_path / "missing.csv") == []
     training.write_log(tmp_path / "empty.csv", [])
     assert (tmp_path / "empty.csv").read_text().strip() == "step,loss,seconds"
+
+
+def test_plain_gradient_descent_logs_its_loss_as_the_weighted_sum_of_its_terms():
+    # jaxopt.GradientDescent's state keeps no value: its loss rides in the aux (solvers.make_solver), from the
+    # evaluation its terms come from. (ArmijoSGD's value and aux come from different evaluations.)
+    config = dataclasses.replace(training.preset("quick"), solver="gd", steps=6, lbfgs_steps=0, log_every=3,
+                                 pool_surface=500, pool_volume=500, pool_medial=200,
+                                 learning_rate=1e-6)  # the zero-set weight of 1e4 makes plain GD diverge at 1e-3
+    result = training.train(load_geometry("sphere"), config, seed=0, show_progress=False)
+    assert [row["step"] for row in result.log] == [3, 6]
+    for row in result.log:
+        progress = jnp.float32(row["step"] - 1) / jnp.float32(6)
+        weighted = sum(float(losses.curvature_weight(config.weights.curvature, progress)) * v if name == "curvature"
+                       else getattr(config.weights, name) * v for name, v in row.items() if name in losses.TERMS)
+        assert np.isfinite(row["loss"])
+        np.testing.assert_allclose(row["loss"], weighted, rtol=1e-4)

@@ -28,7 +28,7 @@ from dmf.model.training.checkpoints import (checkpoint_info, checkpoint_phase, l
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.pools import Pools, build_pools
 from dmf.model.training import steps
-from dmf.model.training.solvers import split_constants
+from dmf.model.training.solvers import split_constants, state_loss_and_terms
 
 LOG = "train_log.csv"
 LOG_COLUMNS = ("step", "loss") + losses.TERMS + ("seconds",)
@@ -52,14 +52,10 @@ class TrainResult(NamedTuple):
     steps_done: int = 0  # steps run by this call (less than the total when resumed or stopped early)
 
 
-def _state_terms(state) -> dict:
-    aux = getattr(state, "aux", None)
-    return aux if isinstance(aux, dict) else {}
-
-
 def _log_row(step: int, state, seconds: float) -> dict:
-    terms = {k: float(v) for k, v in _state_terms(state).items()}
-    return {"step": step, "loss": float(getattr(state, "value", np.nan)), **terms, "seconds": round(seconds, 3)}
+    loss, terms = state_loss_and_terms(state)
+    return {"step": step, "loss": np.nan if loss is None else float(loss),
+            **{k: float(v) for k, v in terms.items()}, "seconds": round(seconds, 3)}
 
 
 def _save_progress(checkpoint_path, params, state, step: int, key_data, phase: str, log: list[dict],

@@ -36,7 +36,7 @@ from dmf.model.training.config import TrainConfig
 from dmf.model.training.loop import LOG, TrainResult, LoopProgram, run_loop, write_log
 from dmf.model.training.pools import Pools, build_pools
 from dmf.model.training import steps
-from dmf.model.training.solvers import split_constants
+from dmf.model.training.solvers import split_constants, state_loss_and_terms
 
 SHAPE_AXIS = "shape"
 GROUP_CHECKPOINT = "group-checkpoint.npz"
@@ -230,12 +230,11 @@ def train_shapes(
         trainable, state = padded(loaded_trainable), padded(state)
 
     def log_rows(step, state, seconds):
-        value, aux = jax.device_get((getattr(state, "value", None), getattr(state, "aux", None)))
+        value, terms = jax.device_get(state_loss_and_terms(state))
         rows = []
         for i in range(k):
             row = {"step": step, "loss": float(np.asarray(value)[i]) if value is not None else np.nan}
-            if isinstance(aux, dict):
-                row.update({name: float(np.asarray(v)[i]) for name, v in aux.items()})
+            row.update({name: float(np.asarray(v)[i]) for name, v in terms.items()})
             row["seconds"] = round(seconds, 3)
             rows.append(row)
         return rows

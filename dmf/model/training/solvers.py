@@ -5,6 +5,7 @@ jaxopt.LBFGS on fixed large batches.
 """
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
@@ -49,6 +50,30 @@ def make_objective(config: TrainConfig, pools: Pools, constants, scale: int = 1,
     return fun
 
 
+# The aux key under which `make_solver` passes the objective's value along for solvers whose state keeps
+# none (jaxopt.GradientDescent), so that every solver's log has its loss.
+LOSS_IN_AUX = "loss"
+
+
+def _value_in_aux(fun):
+    # jaxopt reads the objective's signature: the wrapper keeps fun's.
+    @functools.wraps(fun)
+    def with_value(*args):
+        total, terms = fun(*args)
+        return total, {**terms, LOSS_IN_AUX: total}
+    return with_value
+
+
+def state_loss_and_terms(state) -> tuple:
+    """(loss, terms) of a solver state: its value (or the one `make_solver` put in its aux), and the
+    objective's terms (an empty dict when the state carries none). Works on stacked (group) states too."""
+    aux = getattr(state, "aux", None)
+    terms = dict(aux) if isinstance(aux, dict) else {}
+    in_aux = terms.pop(LOSS_IN_AUX, None)
+    value = getattr(state, "value", None)
+    return (in_aux if value is None else value), terms
+
+
 def make_solver(config: TrainConfig, fun):
     if config.solver == "armijo":
         return jaxopt.ArmijoSGD(fun=fun, has_aux=True, momentum=config.momentum,
@@ -57,7 +82,7 @@ def make_solver(config: TrainConfig, fun):
         return jaxopt.PolyakSGD(fun=fun, has_aux=True, momentum=config.momentum,
                                 max_stepsize=config.learning_rate)
     if config.solver == "gd":
-        return jaxopt.GradientDescent(fun=fun, has_aux=True, stepsize=config.learning_rate,
+        return jaxopt.GradientDescent(fun=_value_in_aux(fun), has_aux=True, stepsize=config.learning_rate,
                                       acceleration=False)
     raise DmfInputError(f"unknown solver {config.solver!r} (expected armijo, polyak or gd)")
 
