@@ -107,7 +107,7 @@ def initialize(args, timeout_s: float | None = None) -> Processes:
           f"{f' as process {args.process_id}' if flags else ''} (waiting up to {timeout_s:g} s for the others)",
           file=sys.stderr, flush=True)
     if flags:
-        _reach_coordinator(args.coordinator, args.process_id, timeout_s)
+        _reach_coordinator(args.coordinator, args.process_id, args.num_processes, timeout_s)
     try:
         if flags:
             jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
@@ -121,34 +121,116 @@ def initialize(args, timeout_s: float | None = None) -> Processes:
     return Processes(jax.process_index(), jax.process_count())
 
 
-def _reach_coordinator(address: str, process_id: int, timeout_s: float) -> None:
-    """JAX's client aborts the interpreter (a C++ check, no exception) when the coordinator cannot be reached
-    in time or its port is taken, so both are checked first, as one-line errors: process 0 that the port is
-    free here, the others that something listens there, retried until the timeout."""
+JOIN_GREETING = b"dmf-join"
+
+
+def _reach_coordinator(address: str, process_id: int, num_processes: int, timeout_s: float) -> None:
+    """Meet on the coordinator's port before JAX does. JAX's client aborts the interpreter (a C++ check, no
+    exception, a stack trace) when the coordinator cannot be reached in time, when its port is taken, or
+    when a peer never comes, so each is found here first, as a one-line error on the process that sees it.
+
+    Process 0 listens on the port until the N − 1 others have each sent "dmf-join I N", answers "go" to
+    all of them and closes the port, where JAX's coordinator service then starts; the others retry the
+    connection until the timeout and wait for the "go". A peer that starts JAX's client a moment before the
+    service is up is fine: the client retries until its own timeout."""
     import socket
     import time
 
     host, port = address.rsplit(":", 1)
     port = int(port)
-    if process_id == 0:
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("", port))
-            except OSError as e:
-                raise DmfInputError(f"--coordinator {address}: process 0 cannot listen on port {port} here "
-                                    f"({e.strerror or e}); choose a free port") from None
-        return
     deadline = time.monotonic() + timeout_s
+    if process_id == 0:
+        _gather_peers(address, port, num_processes, deadline, timeout_s)
+        return
+    greeting = JOIN_GREETING + f" {process_id} {num_processes}\n".encode()
     while True:
         try:
-            with socket.create_connection((host, port), timeout=2.0):
-                return
+            with socket.create_connection((host, port), timeout=2.0) as s:
+                s.sendall(greeting)
+                s.settimeout(max(deadline - time.monotonic(), 1.0))
+                answer = s.makefile("rb").readline().strip()
         except OSError as e:
             if time.monotonic() > deadline:
-                raise DmfInputError(f"--coordinator {address}: nothing listens there after {timeout_s:g} s "
+                raise DmfInputError(f"--coordinator {address}: nothing answers there after {timeout_s:g} s "
                                     f"({e.strerror or e}); start process 0 with the same --coordinator") from None
             time.sleep(0.5)
+            continue
+        if answer == b"go":
+            return
+        if answer.startswith(b"no "):
+            raise DmfInputError(f"--coordinator {address}: process 0 refused process {process_id}: "
+                                f"{answer[3:].decode(errors='replace')[:200]}")
+        if time.monotonic() > deadline:
+            raise DmfInputError(f"--coordinator {address}: process 0 did not let process {process_id} in after "
+                                f"{timeout_s:g} s (the others did not all come)")
+        time.sleep(0.5)
+
+
+def _gather_peers(address: str, port: int, num_processes: int, deadline: float, timeout_s: float) -> None:
+    import socket
+    import time
+
+    joined: dict[int, socket.socket] = {}
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind(("", port))
+        except OSError as e:
+            raise DmfInputError(f"--coordinator {address}: process 0 cannot listen on port {port} here "
+                                f"({e.strerror or e}); choose a free port") from None
+        listener.listen(max(num_processes, 8))
+        try:
+            while len(joined) < num_processes - 1:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = [str(i) for i in range(1, num_processes) if i not in joined]
+                    raise DmfInputError(f"--coordinator {address}: process{'es' if len(missing) > 1 else ''} "
+                                        f"{', '.join(missing)} of {num_processes} did not join within "
+                                        f"{timeout_s:g} s; start them with the same --coordinator")
+                listener.settimeout(min(left, 1.0))
+                try:
+                    conn, _ = listener.accept()
+                except socket.timeout:
+                    continue
+                conn.settimeout(5.0)
+                try:
+                    words = conn.makefile("rb").readline().split()
+                except OSError:
+                    conn.close()
+                    continue
+                refusal = _refusal(words, num_processes, joined)
+                if refusal is not None:
+                    try:
+                        conn.sendall(b"no " + refusal.encode() + b"\n")
+                    except OSError:
+                        pass
+                    conn.close()
+                    if refusal.startswith("a process started with"):
+                        raise DmfInputError(f"--coordinator {address}: {refusal}")
+                    continue
+                joined[int(words[1])] = conn
+            for conn in joined.values():
+                try:
+                    conn.sendall(b"go\n")
+                except OSError:
+                    pass
+        finally:
+            for conn in joined.values():
+                conn.close()
+
+
+def _refusal(words: list[bytes], num_processes: int, joined: dict) -> str | None:
+    """Why a join request is refused (None: it is let in)."""
+    if len(words) != 3 or words[0] != JOIN_GREETING or not words[1].isdigit() or not words[2].isdigit():
+        return "not a dmf process"  # a port scan or a stray client: ignored
+    index, count = int(words[1]), int(words[2])
+    if count != num_processes:
+        return f"a process started with --num-processes {count}, process 0 with {num_processes}"
+    if not 0 < index < num_processes:
+        return f"process id {index} is out of range"
+    if index in joined:
+        return f"process id {index} is taken"
+    return None
 
 
 def owned(count: int, processes: Processes) -> list[int]:

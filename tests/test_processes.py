@@ -166,3 +166,38 @@ def test_a_coordinator_nobody_runs_is_one_line_after_the_join_timeout(tmp_path):
     assert time.monotonic() - start < 60 and not (tmp_path / "a.exr").exists()
     assert main(["render", "--scene", "torus", "--tracer", "sphere", "--out", str(tmp_path / "a.exr"),
                  "--join-timeout", "0"]) == 2
+
+
+def test_a_process_0_whose_peers_never_join_is_one_line_after_the_join_timeout(tmp_path, capsys):
+    from dmf.cli import main
+
+    port = _free_port()
+    args = ["render", "--scene", "torus", "--tracer", "sphere", "--res", "8", "--out", str(tmp_path / "a.exr"),
+            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "3", "--join-timeout", "1"]
+    assert main(args + ["--process-id", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "processes 1, 2 of 3 did not join within 1 s" in err[-1] and not (tmp_path / "a.exr").exists()
+
+
+def test_processes_started_with_different_counts_stop_before_jax_starts(tmp_path, capsys):
+    from dmf.cli import main
+
+    port = _free_port()
+    args = ["render", "--scene", "torus", "--tracer", "sphere", "--res", "8", "--out", tmp_path / "a.exr",
+            "--join-timeout", "60"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    peer = subprocess.Popen([sys.executable, "-m", "dmf.cli", *map(str, args), "--coordinator", f"127.0.0.1:{port}",
+                             "--num-processes", "3", "--process-id", "1"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        assert main([*map(str, args), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                     "--process-id", "0"]) == 2
+        assert "a process started with --num-processes 3, process 0 with 2" in capsys.readouterr().err
+        _, peer_err = peer.communicate(timeout=60)
+        assert peer.returncode == 2, peer_err.decode()
+        assert "process 0 refused process 1" in peer_err.decode().strip().splitlines()[-1]
+    finally:
+        if peer.poll() is None:
+            peer.kill()
+            peer.wait()
+    assert not (tmp_path / "a.exr").exists()
