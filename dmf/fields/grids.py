@@ -38,14 +38,13 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
-from dmf.chunking import map_chunked, power_of_two_chunk
 from dmf.errors import DmfInputError
 from dmf.fields.field import Field
-from dmf.geometry.exact import backface_min, point_triangle_sqdist
+from dmf.geometry.backface_search import backface_search, grouped_tiles, morton_codes
+from dmf.geometry.exact import point_triangle_sqdist
 
-RELAXED_SEARCH_CHUNK = 1 << 14  # cell centres per call of `backface_min`
+REMEASURE_CHUNK = 1 << 16  # winning faces re-measured in float64 per pass
 
 
 class Grid(NamedTuple):
@@ -171,6 +170,12 @@ def grid_points(n: int, lo, hi) -> np.ndarray:
 def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: bool = True) -> tuple[Grid, dict]:
     """SDF (and raw BDF, as grid.bdf) samples at the n³ corners from a `dmf.geometry.exact.ExactMesh`; returns
     (grid, timings)."""
+    grid, timings, _ = _sample_mesh_grids(exact, n, bounds, pad, raw_bdf)
+    return grid, timings
+
+
+def _sample_mesh_grids(exact, n, bounds, pad, raw_bdf):
+    """`sample_mesh_grids` plus the float64 corner SDF (n, n, n), which `correct_bdf` can reuse."""
     if n < 4:
         raise DmfInputError(f"grid resolution must be at least 4, got {n}")
     lo, hi = cubic_bounds(exact.mesh, pad) if bounds is None else (np.asarray(bounds[0]), np.asarray(bounds[1]))
@@ -185,32 +190,33 @@ def sample_mesh_grids(exact, n: int, bounds=None, pad: float = 0.1, raw_bdf: boo
         bdf = exact.backface_distance(pts)
         timings["raw_bdf_s"] = time.perf_counter() - t0
         grid = grid._replace(bdf=jnp.asarray(bdf.reshape(n, n, n), jnp.float32))
-    return grid, timings
+    return grid, timings, sdf.reshape(n, n, n)
 
 
 # ---- the conservative correction ---------------------------------------------------------------------
 
-def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress: bool = False) -> np.ndarray:
+def relaxed_cell_bdf(exact, centres: np.ndarray, half_size: np.ndarray, progress: bool = False,
+                     tile_starts: Optional[np.ndarray] = None) -> np.ndarray:
     """min_{T ∈ S_C} dist(c, T) for axis-aligned cells with centres (P, 3) and half edge lengths (3,).
 
     S_C = faces with n̂·(c − a) ≤ (h/2)·‖n̂‖₁ (some point of the cell is on the inner side). The face search
-    runs in float32 in the unit frame of `dmf.geometry.exact.ExactMesh`, with a slack margin of 1e-5 of the size so
-    rounding can only add faces; the winning face is then re-measured in float64."""
+    (`dmf.geometry.backface_search`, the same answer as the brute force `dmf.geometry.exact.backface_min`) runs
+    in float32 in the unit frame of `dmf.geometry.exact.ExactMesh`, with a slack margin of 1e-5 of the size so
+    rounding can only add faces; the winning face is then re-measured in float64. `tile_starts`: the centres come
+    in a spatially coherent order and these cut them into the search's tiles (`dmf.geometry.backface_search.
+    grouped_tiles`); by default the search sorts them itself."""
     table = exact.backface_table()
     n = np.asarray(table[:, 9:12], np.float64)  # unnormalised normals in the unit frame
     hs = np.asarray(half_size, np.float64) * exact.frame_scale
-    slack = np.abs(n) @ hs + 1e-5 * np.linalg.norm(n, axis=1)
-    slack_j = jnp.asarray(slack, jnp.float32)
+    slack = (np.abs(n) @ hs + 1e-5 * np.linalg.norm(n, axis=1)).astype(np.float32)
     P = np.asarray(centres, np.float64)
-    Q = ((P - exact.frame_center) * exact.frame_scale).astype(np.float32)
-    bar = (lambda starts: tqdm(starts, desc="bdf correction", unit="chunk", leave=False)) if progress else None
-    chunk = power_of_two_chunk(len(Q), RELAXED_SEARCH_CHUNK)
-    best = map_chunked(lambda q: backface_min(q, table, slack_j)[1], Q, chunk, pad="zero", progress=bar).astype(np.int64)
+    _, best = backface_search(exact.backface_blocks(), exact.to_unit_frame(P), slack, tile_starts=tile_starts,
+                              progress=progress, desc="bdf correction")
     out = np.full(len(P), np.inf)
-    found = best >= 0
-    if found.any():
-        tri = exact.V[exact.F[best[found]]]
-        out[found] = np.sqrt(point_triangle_sqdist(P[found], tri))
+    found = np.nonzero(best >= 0)[0]
+    for start in range(0, len(found), REMEASURE_CHUNK):  # bounded memory: 16M winners are 1 GB of triangles
+        idx = found[start:start + REMEASURE_CHUNK]
+        out[idx] = np.sqrt(point_triangle_sqdist(P[idx], exact.V[exact.F[best[idx]]]))
     return out
 
 
@@ -235,7 +241,31 @@ def _gather_corners(values):
 OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
 
 
-def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
+def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: float, tau: float) -> np.ndarray:
+    """Φ(c) ≥ τ for every cell centre c (m³,), decided as the exact Φ(c) would be but mostly without it.
+
+    Φ(c) ≥ τ > 0 iff c is not inside (winding number) and dist(c) ≥ τ. The unsigned distance is 1-Lipschitz
+    and every corner is r_cell from the centre, so max_x |Φ(x)| − r_cell ≤ dist(c) ≤ min_x |Φ(x)| + r_cell over
+    the cell's corners x: only cells whose bracket straddles τ need the distance query (a thin shell around the
+    level set), while the winding number, which has no such bound on an open mesh, is queried for all cells
+    that may be outside."""
+    d = np.abs(np.asarray(corner_sdf, np.float64))
+    corners = _gather_corners(d)
+    hi = np.minimum.reduce(list(corners.values())).reshape(-1)
+    lo = np.maximum.reduce(list(corners.values())).reshape(-1)
+    slack = r_cell * (1 + 1e-9) + 1e-12 * exact.size  # float64 rounding of libigl's distances
+    far = lo - slack >= tau
+    maybe = ~far & (hi + slack >= tau)
+    idx = np.nonzero(maybe)[0]
+    far[idx] = exact.unsigned_distance(centres[idx])[0] >= tau
+    idx = np.nonzero(far)[0]
+    out = np.zeros(len(centres), bool)
+    out[idx] = ~exact.inside(centres[idx])
+    return out
+
+
+def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False,
+                corner_sdf: Optional[np.ndarray] = None) -> tuple[Grid, dict]:
     """Replace grid.bdf by the conservative corrected BDF (and, given grid.bdf_raw, set grid.bdf_raw_band);
     returns (grid, info). A stacked bdf_sdf of the input is dropped with the BDF it stacked.
 
@@ -247,7 +277,10 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
     sub-cells touching them), then each cell whose interpolant still exceeds some μ_q by δ lowers its 8
     corners by δ (a convex combination drops by exactly δ); lowering never breaks another cell's
     constraints, so one pass satisfies all of them. k = 1 is the plain rule: every corner ≤ min over its
-    cells of the whole-cell bound."""
+    cells of the whole-cell bound.
+
+    `corner_sdf`: the exact float64 SDF at the grid's corners (as `mesh_grids` has it), to classify the cells
+    from brackets instead of querying every centre; the classification is the same (`_outside_cells`)."""
     t0 = time.perf_counter()
     k = int(subdivisions)
     if k < 1:
@@ -259,9 +292,11 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
     h = (hi - lo) / (n - 1)
     r_cell = 0.5 * float(np.linalg.norm(h))
     centres = grid_points(m, lo + h / 2, hi - h / 2).reshape(-1, 3)
-    phi_c = exact.signed_distance(centres)[0]
     tau = 3.0 * r_cell * (1 + 1e-3)
-    outside = phi_c >= tau
+    if corner_sdf is None:
+        outside = exact.signed_distance(centres)[0] >= tau
+    else:
+        outside = _outside_cells(exact, centres, corner_sdf, r_cell, tau)
     t1 = time.perf_counter()
     # m_S for every sub-cell of every outside cell: (cells, k, k, k); relaxed ≥ |Φ| already, so no max with Φ.
     sub_h = h / k
@@ -271,10 +306,16 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
     out_idx = np.nonzero(outside)[0]
     m_sub = np.full((len(out_idx), k, k, k), np.inf)
     if len(out_idx):
-        sub = (centres[out_idx][:, None, :] + offsets[None]).reshape(-1, 3)
-        relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress)
+        # The search's tiles are aligned groups of g³ cells (g³k³ ≥ 64 sub-cells, 2x2x2 cells for k = 2): cells
+        # in Morton order of their index, each cell's sub-cells in turn, make each group one compact run.
+        ijk = np.stack(np.unravel_index(out_idx, (m, m, m)), axis=1)
+        by_cell = np.argsort(morton_codes(ijk), kind="stable")
+        g = 1 << max(0, int(np.ceil(np.log2(4 / k))))
+        group = np.repeat(morton_codes(ijk[by_cell] // g), k ** 3)
+        sub = (centres[out_idx[by_cell]][:, None, :] + offsets[None]).reshape(-1, 3)
+        relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress, tile_starts=grouped_tiles(group))
         # 1e-5 of the size covers float32 face selection among near-ties (the winner is re-measured in float64).
-        m_sub = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(out_idx), k, k, k)
+        m_sub[by_cell] = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(out_idx), k, k, k)
     t2 = time.perf_counter()
     # μ_q at the (k+1)³ sub-lattice points: min over the (up to 8) sub-cells containing q.
     padded = np.full((len(out_idx), k + 2, k + 2, k + 2), np.inf)
@@ -338,11 +379,11 @@ def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: b
                subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
     """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band)."""
     t0 = time.perf_counter()
-    grid, info = sample_mesh_grids(exact, n, pad=pad, raw_bdf=raw_bdf)
+    grid, info, sdf64 = _sample_mesh_grids(exact, n, None, pad, raw_bdf)
     if raw_bdf:
         grid = grid._replace(bdf_raw=grid.bdf)
     if correct:
-        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress)
+        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress, corner_sdf=sdf64)
         info.update(cinfo)
     if grid.bdf is not None:
         grid = with_stacked_bdf(grid)

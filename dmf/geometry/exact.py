@@ -1,8 +1,12 @@
 """Exact geometry of a triangle mesh: the ground truth for supervision and for every metric.
 
-libigl does the distance queries, winding numbers and ray casts (float64, outside jit); the one
-brute-force kernel that libigl has no tree for, the backface distance, is a fused JAX loop over faces.
-Every query is chunked, so 1e7 points run in bounded memory.
+libigl does the distance queries, winding numbers and ray casts (float64, outside jit). The backface
+distance, which libigl has no tree for, is found in JAX: `ExactMesh.backface_distance` runs the fast exact
+search of `dmf.geometry.backface_search` (Morton-ordered face blocks and query tiles with conservative bounds,
+docs/algorithms.md §3), and `backface_min` is the brute force over all faces (a fused loop), kept as the
+reference of the tests and as `backface_distance(method="brute")`. Both pick the winning face in float32 in a
+unit frame; the winner is then re-measured in float64. Every query is chunked, so 1e7 points run in bounded
+memory.
 """
 from __future__ import annotations
 
@@ -13,10 +17,13 @@ import numpy as np
 from jax import lax
 
 from dmf.chunking import map_chunked, power_of_two_chunk
+from dmf.geometry.backface_search import FaceBlocks, backface_search, face_blocks
+from dmf.geometry.backface_search import point_triangle_sqdist_soa  # noqa: F401  (its home before the search)
 from dmf.geometry.mesh import Mesh
 
 POINT_CHUNK = 1 << 17
-BACKFACE_CHUNK = 1 << 15
+REMEASURE_CHUNK = 1 << 14  # rows per pass of `point_triangle_sqdist`
+BACKFACE_CHUNK = 1 << 15  # points per call of the brute force (`backface_distance(method="brute")`)
 # Bisection tolerance of the medial field, as a fraction of the mesh size. On a faceted surface
 # dist(p + r u) - r dips a little below 0 before the true radius (docs/findings.md F1: ~1e-4 at r*/2 on a
 # 160-facet tube), so a tolerance far below the facet error stops the bisection early.
@@ -61,6 +68,7 @@ class ExactMesh:
         self.frame_center = 0.5 * (lo + hi)
         self.frame_scale = 1.0 / self.size
         self._face_table = None
+        self._face_blocks = None
 
     # ------------------------------------------------------------------ distances
     def unsigned_distance(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,10 +240,13 @@ class ExactMesh:
         return M, center, sdf < 0
 
     # ------------------------------------------------------------------ backface distance
-    def backface_distance(self, points, sdf=None) -> np.ndarray:
+    def backface_distance(self, points, sdf=None, method: str = "search", progress: bool = False) -> np.ndarray:
         """Exact backface distance b (docs/algorithms.md §3): sign(Φ)·min over faces whose plane has p on its
-        inner side (or on it) of dist(p, T). Inside, b = Φ. Brute force over all faces in a fused JAX loop
-        (about 1e9 point-face pairs per second on 2 cores), then the winning face is re-measured in float64."""
+        inner side (or on it) of dist(p, T). Inside, b = Φ. The face is found in float32 by the search
+        (`dmf.geometry.backface_search`, method="search") or by the brute force over all faces (`backface_min`,
+        method="brute", about P·F/5e7 s on 2 cores), then re-measured in float64."""
+        if method not in ("search", "brute"):
+            raise ValueError(f"method must be 'search' or 'brute', got {method!r}")
         P = _as_points(points)
         if sdf is None:
             sdf, _, _ = self.signed_distance(P)
@@ -244,16 +255,29 @@ class ExactMesh:
         if len(outside) == 0:
             return b
         table = self.backface_table()
-        no_slack = jnp.zeros(table.shape[0], jnp.float32)
-        Q = ((P[outside] - self.frame_center) * self.frame_scale).astype(np.float32)
-        best_face = map_chunked(lambda q: backface_min(q, table, no_slack)[1], Q,
-                                power_of_two_chunk(len(Q), BACKFACE_CHUNK), pad="zero").astype(np.int64)
+        no_slack = np.zeros(table.shape[0], np.float32)
+        Q = self.to_unit_frame(P[outside])
+        if method == "search":
+            best_face = backface_search(self.backface_blocks(), Q, no_slack, progress=progress)[1]
+        else:
+            best_face = map_chunked(lambda q: backface_min(q, table, jnp.asarray(no_slack))[1], Q,
+                                    power_of_two_chunk(len(Q), BACKFACE_CHUNK), pad="zero").astype(np.int64)
         found = best_face >= 0
         d = np.full(len(outside), np.inf)
         if np.any(found):
             d[found] = np.sqrt(point_triangle_sqdist(P[outside[found]], self.V[self.F[best_face[found]]]))
         b[outside] = d
         return b
+
+    def to_unit_frame(self, points) -> np.ndarray:
+        """Points (N, 3) in the float32 unit frame of the backface kernels, (x − frame_center)·frame_scale."""
+        return ((np.asarray(points, np.float64) - self.frame_center) * self.frame_scale).astype(np.float32)
+
+    def backface_blocks(self) -> FaceBlocks:
+        """The face table in Morton-ordered blocks for `dmf.geometry.backface_search`. Built once."""
+        if self._face_blocks is None:
+            self._face_blocks = face_blocks(self.backface_table())
+        return self._face_blocks
 
     def backface_table(self) -> jax.Array:
         """The faces for `backface_min`, in the unit frame (x − frame_center)·frame_scale: (F, 12) float32
@@ -267,44 +291,18 @@ class ExactMesh:
         return self._face_table
 
 
-def point_triangle_sqdist_soa(px, py, pz, face):
-    """Squared distance from points (px, py, pz) to one triangle given as (a, ab, ac, n), plus the plane side."""
-    ax, ay, az, abx, aby, abz, acx, acy, acz, nx, ny, nz = (face[i] for i in range(12))
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    abab = abx * abx + aby * aby + abz * abz
-    acac = acx * acx + acy * acy + acz * acz
-    abac = abx * acx + aby * acy + abz * acz
-    den = abab * acac - abac * abac
-    v = (acac * d1 - abac * d2) / den
-    w = (abab * d2 - abac * d1) / den
-    side = nx * apx + ny * apy + nz * apz
-    plane = side * side / (nx * nx + ny * ny + nz * nz)
-
-    def segment(qx, qy, qz, ex, ey, ez, ee):
-        s = jnp.clip((qx * ex + qy * ey + qz * ez) / ee, 0.0, 1.0)
-        rx, ry, rz = qx - s * ex, qy - s * ey, qz - s * ez
-        return rx * rx + ry * ry + rz * rz
-
-    bcx, bcy, bcz = acx - abx, acy - aby, acz - abz
-    e1 = segment(apx, apy, apz, abx, aby, abz, abab)
-    e2 = segment(apx, apy, apz, acx, acy, acz, acac)
-    e3 = segment(apx - abx, apy - aby, apz - abz, bcx, bcy, bcz, bcx * bcx + bcy * bcy + bcz * bcz)
-    inside = (v >= 0) & (w >= 0) & (v + w <= 1)
-    return jnp.where(inside, plane, jnp.minimum(jnp.minimum(e1, e2), e3)), side
-
-
 @jax.jit
 def backface_min(points, faces, slack):
-    """Over the faces that count for each point, the min squared distance and its face (-1 if none).
+    """The brute force: over the faces that count for each point, the min squared distance and its face (-1 if
+    none), visiting every face for every point. The reference of the tests; the fast path with the same answer is
+    `dmf.geometry.backface_search.backface_search`.
 
     points (P, 3) and faces (F, 12) (`ExactMesh.backface_table`) in the unit frame, float32. Face i counts when
     n_i·(p − a_i) ≤ slack[i]: slack = 0 is the backface test of a point (the exact BDF), a positive slack
     the relaxed test for a whole cell around p (`dmf.fields.grids.relaxed_cell_bdf`).
 
     A fori_loop over faces with the points as vector lanes keeps everything in registers/L2; the
-    broadcast (points x faces) form materialises temporaries and runs ~200x slower on a CPU."""
+    broadcast (points x all faces) form materialises temporaries and runs ~200x slower on a CPU."""
     px, py, pz = points[:, 0], points[:, 1], points[:, 2]
 
     def body(i, carry):
@@ -319,28 +317,42 @@ def backface_min(points, faces, slack):
 
 
 def point_triangle_sqdist(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """float64 squared distance between paired points (N,3) and triangles (N,3,3) (Ericson's regions)."""
+    """float64 squared distance between paired points (N,3) and triangles (N,3,3): the projection onto the plane
+    where it falls inside the triangle, else the nearest of the three edges.
+
+    Component arrays rather than (N, 3) products, in chunks that keep the temporaries in cache: this
+    re-measures every winner of the backface searches (16M per 128³ correction), several times faster than
+    the einsum form over all rows at once."""
     p = np.asarray(points, np.float64)
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("nd,nd->n", ab, ap), np.einsum("nd,nd->n", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("nd,nd->n", ab, bp), np.einsum("nd,nd->n", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("nd,nd->n", ab, cp), np.einsum("nd,nd->n", ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v_in, w_in = vb / denom, vc / denom
-        q = a + v_in[:, None] * ab + w_in[:, None] * ac
-    cands = [np.sum((p - q) ** 2, axis=1)]
-    for e0, e1 in ((a, b), (b, c), (c, a)):
-        e = e1 - e0
-        t = np.clip(np.einsum("nd,nd->n", p - e0, e) / np.maximum(np.einsum("nd,nd->n", e, e), 1e-300), 0.0, 1.0)
-        cands.append(np.sum((p - (e0 + t[:, None] * e)) ** 2, axis=1))
-    interior = (va >= 0) & (vb >= 0) & (vc >= 0) & (denom > 0)
-    edges = np.minimum.reduce(cands[1:])
-    return np.where(interior, np.minimum(cands[0], edges), edges)
+    T = np.asarray(triangles, np.float64)
+    if len(p) > REMEASURE_CHUNK:
+        return np.concatenate([point_triangle_sqdist(p[s], T[s]) for s in _chunks(len(p), REMEASURE_CHUNK)])
+    ax, ay, az = T[:, 0, 0], T[:, 0, 1], T[:, 0, 2]
+    abx, aby, abz = T[:, 1, 0] - ax, T[:, 1, 1] - ay, T[:, 1, 2] - az
+    acx, acy, acz = T[:, 2, 0] - ax, T[:, 2, 1] - ay, T[:, 2, 2] - az
+    apx, apy, apz = p[:, 0] - ax, p[:, 1] - ay, p[:, 2] - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    abab = abx * abx + aby * aby + abz * abz
+    acac = acx * acx + acy * acy + acz * acz
+    abac = abx * acx + aby * acy + abz * acz
+    den = abab * acac - abac * abac
+    vn = acac * d1 - abac * d2  # barycentric coordinates of the projection, times den
+    wn = abab * d2 - abac * d1
+    interior = (vn >= 0) & (wn >= 0) & (vn + wn <= den) & (den > 0)
+    safe = np.where(interior, den, 1.0)
+    v, w = np.where(interior, vn / safe, 0.0), np.where(interior, wn / safe, 0.0)
+    qx, qy, qz = apx - v * abx - w * acx, apy - v * aby - w * acy, apz - v * abz - w * acz
+
+    def segment(ox, oy, oz, ex, ey, ez, ee):
+        t = np.clip((ox * ex + oy * ey + oz * ez) / np.maximum(ee, 1e-300), 0.0, 1.0)
+        rx, ry, rz = ox - t * ex, oy - t * ey, oz - t * ez
+        return rx * rx + ry * ry + rz * rz
+
+    bcx, bcy, bcz = acx - abx, acy - aby, acz - abz
+    edges = np.minimum(segment(apx, apy, apz, abx, aby, abz, abab), segment(apx, apy, apz, acx, acy, acz, acac))
+    edges = np.minimum(edges, segment(apx - abx, apy - aby, apz - abz, bcx, bcy, bcz, bcx * bcx + bcy * bcy + bcz * bcz))
+    return np.where(interior, np.minimum(qx * qx + qy * qy + qz * qz, edges), edges)
 
 
 def backface_distance_bruteforce(mesh: Mesh, points) -> np.ndarray:
