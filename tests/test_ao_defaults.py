@@ -67,8 +67,8 @@ def torus_stands_in(monkeypatch):
     s = 1.0 / (2 * (R + r))
     analytic = field_from_scene(scenes.torus(R * s, r * s))
     stub = Field(name="stub", sdf=analytic.sdf, medial=analytic.medial)
-    monkeypatch.setattr("dmf.fields.field_from_network", lambda: stub)
-    monkeypatch.setattr("dmf.apps.sources.field_from_network", lambda: stub)
+    monkeypatch.setattr("dmf.fields.field_from_network", lambda *a: stub)
+    monkeypatch.setattr("dmf.apps.sources.field_from_network", lambda *a: stub)
 
 
 @pytest.fixture(scope="module")

@@ -35,7 +35,7 @@ def test_ao_command_writes_images_metrics_and_calibration(tmp_path, monkeypatch,
     torus = scenes.torus(0.35, 0.12)
     analytic = field_from_scene(torus)
     stub = Field(name="stub", sdf=analytic.sdf, medial=analytic.medial)
-    monkeypatch.setattr("dmf.fields.field_from_network", lambda: stub)
+    monkeypatch.setattr("dmf.fields.field_from_network", lambda *a: stub)
     model = _stub_model(tmp_path)
     mesh = tmp_path / "torus.ply"
     trimesh.creation.torus(0.35, 0.12, major_sections=32, minor_sections=16).export(mesh)

@@ -151,6 +151,23 @@ def test_relative_medial_supervision_does_not_reward_shrinking():
     assert abs(best - geometric) < 2e-3 and best > 0.4
 
 
+def test_backface_supervision_masks_inside_caps_infinity_and_weighs_overshoot():
+    cap = jnp.float32(2.0)
+    s = losses.BACKFACE_RELATIVE_SCALE
+    sdf = jnp.array([-0.5, 0.1, 0.2])
+    target = jnp.array([-0.5, 0.4, jnp.inf])  # inside: b* = Φ*; the last point has no backface
+    exact = jnp.array([123.0, 0.4, 2.2])  # inside ignored; the infinite target is capped at Φ* + cap
+    assert float(losses.backface_supervision(exact, target, sdf, cap)) == 0.0
+    ratio = 1.5
+    over = losses.backface_supervision(jnp.array([0.0, ratio * (0.4 + s) - s, 2.2]), target, sdf, cap)
+    under = losses.backface_supervision(jnp.array([0.0, (0.4 + s) / ratio - s, 2.2]), target, sdf, cap)
+    np.testing.assert_allclose(float(over), losses.BACKFACE_OVERSHOOT_WEIGHT * float(under), rtol=1e-5)
+    np.testing.assert_allclose(float(under), np.log(ratio) ** 2 / 2, rtol=1e-5)  # mean over the 2 outside points
+    # Inside targets below −s would make log's argument negative: masked values must not reach the gradient.
+    grad = jax.grad(lambda b: losses.backface_supervision(b, target, sdf, cap))(jnp.array([-0.4, 0.3, 1.0]))
+    assert np.all(np.isfinite(np.asarray(grad))) and float(grad[0]) == 0.0
+
+
 def _batch(ks, n):
     return losses.Batch(
         surface=jax.random.normal(ks[0], (n, 3)) * 0.3, normals=jnp.tile(jnp.eye(3)[:1], (n, 1)),
@@ -163,12 +180,13 @@ def _batch(ks, n):
 
 def test_total_loss_is_the_weighted_sum_of_its_terms(key):
     cfg = network.NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16,
-                                depth=2, head_width=8, head_depth=1)
+                                depth=2, head_width=8, head_depth=1, backface_head=True)
     params = network.init(key, cfg)
     ks = jax.random.split(key, 4)
     n = 32
-    batch = _batch(ks, n)
-    weights = losses.LossWeights(volume_sdf=3.0, medial_inner=2.0, medial_outer=5.0)
+    volume_sdf = jnp.linspace(-0.2, 0.3, n)
+    batch = _batch(ks, n)._replace(volume_sdf=volume_sdf, volume_bdf=volume_sdf + 0.1)
+    weights = losses.LossWeights(volume_sdf=3.0, medial_inner=2.0, medial_outer=5.0, backface=4.0)
     progress = jnp.float32(0.25)
     total, terms = jax.jit(lambda p, b: losses.total_loss(p, b, weights, progress))(params, batch)
     assert set(terms) == set(losses.TERMS)
@@ -186,7 +204,8 @@ def test_batch_is_a_pytree_with_an_optional_curvature_field(key):
     cfg = network.NetworkConfig(dim=3, fourier_features=0, width=8, depth=1, head_width=4, head_depth=1)
     params = network.init(key, cfg)
     batch = _batch(jax.random.split(key, 4), 16)._replace(curvature=None)
-    assert len(jax.tree_util.tree_leaves(batch)) == len(losses.Batch._fields) - 1  # None is an empty subtree
+    # None is an empty subtree (the curvature points here, and the BDF targets, unweighted)
+    assert len(jax.tree_util.tree_leaves(batch)) == len(losses.Batch._fields) - 2
     doubled = jax.tree_util.tree_map(lambda a: a, batch)
     assert isinstance(doubled, losses.Batch) and doubled.curvature is None
     weights = losses.LossWeights(curvature=0.0)

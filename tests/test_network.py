@@ -155,3 +155,30 @@ def test_make_network_factory(key):
     params = init_fn(key)
     x = jnp.zeros((4, 3), jnp.float32)
     np.testing.assert_array_equal(np.asarray(apply_fn(params, x).sdf), np.asarray(network.apply(network.init(key, SMALL), x).sdf))
+
+
+def test_the_backface_head_is_phi_inside_and_at_least_phi_outside_by_construction(key):
+    with_head = dataclasses.replace(SMALL, backface_head=True)
+    params = network.init(key, with_head)
+    # Larger head weights, so that the ratio ρ varies a lot over the points, and Φ shifted so that about half
+    # of them are outside.
+    x = jax.random.uniform(jax.random.PRNGKey(3), (2048, 3), minval=-1.0, maxval=1.0)
+    last = f"layer_{SMALL.head_depth}"
+    params["heads"]["backface"][last]["w"] = 300.0 * params["heads"]["backface"][last]["w"]
+    params["heads"]["sdf"][last]["b"] = params["heads"]["sdf"][last]["b"] - jnp.median(network.apply(params, x).sdf)
+    out = jax.jit(network.apply)(params, x)
+    sdf, b = np.asarray(out.sdf), np.asarray(out.backface)
+    assert (sdf < 0).any() and (sdf > 0).any()
+    np.testing.assert_array_equal(b[sdf <= 0], sdf[sdf <= 0])
+    assert np.all(b[sdf > 0] >= sdf[sdf > 0]) and np.ptp(b[sdf > 0] / sdf[sdf > 0]) > 0.5
+    # The tracer's cheaper path (backbone, Φ head and backface head only) gives the same values.
+    np.testing.assert_allclose(np.asarray(jax.jit(network.backface)(params, x)), b, rtol=1e-6, atol=1e-7)
+    # The other four heads start as they do without the fifth, and the architecture is recovered.
+    fresh = network.init(key, with_head)
+    plain = network.apply(network.init(key, SMALL), x)
+    for name in ("sdf", "grad", "medial_inner", "medial_outer"):
+        np.testing.assert_array_equal(np.asarray(getattr(plain, name)), np.asarray(getattr(network.apply(fresh, x), name)))
+    assert plain.backface is None
+    assert network.config_from_params(params).backface_head and network.has_backface_head(params)
+    with pytest.raises(ValueError, match="no backface head"):
+        network.backface(network.init(key, SMALL), x)

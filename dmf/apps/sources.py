@@ -81,7 +81,7 @@ def load_field_source(model=None, scene: str | None = None, mesh=None, grid: int
         params, config = load_model(model)
         norm = config.get("normalization")
         normalization = Normalization.from_dict(norm) if norm else Normalization.identity()
-        return FieldSource(field_from_network(), params, normalization, model_bounds(config, MODEL_BOUNDS),
+        return FieldSource(field_from_network(params), params, normalization, model_bounds(config, MODEL_BOUNDS),
                            {"kind": "model", "path": str(model)})
     return mesh_grid_source(mesh, DEFAULT_GRID if grid is None else int(grid), need_bdf, raw_bdf, subdivisions,
                             progress)

@@ -55,7 +55,8 @@ class Field:
 
     def require(self, what: str) -> None:
         if getattr(self, what) is None:
-            raise DmfInputError(f"field '{self.name}' provides no {what}; choose another tracer")
+            hint = " (a model trained with `dmf train --bdf` has one)" if self.name == "network" and what == "bdf" else ""
+            raise DmfInputError(f"field '{self.name}' provides no {what}{hint}; choose another tracer")
 
 
 def unit(v: jax.Array) -> jax.Array:
@@ -117,7 +118,14 @@ NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial,
                       medial_outside=network.apply_medial_outside, medial_inside=network.medial_inner_from_features)
 
 
-def field_from_network() -> Field:
+# A network trained with `dmf train --bdf` also has the backface head, for the backface tracer.
+NETWORK_BACKFACE_FIELD = dataclasses.replace(NETWORK_FIELD, name="network+backface", bdf=network.backface)
+
+
+def field_from_network(params=None) -> Field:
     """A trained `dmf.model.network` model; params are the network params. Coordinates are normalised (the
-    largest extent of the shape is 1, centred at the median vertex)."""
+    largest extent of the shape is 1, centred at the median vertex). Given the params of a network with a
+    backface head, the field has a ``bdf`` too."""
+    if params is not None and network.has_backface_head(params):
+        return NETWORK_BACKFACE_FIELD
     return NETWORK_FIELD

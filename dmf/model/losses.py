@@ -93,6 +93,28 @@ def orthogonality(grad_m: jax.Array, grad_sdf: jax.Array, normalised: bool = Tru
     return jnp.mean(dot**2)
 
 
+BACKFACE_RELATIVE_SCALE = 0.1  # s of the log-space backface error
+BACKFACE_OVERSHOOT_WEIGHT = 4.0  # an overshoot can step through a surface; an undershoot only costs a step
+
+
+def backface_supervision(b_pred: jax.Array, b_target: jax.Array, sdf_target: jax.Array, cap: jax.Array) -> jax.Array:
+    """Squared log-space error of the backface head against the exact BDF at points outside (Φ* > 0).
+
+    The target is min(b*, Φ* + cap): b* is ∞ where no face faces away (a point in front of every face of a
+    convex region), and the cap keeps such points from dominating, as for M⁺. The error is taken in log
+    space, as medial_supervision's, and an overshoot weighs BACKFACE_OVERSHOOT_WEIGHT times an undershoot,
+    since a step past b* can cross the surface and one short of it only costs an iteration."""
+    outside = sdf_target > 0
+    # Inside points are masked out, and given harmless values first: a NaN in the branch `where` drops still
+    # reaches the gradient.
+    target = jnp.where(outside, jnp.minimum(b_target, sdf_target + cap), 1.0)
+    pred = jnp.where(outside, jnp.maximum(b_pred, 0.0), 1.0)
+    err = jnp.log(pred + BACKFACE_RELATIVE_SCALE) - jnp.log(target + BACKFACE_RELATIVE_SCALE)
+    weight = jnp.where(err > 0, BACKFACE_OVERSHOOT_WEIGHT, 1.0)
+    sq = jnp.where(outside, weight * err * err, 0.0)
+    return jnp.sum(sq) / jnp.maximum(jnp.sum(outside.astype(sq.dtype)), 1.0)
+
+
 def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, relative_scale: float | None) -> jax.Array:
     """Masked squared error against the exact medial field.
 
@@ -126,6 +148,7 @@ class LossWeights:
     orthogonality: float = 0.03
     medial_inner: float = 0.0  # direct supervision of M⁻ by the exact field
     medial_outer: float = 0.0  # direct supervision of M⁺ (relative error, capped target)
+    backface: float = 0.0  # supervision of the optional backface head by the exact BDF (`dmf train --bdf`)
     orthogonality_normalised: bool = True
     outer_relative_scale: float = 0.3  # s of the log-space exterior error log((M + s)/(M* + s))
 
@@ -141,7 +164,7 @@ class LossWeights:
 
 TERMS = (
     "zero_set_sdf", "zero_set_gradient", "volume_sdf", "eikonal", "gradient_head", "surface_regulariser",
-    "curvature", "maximality", "inscription", "orthogonality", "medial_inner", "medial_outer",
+    "curvature", "maximality", "inscription", "orthogonality", "medial_inner", "medial_outer", "backface",
 )
 
 
@@ -216,6 +239,7 @@ class Batch(NamedTuple):
     medial_inside: jax.Array  # (n_m,) bool: Φ* < 0
     medial_valid: jax.Array  # (n_m,) bool: the exact M is finite and below the cap
     curvature: jax.Array | None = None  # (n_c, d) points for the curvature term; None when it is unweighted
+    volume_bdf: jax.Array | None = None  # (n_v,) the exact BDF at the volume points; None when unweighted
 
 
 def loss_terms(params, batch: Batch, weights: LossWeights, input_gradient: str = "reverse",
@@ -241,6 +265,11 @@ def loss_terms(params, batch: Batch, weights: LossWeights, input_gradient: str =
         terms["zero_set_gradient"] = zero_set_gradient(grad_s, batch.normals)
     if w.volume_sdf:
         terms["volume_sdf"] = volume_sdf(out_v.sdf, batch.volume_sdf)
+    if w.backface:
+        if batch.volume_bdf is None or out_v.backface is None:
+            raise ValueError("the backface term is weighted but the batch has no BDF or the network no backface head")
+        cap = jax.lax.stop_gradient(params["constants"]["exterior_cap"])
+        terms["backface"] = backface_supervision(out_v.backface, batch.volume_bdf, batch.volume_sdf, cap)
     grad_all = jnp.concatenate([grad_s, grad_v], axis=0)
     head_all = jnp.concatenate([out_s.grad, out_v.grad], axis=0)
     if w.eikonal:

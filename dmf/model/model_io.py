@@ -30,7 +30,7 @@ CONFIG = "config.json"
 MAX_LAYERS = 64
 MAX_WIDTH = 1 << 16
 # The network divides by these (softplus β, the smooth max's k) or takes a logit against the cap.
-POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness", "grid_extent")
+POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness", "grid_extent", "backface_extent")
 # A grid's finest level has (grid_base·2^(levels−1) + 1)^d vertices: these bounds keep a hostile config.json
 # from asking init for more memory than a machine has before the params are even compared.
 MAX_GRID_LEVELS = 6
@@ -193,7 +193,10 @@ def _network_config(config: dict, flat: dict, directory: pathlib.Path) -> networ
 def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkConfig:
     for field in dataclasses.fields(net):
         value = getattr(net, field.name)
-        if field.type in ("int", int):
+        if field.type in ("bool", bool):
+            if type(value) is not bool:
+                raise DmfInputError(f"{where}.{field.name} must be true or false, got {value!r}")
+        elif field.type in ("int", int):
             lowest = 0 if field.name in ("fourier_features", "grid_levels") else 1
             highest = {"depth": MAX_LAYERS, "head_depth": MAX_LAYERS, "grid_levels": MAX_GRID_LEVELS,
                        "grid_base": MAX_GRID_BASE}.get(field.name, MAX_WIDTH)

@@ -1,7 +1,8 @@
 """The deep medial field network as pure functions over a pytree of arrays.
 
 Architecture (docs/algorithms.md §1, after the official release): optional learnable Fourier features, an MLP
-backbone with softplus(βz)/β, and four heads (Φ, predicted gradient g, M⁻, M⁺).
+backbone with softplus(βz)/β, and four heads (Φ, predicted gradient g, M⁻, M⁺), plus an optional fifth, the
+backface distance b (``backface_head``; docs/algorithms.md §3).
 
 Medial heads. The true M satisfies M ≥ |Φ| and is constant along each spoke, so each medial head predicts
 a spoke-constant radius h and the network returns a smooth max of h and |Φ|:
@@ -15,6 +16,19 @@ finite, which keeps a medial sphere tracer safe where the exterior spoke never m
 large; both are stored in the params as constants. (A first version predicted the excess M − |Φ|
 directly; that target is linear along the spokes rather than constant, and after training ∇M stayed
 almost parallel to ∇Φ — orthogonality RMS 0.997 on bunny_20k.)
+
+Backface head (optional). The true backface distance is b = Φ inside and b ≥ Φ outside, so the head predicts
+a ratio ρ = softplus(z_b) ≥ 0 and the network returns
+
+    b = Φ + max(Φ, 0) · ρ
+
+which is b = Φ inside and b ≥ Φ ≥ 0 outside by construction, with the zero set and the sign of Φ. Outside the
+cube [−e, e]^d that holds the training samples (``backface_extent``) ρ is set to 0, b = Φ: there ρ is an
+extrapolation (measured: b = 2–3.6 Φ at a camera 2–3 sizes away, which steps through the whole shape), and
+Φ ≤ b* is the safe step. Near the
+surface b → Φ whatever ρ is: the true b jumps there (just outside a convex patch the nearest backface is on
+the far side), and a continuous b that overshot the jump would step through the surface; this form can only
+approach it from below as Φ → 0, so backface tracing slows to sphere tracing's steps at a grazing approach.
 
 ``apply(params, x)`` infers every shape from ``params``; the constants (softplus β, exterior cap,
 Fourier amplitude) live in ``params["constants"]`` as arrays and are wrapped in ``stop_gradient``, so a
@@ -57,6 +71,8 @@ class NetworkConfig:
     grid_base: int = 16
     grid_features: int = 4
     grid_extent: float = 0.75
+    backface_head: bool = False  # the optional fifth head, b ≥ Φ (supervised by `dmf train --bdf`)
+    backface_extent: float = 1.0  # with the head: b = Φ outside the cube [−extent, extent]^d it was trained in
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -73,9 +89,12 @@ class NetworkOutput(NamedTuple):
     grad: jax.Array  # (..., d): the gradient head g, not the autodiff gradient
     medial_inner: jax.Array  # (...,) M⁻
     medial_outer: jax.Array  # (...,) M⁺
+    backface: jax.Array | None = None  # (...,) b, with the backface head only
 
 
 HEADS = ("sdf", "grad", "medial_inner", "medial_outer")
+BACKFACE_HEAD = "backface"
+INITIAL_BACKFACE_RATIO = 0.1  # b = 1.1 Φ outside at the start: a little past sphere tracing's step
 INITIAL_INNER_RADIUS = 0.1
 INITIAL_INNER_LOGIT = math.log(math.expm1(INITIAL_INNER_RADIUS))  # softplus⁻¹
 INITIAL_OUTER_RADIUS = 0.3
@@ -115,10 +134,15 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
         in_dim += config.grid_levels * config.grid_features
     he = lambda fi, fo: (2.0 / fi) ** 0.5
     params["backbone"] = _mlp_init(k_backbone, [in_dim] + [config.width] * config.depth, he)
-    outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1}
+    outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1, BACKFACE_HEAD: 1}
     head_keys = jax.random.split(k_heads, len(HEADS))
+    names = HEADS
+    if config.backface_head:
+        # Its own key, folded from the others', so that the four heads start as they do without it.
+        head_keys = jnp.concatenate([head_keys, jax.random.fold_in(k_heads, len(HEADS))[None]])
+        names = HEADS + (BACKFACE_HEAD,)
     heads = {}
-    for hk, name in zip(head_keys, HEADS):
+    for hk, name in zip(head_keys, names):
         sizes = [config.width] + [config.head_width] * config.head_depth + [outs[name]]
         head = _mlp_init(hk, sizes, he)
         last = f"layer_{len(sizes) - 2}"
@@ -130,6 +154,9 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
     heads["medial_inner"][f"layer_{config.head_depth}"]["b"] = jnp.full((1,), INITIAL_INNER_LOGIT, jnp.float32)
     outer_logit = math.log(INITIAL_OUTER_RADIUS / (config.exterior_cap - INITIAL_OUTER_RADIUS))  # sigmoid⁻¹
     heads["medial_outer"][f"layer_{config.head_depth}"]["b"] = jnp.full((1,), outer_logit, jnp.float32)
+    if config.backface_head:
+        heads[BACKFACE_HEAD][f"layer_{config.head_depth}"]["b"] = jnp.full(
+            (1,), math.log(math.expm1(INITIAL_BACKFACE_RATIO)), jnp.float32)
     params["heads"] = heads
     params["constants"] = {
         "softplus_beta": jnp.asarray(config.softplus_beta, jnp.float32),
@@ -139,6 +166,8 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
     }
     if config.grid_levels > 0:  # only with a grid, so that models without one keep their exact param set
         params["constants"]["grid_extent"] = jnp.asarray(config.grid_extent, jnp.float32)
+    if config.backface_head:  # likewise
+        params["constants"]["backface_extent"] = jnp.asarray(config.backface_extent, jnp.float32)
     return params
 
 
@@ -184,7 +213,8 @@ def grid_encode(grid: dict[str, jax.Array], x: jax.Array, extent: jax.Array) -> 
 
 
 # The config fields that the params carry as float32 scalars in params["constants"].
-_FLOAT32_CONSTANTS = ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness", "grid_extent")
+_FLOAT32_CONSTANTS = ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness", "grid_extent",
+                      "backface_extent")
 
 
 def _float32_value(x) -> float:
@@ -219,8 +249,15 @@ def config_from_params(params: Params) -> NetworkConfig:
         exterior_cap=_float32_value(c["exterior_cap"]),
         fourier_amplitude=_float32_value(c["fourier_amplitude"]),
         medial_sharpness=_float32_value(c["medial_sharpness"]),
+        **_backface_config_from_params(params),
         **_grid_config_from_params(params, dim),
     )
+
+
+def _backface_config_from_params(params: Params) -> dict[str, Any]:
+    if BACKFACE_HEAD not in params["heads"]:
+        return {}
+    return {"backface_head": True, "backface_extent": _float32_value(params["constants"]["backface_extent"])}
 
 
 def _grid_config_from_params(params: Params, dim: int) -> dict[str, Any]:
@@ -344,10 +381,10 @@ def apply_with_radii(params: Params, x: jax.Array,
     beta = consts["softplus_beta"]
     h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False, act=act)
     sdf = _mlp(params["heads"]["sdf"], h, beta, final_linear=True, act=act)[..., 0]
-    return _heads_beside_sdf(params["heads"], consts, h, sdf, act)
+    return _heads_beside_sdf(params["heads"], consts, h, sdf, act, x)
 
 
-def _heads_beside_sdf(heads, consts, h, sdf, act):
+def _heads_beside_sdf(heads, consts, h, sdf, act, x):
     """(outputs, h⁻, h⁺) from the backbone features h and the SDF head's value: the g head, the medial heads'
     raw radii, and M± as the smooth max of each radius with |Φ|."""
     beta = consts["softplus_beta"]
@@ -362,7 +399,11 @@ def _heads_beside_sdf(heads, consts, h, sdf, act):
     def at_least_abs_sdf(radius):
         return abs_sdf + jax.nn.softplus(k * (radius - abs_sdf)) / k
 
-    out = NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer))
+    backface = None
+    if BACKFACE_HEAD in heads:
+        backface = _backface_from_ratio(_mlp(heads[BACKFACE_HEAD], h, beta, final_linear=True, act=act)[..., 0],
+                                        sdf, x, consts["backface_extent"])
+    out = NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer), backface)
     return out, radius_inner, radius_outer
 
 
@@ -429,7 +470,7 @@ def apply_with_radii_and_sdf_gradient(params: Params, x: jax.Array, activation: 
     heads = params["heads"]
     sdf, jac_sdf = _mlp_with_jacobian(heads["sdf"], h, jac, beta, True, activation)
     sdf, grad_sdf = sdf[..., 0], jac_sdf[..., 0]
-    out, radius_inner, radius_outer = _heads_beside_sdf(heads, consts, h, sdf, act)
+    out, radius_inner, radius_outer = _heads_beside_sdf(heads, consts, h, sdf, act, x)
     return out, radius_inner, radius_outer, grad_sdf
 
 
@@ -461,6 +502,31 @@ def sdf_and_gradient(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array
     """Φ and its autodiff gradient ∇Φ."""
     fn = jax.value_and_grad(lambda p: apply(params, p).sdf)
     return _per_point(fn, x)
+
+
+def backface(params: Params, x: jax.Array) -> jax.Array:
+    """The backface head's b at x, with only the backbone, the Φ head and the backface head evaluated (a
+    backface tracing step costs one sphere tracing step and a small head). The operations are those of
+    `apply`, so the value is apply(params, x).backface. ValueError for a network without the head."""
+    if BACKFACE_HEAD not in params["heads"]:
+        raise ValueError("this network has no backface head (train it with `dmf train --bdf`)")
+    consts = jax.lax.stop_gradient(params["constants"])
+    beta = consts["softplus_beta"]
+    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
+    heads = params["heads"]
+    sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
+    return _backface_from_ratio(_mlp(heads[BACKFACE_HEAD], h, beta, final_linear=True)[..., 0], sdf, x,
+                                consts["backface_extent"])
+
+
+def _backface_from_ratio(logit, sdf, x, extent):
+    """b = Φ + max(Φ, 0)·ρ with ρ = softplus(logit) inside the training cube, 0 outside it (module docstring)."""
+    trained = jnp.max(jnp.abs(x), axis=-1) <= extent
+    return sdf + jax.nn.relu(sdf) * jnp.where(trained, jax.nn.softplus(logit), 0.0)
+
+
+def has_backface_head(params: Params) -> bool:
+    return BACKFACE_HEAD in params["heads"]
 
 
 def signed_medial(out: NetworkOutput) -> jax.Array:

@@ -39,6 +39,8 @@ from dmf.source_options import PRESET_NAMES
 
 SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 2**32 would be one run
 LOCK = ".dmf-train.lock"
+# The backface head's loss weight under `--bdf` (the quick preset supervises M⁺ with 10).
+DEFAULT_BDF_WEIGHT = 10.0
 # The end-of-training MFAO calibration: ~10 s for the quick preset's net on a 1k-face torus on this 2-core CPU at
 # load 6-8 (the fit 4.8 s of it, mostly its JAX compile); `dmf ao calibrate` refits with 4096 x 256.
 AO_POINTS, AO_RAYS = 2048, 128
@@ -106,6 +108,10 @@ def register(subparsers) -> None:
     p.add_argument("--data-parallel", action="store_true",
                    help="one source on all devices: each batch split over them, the parameters replicated (a "
                         "group of sources shards its shapes instead)")
+    p.add_argument("--bdf", nargs="?", type=float, const=DEFAULT_BDF_WEIGHT, default=None, metavar="WEIGHT",
+                   help="add the backface head b ≥ Φ, supervised by the exact backface distance of the source (a "
+                        f"mesh, or a scene that has one), with this loss weight (default {DEFAULT_BDF_WEIGHT:g}); "
+                        "`dmf render/trace --tracer backface` then work on the model")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     distributed.add_arguments(p)
     p.add_argument("--no-ao-calibration", dest="ao_calibration", action="store_false",
@@ -237,6 +243,17 @@ def interrupted_line(interrupt: KeyboardInterrupt, total: int) -> str:
     return "dmf train: interrupted; nothing to save since the last checkpoint, rerun the same command to go on"
 
 
+def with_backface_extent(config, geometries):
+    """With the backface head, its training cube: the half-width of the smallest centred cube that holds
+    every shape's sample box (`bounds(box_pad)`), where its ρ is learned (network.py's docstring)."""
+    if not config.network.backface_head:
+        return config
+    import numpy as np
+
+    extent = max(float(np.max(np.abs(np.concatenate(g.bounds(config.box_pad))))) for g in geometries)
+    return dataclasses.replace(config, network=dataclasses.replace(config.network, backface_extent=extent))
+
+
 def config_of(args, dim: int):
     """(TrainConfig, total steps): the preset for the dimension with the command's overrides."""
     from dmf.model import training
@@ -252,6 +269,12 @@ def config_of(args, dim: int):
     if args.time_budget is not None:
         # In the config, so that config.json and the run record say which budget trained the params.
         changes["time_budget_s"] = args.time_budget
+    bdf = getattr(args, "bdf", None)
+    if bdf is not None:
+        if not (math.isfinite(bdf) and bdf > 0):
+            raise DmfInputError(f"--bdf takes a positive loss weight, got {bdf:g}")
+        changes["network"] = dataclasses.replace(config.network, backface_head=True)
+        changes["weights"] = dataclasses.replace(config.weights, backface=float(bdf))
     config = dataclasses.replace(config, **changes)
     total = config.steps + config.lbfgs_steps
     if total < 1:
@@ -290,6 +313,7 @@ def run(args) -> int:
 
     geometry = load_geometry(args.source)
     config, total = config_of(args, geometry.dim)
+    config = with_backface_extent(config, [geometry])
     run_record = training.run_record(args.source, config, args.seed)
     out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
     check_out(out)
@@ -522,6 +546,8 @@ def run_group(args, sources: list[str], processes: distributed.Processes = distr
     if not geometries:
         raise DmfInputError(f"none of the {len(mine)} sources{where} could be loaded; nothing trained")
     config, total = config_of(args, geometries[0].dim)
+    # A group shares one network config: the cube holds all of this process's shapes.
+    config = with_backface_extent(config, geometries)
     runs = [training.run_record(src, config, args.seed) for src in kept]
     group = shapes.group_run_record(runs, names)
     return run_in_out(out, total, lambda: _train_group(args, geometries, kept, names, runs, group, config, total,

@@ -13,6 +13,7 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
+from dmf.errors import DmfInputError
 from dmf.model import samplers
 from dmf.model.losses import Batch
 from dmf.model.training.config import TrainConfig
@@ -29,6 +30,7 @@ class Pools(NamedTuple):
     medial_target: np.ndarray | jax.Array  # (P_m,) exact M, capped (and clipped outside); zeros when unused
     medial_inside: np.ndarray | jax.Array  # (P_m,) bool
     medial_valid: np.ndarray | jax.Array  # (P_m,) bool: the exact M is finite and below the cap
+    volume_bdf: np.ndarray | jax.Array  # (P_v,) exact backface distance (inf: no backface); zeros when unused
 
 
 def _noisy(surface: np.ndarray, n: int, sigmas, rng) -> np.ndarray:
@@ -44,8 +46,12 @@ def _mixed_points(geometry, surface, n, sigmas, uniform_fraction, pad, rng):
     return np.concatenate([_noisy(surface, n - n_uniform, sigmas, rng), uniform])
 
 
+def needs_exact_bdf(config: TrainConfig) -> bool:
+    return bool(config.weights.backface)
+
+
 def needs_exact_sdf(config: TrainConfig) -> bool:
-    return bool(config.weights.volume_sdf)
+    return bool(config.weights.volume_sdf) or needs_exact_bdf(config)
 
 
 def needs_exact_medial(config: TrainConfig) -> bool:
@@ -72,6 +78,14 @@ def build_pools(geometry, config: TrainConfig, seed: int, progress: Callable[[st
         volume_sdf = geometry.signed_distance(volume)
     else:
         volume_sdf = np.zeros(volume.shape[0])
+    if needs_exact_bdf(config):
+        if not getattr(geometry, "has_backface", False):
+            raise DmfInputError("--bdf needs a source with an exact backface distance (a mesh, or a scene that "
+                                "has one)")
+        say("exact backface distance of the volume pool")
+        volume_bdf = geometry.backface_distance(volume)
+    else:
+        volume_bdf = np.zeros(volume.shape[0])
     medial_pts = _mixed_points(geometry, surface, config.pool_medial, config.medial_sigmas,
                                config.medial_uniform_fraction, config.box_pad, rng)
     if needs_exact_medial(config):
@@ -86,7 +100,8 @@ def build_pools(geometry, config: TrainConfig, seed: int, progress: Callable[[st
         target = np.zeros(medial_pts.shape[0])
         inside = np.zeros(medial_pts.shape[0], bool)
         valid = np.zeros(medial_pts.shape[0], bool)
-    return Pools(*map(_float32, (surface, normals, volume, volume_sdf, medial_pts, target, inside, valid)))
+    return Pools(*map(_float32, (surface, normals, volume, volume_sdf, medial_pts, target, inside, valid,
+                                 volume_bdf)))
 
 
 def sample_batch(pools: Pools, key: jax.Array, config: TrainConfig, scale: int = 1) -> Batch:
@@ -104,6 +119,7 @@ def sample_batch(pools: Pools, key: jax.Array, config: TrainConfig, scale: int =
         medial_target=pools.medial_target[i_m],
         medial_inside=pools.medial_inside[i_m],
         medial_valid=pools.medial_valid[i_m],
+        volume_bdf=pools.volume_bdf[i_v] if needs_exact_bdf(config) else None,
     )
     if not needs_exact_sdf(config):
         # The release's volume samples: fresh Gaussian noise around the surface batch at every step.
