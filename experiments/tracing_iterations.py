@@ -20,9 +20,13 @@ camera distance). Per-pixel means are over every pixel of the image.
 - medial_checked: the same medial tracer with our back-check (`dmf.render.tracers.Tracer.medial_check`, --medial-check,
   default 1.0): each step must also be covered by the landing point's medial sphere looking back.
 Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling ≤ 0.1% (paper: about 0.64).
+--bdf: the models also get the backface head (`dmf train --bdf`, issue 15 item 5), and backface tracing of
+the network is measured beside the others (iterations, ratio to ST, depth agreement, tunnelling).
+--preset: the training preset (default: default; quick mode: quick).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
@@ -30,6 +34,7 @@ import numpy as np
 
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
+from dmf.model import training
 from dmf.render.camera import camera_rays
 from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.metrics import view_metrics
@@ -54,8 +59,9 @@ def settings(args) -> dict:
         {"preset": "default", "views": 8, "resolution": 160}
     cfg["understep"] = 0.95
     cfg["medial_check"] = 1.0
+    cfg["bdf"] = bool(args.bdf)
     for key, value in (("views", args.views), ("resolution", args.res), ("understep", args.understep),
-                       ("medial_check", args.medial_check)):
+                       ("medial_check", args.medial_check), ("preset", args.preset)):
         if value is not None:
             cfg[key] = value
     if cfg["views"] < 8 or cfg["resolution"] < 8 or not 0 < cfg["understep"] <= 1 or cfg["medial_check"] < 0:
@@ -82,11 +88,20 @@ def checked_summary(views: list, key: str = "checked") -> dict | None:
             "tunnelling": float(np.mean([w[key]["tunnelling"] for w in views]))}
 
 
+def _overrides(geometry, args, cfg) -> dict | None:
+    overrides = common.quick_overrides(args)
+    if not cfg["bdf"]:
+        return overrides
+    config = dataclasses.replace(training.preset(cfg["preset"], geometry.dim), **(overrides or {}))
+    config = training.with_backface_head(config, [geometry])
+    return {**(overrides or {}), "network": config.network, "weights": config.weights}
+
+
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
-                                 overrides=common.quick_overrides(args), show_progress=not args.quiet)
-    field = field_from_network()
+                                 overrides=_overrides(geometry, args, cfg), show_progress=not args.quiet)
+    field = field_from_network(model.params)
     lo, hi = geometry.lo, geometry.hi
     centre = (lo + hi) / 2
     radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
@@ -95,7 +110,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                for k in ("sphere", "medial")}
     if cfg["medial_check"] > 0:
         tracers["medial_checked"] = tracers["medial"].replace(medial_check=cfg["medial_check"])
-    for kind in BASELINES:
+    extra = BASELINES + (("backface",) if cfg["bdf"] else ())
+    for kind in extra:
         tracers[kind] = tracers["sphere"].replace(kind=kind)
     views, first_images = [], {}
     t_render = 0.0
@@ -107,7 +123,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
             t0 = time.perf_counter()
             outs[kind] = render_rays_np(field, model.params, start, d, tr)
             t_render += time.perf_counter() - t0
-            if kind == "medial_checked" or kind in BASELINES:
+            if kind == "medial_checked" or kind in extra:
                 continue  # measured, not written: their images differ from sphere's or medial's only in rare pixels
             images = images_of(outs[kind], cam)
             images["hit"] = images["hit"] & entered.reshape(cam.shape)
@@ -126,7 +142,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
         if "medial_checked" in outs:
             views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered,
                                                 max_iterations=MAX_ITERATIONS)
-        for kind in BASELINES:
+        for kind in extra:
             views[-1][kind] = view_metrics(outs["sphere"], outs[kind], exact_hit, entered,
                                            max_iterations=MAX_ITERATIONS)
 
@@ -146,6 +162,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
            "medial_hit": summary("medial_mean_hit") if all(w["medial_mean_hit"] is not None for w in views) else None,
            "medial_checked": checked_summary(views),
            "baselines": {kind: checked_summary(views, kind) for kind in BASELINES},
+           "backface": checked_summary(views, "backface"),
            "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
     return row, first_images
@@ -187,6 +204,17 @@ def markdown(results: dict, cfg: dict) -> str:
                                    [[n] + [cell for k in BASELINES for cell in (
                                        f"{b[k]['mean']:.2f}", common.fmt(b[k]["ratio"]), f"{b[k]['depth_agreement']:.4f}",
                                        f"{100 * b[k]['tunnelling']:.3f}%")] for n, b in baselines]))
+    learned = [(n, r["backface"]) for n, r in results["scenes"].items() if r.get("backface")]
+    if learned:
+        text += ("\nBackface tracing of the network's backface head (`dmf train --bdf`; ours, in neither paper), "
+                 "beside ST and medial tracing of the same network:\n\n"
+                 + common.md_table(["scene", "ST", "medial", "backface", "backface ratio", "depth agreement",
+                                    "tunnelling", "ST tunnelling"],
+                                   [[n, f"{results['scenes'][n]['sphere']['mean']:.2f}",
+                                     f"{results['scenes'][n]['medial']['mean']:.2f}", f"{c['mean']:.2f}",
+                                     common.fmt(c["ratio"]), f"{c['depth_agreement']:.4f}",
+                                     f"{100 * c['tunnelling']:.3f}%",
+                                     f"{100 * results['scenes'][n]['sphere_tunnelling']:.3f}%"] for n, c in learned]))
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
             f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "
@@ -255,6 +283,10 @@ def run(args) -> int:
 def parser():
     p = common.experiment_parser(NAME, __doc__)
     p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    p.add_argument("--preset", default=None, choices=training.PRESETS,
+                   help="training preset of the models (default: default; quick mode: quick)")
+    p.add_argument("--bdf", action="store_true",
+                   help="train the models with the backface head and measure backface tracing of the network")
     p.add_argument("--views", type=int, default=None, help="orbit views K (default 8, at least 8)")
     p.add_argument("--res", type=int, default=None, help="image width and height (default 160; quick 24)")
     p.add_argument("--medial-check", type=float, default=None,

@@ -39,8 +39,7 @@ from dmf.source_options import PRESET_NAMES
 
 SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 2**32 would be one run
 LOCK = ".dmf-train.lock"
-# The backface head's loss weight under `--bdf` (the quick preset supervises M⁺ with 10).
-DEFAULT_BDF_WEIGHT = 10.0
+DEFAULT_BDF_WEIGHT = 10.0  # dmf.model.training.config.DEFAULT_BACKFACE_WEIGHT, here so that `dmf --help` imports no JAX
 # The end-of-training MFAO calibration: ~10 s for the quick preset's net on a 1k-face torus on this 2-core CPU at
 # load 6-8 (the fit 4.8 s of it, mostly its JAX compile); `dmf ao calibrate` refits with 4096 x 256.
 AO_POINTS, AO_RAYS = 2048, 128
@@ -243,15 +242,12 @@ def interrupted_line(interrupt: KeyboardInterrupt, total: int) -> str:
     return "dmf train: interrupted; nothing to save since the last checkpoint, rerun the same command to go on"
 
 
-def with_backface_extent(config, geometries):
-    """With the backface head, its training cube: the half-width of the smallest centred cube that holds
-    every shape's sample box (`bounds(box_pad)`), where its ρ is learned (network.py's docstring)."""
-    if not config.network.backface_head:
-        return config
-    import numpy as np
+def with_backface_extent(config, geometries, args):
+    """With --bdf, the config with the backface head over these shapes (`training.with_backface_head`)."""
+    from dmf.model import training
 
-    extent = max(float(np.max(np.abs(np.concatenate(g.bounds(config.box_pad))))) for g in geometries)
-    return dataclasses.replace(config, network=dataclasses.replace(config.network, backface_extent=extent))
+    bdf = getattr(args, "bdf", None)
+    return config if bdf is None else training.with_backface_head(config, geometries, bdf)
 
 
 def config_of(args, dim: int):
@@ -273,8 +269,6 @@ def config_of(args, dim: int):
     if bdf is not None:
         if not (math.isfinite(bdf) and bdf > 0):
             raise DmfInputError(f"--bdf takes a positive loss weight, got {bdf:g}")
-        changes["network"] = dataclasses.replace(config.network, backface_head=True)
-        changes["weights"] = dataclasses.replace(config.weights, backface=float(bdf))
     config = dataclasses.replace(config, **changes)
     total = config.steps + config.lbfgs_steps
     if total < 1:
@@ -313,7 +307,7 @@ def run(args) -> int:
 
     geometry = load_geometry(args.source)
     config, total = config_of(args, geometry.dim)
-    config = with_backface_extent(config, [geometry])
+    config = with_backface_extent(config, [geometry], args)
     run_record = training.run_record(args.source, config, args.seed)
     out = pathlib.Path(args.out) if args.out else default_out(args.source, args.preset, run_record)
     check_out(out)
@@ -547,7 +541,7 @@ def run_group(args, sources: list[str], processes: distributed.Processes = distr
         raise DmfInputError(f"none of the {len(mine)} sources{where} could be loaded; nothing trained")
     config, total = config_of(args, geometries[0].dim)
     # A group shares one network config: the cube holds all of this process's shapes.
-    config = with_backface_extent(config, geometries)
+    config = with_backface_extent(config, geometries, args)
     runs = [training.run_record(src, config, args.seed) for src in kept]
     group = shapes.group_run_record(runs, names)
     return run_in_out(out, total, lambda: _train_group(args, geometries, kept, names, runs, group, config, total,

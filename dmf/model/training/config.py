@@ -128,3 +128,19 @@ def preset(name: str, dim: int = 3) -> TrainConfig:
 
 
 PRESETS = ("quick", "default", "paper")
+
+
+# The backface head's loss weight under `dmf train --bdf` (the quick preset supervises M⁺ with 10).
+DEFAULT_BACKFACE_WEIGHT = 10.0
+
+
+def with_backface_head(config: TrainConfig, geometries, weight: float = DEFAULT_BACKFACE_WEIGHT) -> TrainConfig:
+    """The config with the backface head, supervised with `weight`, and its training cube: the half-width of
+    the smallest centred cube that holds every shape's sample box (`bounds(box_pad)`), where its ratio is
+    learned (`dmf.model.network`'s docstring). A group shares one config, so one cube holds all its shapes."""
+    import numpy as np
+
+    extent = max(float(np.max(np.abs(np.concatenate(g.bounds(config.box_pad))))) for g in geometries)
+    return dataclasses.replace(config, network=dataclasses.replace(config.network, backface_head=True,
+                                                                   backface_extent=extent),
+                               weights=dataclasses.replace(config.weights, backface=float(weight)))
