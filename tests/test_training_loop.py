@@ -201,3 +201,18 @@ def test_plain_gradient_descent_logs_its_loss_as_the_weighted_sum_of_its_terms()
                        else getattr(config.weights, name) * v for name, v in row.items() if name in losses.TERMS)
         assert np.isfinite(row["loss"])
         np.testing.assert_allclose(row["loss"], weighted, rtol=1e-4)
+
+
+def test_a_diverging_run_is_one_line_and_exit_1(monkeypatch, capsys):
+    from dmf import cli
+
+    args = cli.build_parser().parse_args(["train", "torus"])
+
+    def diverge(args):
+        raise FloatingPointError("loss became nan at step 10")  # what training.run_loop raises
+
+    args.func = diverge
+    monkeypatch.setattr(cli, "build_parser", lambda: type("Parser", (), {"parse_args": lambda self, argv: args})())
+    assert cli.main(["train", "torus"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["dmf: error: loss became nan at step 10; the last checkpoint holds the last finite state"]
