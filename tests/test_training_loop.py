@@ -215,4 +215,4 @@ def test_a_diverging_run_is_one_line_and_exit_1(monkeypatch, capsys):
     monkeypatch.setattr(cli, "build_parser", lambda: type("Parser", (), {"parse_args": lambda self, argv: args})())
     assert cli.main(["train", "torus"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["dmf: error: loss became nan at step 10; the last checkpoint holds the last finite state"]
+    assert err == ["dmf: error: training diverged: loss became nan at step 10"]

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except FloatingPointError as e:
         # A run whose loss became NaN or inf (training.run_loop): the run failed, the input was fine.
-        print(f"dmf: error: {e}; the last checkpoint holds the last finite state", file=sys.stderr)
+        print(f"dmf: error: training diverged: {e}", file=sys.stderr)
         return 1
     return int(rc or 0)
 
