@@ -76,7 +76,8 @@ def test_analytic_input_gradient_matches_reverse(setup):
     ref = jax.jit(losses.value_radii_and_input_grad)(params, x)
     ana = jax.jit(network.apply_with_radii_and_sdf_gradient)(params, x)
     np.testing.assert_allclose(ana[3], ref[3], rtol=1e-5, atol=1e-6)
-    for a, b in zip(ana[0], ref[0]):
+    # (tree leaves: the absent backface head is None, an empty subtree)
+    for a, b in zip(jax.tree_util.tree_leaves(ana[0]), jax.tree_util.tree_leaves(ref[0]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     # Through the whole loss with the shared-exp softplus: its analytic slope in the Φ path and its custom jvp rule in
     # the other heads (one compile for both; the activation's second derivative is checked on its own below).
@@ -102,7 +103,8 @@ def test_defaults_are_the_training_path(setup):
     params, batch, _ = setup
     out = jax.jit(network.apply)(params, batch.volume)
     same = jax.jit(lambda p, x: network.apply(p, x, "softplus"))(params, batch.volume)
-    assert all(bool(jnp.array_equal(a, b)) for a, b in zip(out, same))
+    assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(same),
+                                                            strict=True))
     with pytest.raises(ValueError):
         network.activation_fn("tanh")
     with pytest.raises(ValueError):
