@@ -92,7 +92,15 @@ def check_tracer_arguments(args) -> None:
         raise DmfInputError(f"--understep must be finite and positive, got {args.understep}")
     if not 1 <= args.chunk <= INT32_MAX:
         raise DmfInputError(f"--chunk must be between 1 and {INT32_MAX}, got {args.chunk}")
+    # A mesh is traced as SDF/BDF grids, which have no medial field: say so before the grids are built.
+    if getattr(args, "mesh", None) is not None and args.tracer in MEDIAL_TRACERS:
+        raise DmfInputError(f"--tracer {args.tracer} needs a medial field, and a --mesh is traced as SDF/BDF grids "
+                            f"without one; train a model (`dmf train MESH`) and pass --model")
 
 
-__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "INT32_MAX", "LibraryNames", "TRACER_NAMES", "SCENE_NAMES",
+MEDIAL_TRACERS = ("medial", "medial_backface")  # the tracers that read M
+BDF_TRACERS = ("backface", "medial_backface")  # the tracers that read b
+
+
+__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "INT32_MAX", "LibraryNames", "TRACER_NAMES", "MEDIAL_TRACERS", "BDF_TRACERS", "SCENE_NAMES",
            "PRESET_NAMES", "add_source_arguments", "check_tracer_arguments"]

@@ -21,7 +21,8 @@ camera distance). Per-pixel means are over every pixel of the image.
   default 1.0): each step must also be covered by the landing point's medial sphere looking back.
 Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling ≤ 0.1% (paper: about 0.64).
 --bdf: the models also get the backface head (`dmf train --bdf`, issue 15 item 5), and backface tracing of
-the network is measured beside the others (iterations, ratio to ST, depth agreement, tunnelling).
+the network is measured beside the others (iterations, ratio to ST, depth agreement, tunnelling), and so is
+the combined medial/backface step (`Tracer("medial_backface")`).
 --preset: the training preset (default: default; quick mode: quick).
 """
 from __future__ import annotations
@@ -110,7 +111,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                for k in ("sphere", "medial")}
     if cfg["medial_check"] > 0:
         tracers["medial_checked"] = tracers["medial"].replace(medial_check=cfg["medial_check"])
-    extra = BASELINES + (("backface",) if cfg["bdf"] else ())
+    extra = BASELINES + (("backface", "medial_backface") if cfg["bdf"] else ())
     for kind in extra:
         tracers[kind] = tracers["sphere"].replace(kind=kind)
     views, first_images = [], {}
@@ -163,6 +164,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
            "medial_checked": checked_summary(views),
            "baselines": {kind: checked_summary(views, kind) for kind in BASELINES},
            "backface": checked_summary(views, "backface"),
+           "medial_backface": checked_summary(views, "medial_backface"),
            "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
     return row, first_images
@@ -204,17 +206,22 @@ def markdown(results: dict, cfg: dict) -> str:
                                    [[n] + [cell for k in BASELINES for cell in (
                                        f"{b[k]['mean']:.2f}", common.fmt(b[k]["ratio"]), f"{b[k]['depth_agreement']:.4f}",
                                        f"{100 * b[k]['tunnelling']:.3f}%")] for n, b in baselines]))
-    learned = [(n, r["backface"]) for n, r in results["scenes"].items() if r.get("backface")]
+    learned = [(n, r["backface"], r.get("medial_backface")) for n, r in results["scenes"].items() if r.get("backface")]
     if learned:
-        text += ("\nBackface tracing of the network's backface head (`dmf train --bdf`; ours, in neither paper), "
-                 "beside ST and medial tracing of the same network:\n\n"
-                 + common.md_table(["scene", "ST", "medial", "backface", "backface ratio", "depth agreement",
-                                    "tunnelling", "ST tunnelling"],
+        def cells(c):
+            if c is None:
+                return ["–"] * 4
+            return [f"{c['mean']:.2f}", common.fmt(c["ratio"]), f"{c['depth_agreement']:.4f}", f"{100 * c['tunnelling']:.3f}%"]
+        text += ("\nBackface tracing of the network's backface head (`dmf train --bdf`; ours, in neither paper) and the "
+                 "combined medial/backface step (`Tracer(\"medial_backface\")`), beside ST and medial tracing of the same "
+                 "network (iterations per pixel, ratio to ST, depth agreement with ST, tunnelling):\n\n"
+                 + common.md_table(["scene", "ST", "medial", "medial tunnel", "ST tunnel", "backface", "ratio", "agree",
+                                    "tunnel", "combined", "ratio", "agree", "tunnel"],
                                    [[n, f"{results['scenes'][n]['sphere']['mean']:.2f}",
-                                     f"{results['scenes'][n]['medial']['mean']:.2f}", f"{c['mean']:.2f}",
-                                     common.fmt(c["ratio"]), f"{c['depth_agreement']:.4f}",
-                                     f"{100 * c['tunnelling']:.3f}%",
-                                     f"{100 * results['scenes'][n]['sphere_tunnelling']:.3f}%"] for n, c in learned]))
+                                     f"{results['scenes'][n]['medial']['mean']:.2f}",
+                                     f"{100 * results['scenes'][n]['tunnelling']:.3f}%",
+                                     f"{100 * results['scenes'][n]['sphere_tunnelling']:.3f}%"] + cells(c) + cells(mb)
+                                    for n, c, mb in learned]))
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
             f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "

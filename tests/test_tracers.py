@@ -120,7 +120,8 @@ def unambiguous(name, o, d, t_exact, margin=2e-3, t_max=10.0):
     return keep
 
 
-CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS if not (s == "box" and t == "medial")]
+CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS
+         if not (s == "box" and t in ("medial", "medial_backface"))]  # the box has no medial field
 
 
 @pytest.mark.parametrize("scene_name,kind", CASES)

@@ -10,6 +10,8 @@ what they need per step:
 - ``medial(params, x) -> (Φ, g, M)``                             medial tracing; g is a direction whose
   normalisation points along ∇Φ (a gradient head or the autodiff gradient), M ≥ 0 may be inf
 - ``bdf(params, x) -> b``                                        backface tracing
+- ``medial_backface(params, x) -> (Φ, g, M, b)``                optional: both in one evaluation, for the
+  combined tracer (`medial_and_bdf` calls ``medial`` and ``bdf`` where it is absent)
 - ``normal(params, x)``                                          autodiff of ``sdf``, once per hit at the end
 - ``medial_outside(params, x) -> (Φ, g, M⁺, features)`` and      optional, together: the medial step split by
   ``medial_inside(params, features, Φ) -> M⁻``                   side, so that the lane pool evaluates M⁻ only
@@ -42,6 +44,13 @@ class Field:
     bdf: Optional[Callable[[Params, jax.Array], jax.Array]] = None
     medial_outside: Optional[Callable[[Params, jax.Array], tuple]] = None
     medial_inside: Optional[Callable[[Params, Any, jax.Array], jax.Array]] = None
+    medial_backface: Optional[Callable[[Params, jax.Array], tuple]] = None
+
+    def medial_and_bdf(self, params: Params, x: jax.Array) -> tuple:
+        """(Φ, g, M, b) at x: `medial_backface` where the field has it (one pass), else `medial` and `bdf`."""
+        if self.medial_backface is not None:
+            return self.medial_backface(params, x)
+        return (*self.medial(params, x), self.bdf(params, x))
 
     def sdf_and_grad(self, params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         value, vjp = jax.vjp(lambda p: self.sdf(params, p), x)
@@ -118,8 +127,15 @@ NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial,
                       medial_outside=network.apply_medial_outside, medial_inside=network.medial_inner_from_features)
 
 
-# A network trained with `dmf train --bdf` also has the backface head, for the backface tracer.
-NETWORK_BACKFACE_FIELD = dataclasses.replace(NETWORK_FIELD, name="network+backface", bdf=network.backface)
+def _network_medial_backface(params, x):
+    out = network.apply(params, x)
+    # One evaluation gives all five heads: a combined step costs one iteration.
+    return out.sdf, out.grad, network.signed_medial(out), out.backface
+
+
+# A network trained with `dmf train --bdf` also has the backface head, for the backface and combined tracers.
+NETWORK_BACKFACE_FIELD = dataclasses.replace(NETWORK_FIELD, name="network+backface", bdf=network.backface,
+                                             medial_backface=_network_medial_backface)
 
 
 def field_from_network(params=None) -> Field:

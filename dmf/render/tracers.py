@@ -39,6 +39,10 @@ Tracers (docs/algorithms.md §2–3):
                (contains a thin part) is then caught by a second, independent sphere, at the cost of the
                rejected evaluation. A step that leaves t_max ends the ray before any check can run.
 - ``backface`` t ← t + b; inside b = Φ, so an overshoot steps back to the entry point.
+- ``medial_backface`` (ours, issue 15 item 5): outside, on a ray that started outside, the larger of the
+               medial step (× understep) and b, clipped to land by t_max; otherwise the medial tracer's step
+               (`_medial_backface_update` has the proof; docs/derivations.md D15). Needs M and b, as a
+               network trained with `dmf train --bdf` or a scene with both has; one evaluation per step.
 
 ``cone`` > 0 makes every hit test |f| < ε + cone·t on the traced value f (a pixel footprint that grows along
 the ray, as in Keinert et al. 2014's screen-space termination; for the backface tracer f = b is not a
@@ -60,7 +64,7 @@ import jax.numpy as jnp
 from dmf.errors import DmfInputError
 from dmf.fields import Field, unit
 
-TRACERS = ("sphere", "relaxed", "enhanced", "auto_relaxed", "medial", "backface")
+TRACERS = ("sphere", "relaxed", "enhanced", "auto_relaxed", "medial", "backface", "medial_backface")
 # auto_relaxed's parameter is not a step factor but the weight β of its running slope estimate (the
 # authors' default, autoParam = 0.3 in their renderer).
 DEFAULT_OMEGA = {"relaxed": 1.6, "enhanced": 0.88, "auto_relaxed": 0.3}
@@ -294,6 +298,59 @@ def _medial_body(field: Field, tr: Tracer):
     return _zeros(2), body
 
 
+def _medial_backface_update(tr: Tracer, d, state, phi, g, m, b):
+    """One combined step from the field's (Φ, g, M, b) at the ray's current point x.
+
+    Why the larger step is safe (exact fields; docs/derivations.md D15). Let x be outside on a ray that
+    started outside, and τ* the ray's first surface point beyond x.
+    - Medial step τ_M: the segment [x, x + τ_M·d) lies in the open medial ball, which holds no surface point
+      (D3), so τ_M ≤ τ* and the landing point is outside, before the first hit.
+    - Backface step b: a point where the ray leaves the solid is backfacing from x and at least b away
+      (D6), so [x, x + b·d) holds no exit; two entries need an exit between them, so it holds at most one
+      entry. The landing point is either outside with no crossing before it, or inside with exactly the
+      first hit τ* before it.
+    - Inside after such a step: back along −d to the exit of the interior medial sphere, which holds no
+      surface either, so the ray stays in the solid, no farther back than τ*.
+    So the ray closes in on τ* from both sides and never skips it. The medial understep only shortens steps.
+    Where that is not proven, the step is the medial tracer's:
+    - a ray that started inside traces the complement, and there b = Φ bounds nothing new: medial only;
+    - a b that lands inside beyond t_max would end the ray before its back steps, losing a hit τ* ≤ t_max:
+      b is clipped to land at t_max (one more evaluation there for a ray that misses);
+    - a NaN b is not a bound: medial only.
+    A bracket keeps learned fields from oscillating: t_out, the farthest point known outside, and t_in, the
+    nearest known inside (the state's last two entries). A step back that would reach t_out, or one forward
+    that would reach t_in, lands halfway instead, so the bracket around a zero of Φ shrinks at least as
+    bisection does. With exact fields no back step reaches t_out (it stops at τ* > t_out) and a forward step
+    past t_in stays inside the same solid interval; the halfway point is safe as well. For a learned M or b
+    the steps are only as safe as the heads (neither is ≤ its truth by construction): the tunnelling is
+    measured (experiments.tracing_iterations --bdf)."""
+    cap, big = _medial_constants(tr)
+    t, i, hit, s, t_out, t_in = state
+    phi = _finite(phi, big)
+    s = _side(i, phi, s)
+    hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
+    outward = s * phi > 0
+    medial = jnp.where(outward, medial_step(phi, g, m, d, cap, tr.medial_scale), s * phi) * tr.understep
+    bracketed = s > 0
+    t_out = jnp.where(outward, t, t_out)
+    t_in = jnp.where(outward | ~bracketed, t_in, jnp.minimum(t_in, t))
+    backface = jnp.minimum(jnp.where(jnp.isnan(b), 0.0, b), tr.t_max - t)
+    forward = t + jnp.maximum(medial, backface)
+    forward = jnp.where(forward < t_in, forward, 0.5 * (t + t_in))
+    back = t - medial_step(phi, g, m, -d, cap, tr.medial_scale) * tr.understep
+    back = jnp.where(back > t_out, back, 0.5 * (t_out + t))
+    t_new = jnp.where(bracketed, jnp.where(outward, forward, back), t + medial)
+    return jnp.where(hit, t, t_new), i + 1, hit, s, t_out, t_in
+
+
+def _medial_backface_body(field: Field, tr: Tracer):
+    def body(params, o, d, state):
+        phi, g, m, b = field.medial_and_bdf(params, o + state[0] * d)
+        return _medial_backface_update(tr, d, state, phi, g, m, b)
+
+    return (*_zeros(1), jnp.float32(jnp.inf)), body
+
+
 def _split_medial_pool_step(field: Field, tr: Tracer, params):
     """The lane pool's medial step for a field with ``medial_outside``/``medial_inside``: Φ, g and M⁺ for every
     lane, and M⁻ (one more head) only when some active lane is inside on a ray that started inside — the
@@ -325,6 +382,10 @@ def tracer_parts(field: Field, tracer: Tracer):
     if tr.kind == "medial":
         field.require("medial")
         return _medial_body(field, tr)
+    if tr.kind == "medial_backface":
+        field.require("medial")
+        field.require("bdf")
+        return _medial_backface_body(field, tr)
     if tr.kind == "auto_relaxed":
         return _auto_relaxed_body(field, tr)
     return _relaxed_body(field, tr, enhanced=tr.kind == "enhanced")

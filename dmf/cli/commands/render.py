@@ -15,7 +15,7 @@ import numpy as np
 
 from dmf import distributed
 from dmf.errors import DmfInputError
-from dmf.source_options import add_source_arguments, check_tracer_arguments
+from dmf.source_options import BDF_TRACERS, MEDIAL_TRACERS, add_source_arguments, check_tracer_arguments
 
 
 def register(sub) -> None:
@@ -66,9 +66,9 @@ def run(args) -> int:
             raise DmfInputError(f"--fov must be between 0 and 180 degrees (exclusive), got {args.fov}")
         check_tracer_arguments(args)
         source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
-                                   need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
+                                   need_bdf=args.tracer in BDF_TRACERS, raw_bdf=args.raw_bdf,
                                    subdivisions=args.grid_subdivisions)
-        if args.tracer == "medial" or args.ao == "mfao":
+        if args.tracer in MEDIAL_TRACERS or args.ao == "mfao":
             source.field.require("medial")
         camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
                                      width, height)

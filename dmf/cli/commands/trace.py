@@ -14,7 +14,7 @@ import sys
 import numpy as np
 
 from dmf.errors import DmfInputError
-from dmf.source_options import add_source_arguments, check_tracer_arguments
+from dmf.source_options import BDF_TRACERS, MEDIAL_TRACERS, add_source_arguments, check_tracer_arguments
 
 
 def register(sub) -> None:
@@ -42,9 +42,9 @@ def run(args) -> int:
         raise DmfInputError(f"--t-max must be finite and positive, got {args.t_max}")
     origins, directions = load_rays(args.rays)
     source = load_field_source(model=args.model, scene=args.scene, mesh=args.mesh, grid=args.grid,
-                               need_bdf=args.tracer == "backface", raw_bdf=args.raw_bdf,
+                               need_bdf=args.tracer in BDF_TRACERS, raw_bdf=args.raw_bdf,
                                subdivisions=args.grid_subdivisions)
-    if args.tracer == "medial" or args.ao == "mfao":
+    if args.tracer in MEDIAL_TRACERS or args.ao == "mfao":
         source.field.require("medial")
     o = source.to_field(origins)
     scale = float(source.normalization.length_to_normalized(1.0))
