@@ -2,20 +2,26 @@
 and against the brute force on the same points, and the BDF grid correction at scale.
 
     python -m benchmarks.bdf_speed [--mesh PATH ...] [--points N] [--corners C] [--grid 128] [--rounds 3]
-                                   [--brute-points 4000] [--no-grids]
+                                   [--brute-points 4000] [--no-grids] [--no-ratios]
+                                   [--modes parallel,sequential] [--warm]
 
 Per mesh: N points uniform in the padded box (`dmf.fields.grids.cubic_bounds`) plus the C³ corners of a grid over
 it, in interleaved rounds of (libigl signed distance, the search's BDF, the brute-force BDF on the first
 `--brute-points` outside points, scaled to all of them); medians and ratios. Then `mesh_grids(exact, G)`
-(corner SDF + corrected BDF, 2 subdivisions) once, total and per phase; the first call of a session includes
-the search's compilations (a few seconds), and this is that first call. Every figure is wall time on a shared
-machine: report `uptime` beside it (printed here).
+(corner SDF + corrected BDF, 2 subdivisions) per mesh and mode, each in a fresh Python process, so that every
+figure is the first call of a process, compilations included: `parallel` is `parallel=True` (a worker process
+beside this one, `dmf.fields.grids._pipelined_classes_and_bounds`; opt-in, `parallel=None` picks it at this size
+while a core is free, `dmf.fields.grids.worker_pays`), `sequential` is `parallel=False` (one process). The modes alternate per mesh. `--warm`: a second call in the same process too.
+Every figure is wall time on a shared machine: report `uptime` beside it (printed here).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pathlib
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -64,11 +70,32 @@ def bdf_ratios(exact: ExactMesh, P: np.ndarray, rounds: int, brute_points: int) 
             "brute/sdf": med["brute"] / med["sdf"], "max |search − brute| / size": err}
 
 
-def grid_phases(exact: ExactMesh, n: int) -> dict:
+def grid_phases(exact: ExactMesh, n: int, parallel: bool) -> dict:
     t0 = time.perf_counter()
-    _, info = grids.mesh_grids(exact, n)
+    _, info = grids.mesh_grids(exact, n, parallel=parallel)
     info["wall_s"] = time.perf_counter() - t0
     return info
+
+
+def _fresh_grid_phases(path: pathlib.Path, n: int, mode: str, calls: int) -> list:
+    """`grid_phases` `calls` times in one fresh Python process: the first call of a process (compilations and the
+    worker's start included), then warm ones."""
+    out = subprocess.run([sys.executable, "-m", "benchmarks.bdf_speed", "--one-grid", str(path), mode, str(n),
+                          "--calls", str(calls)], check=True, capture_output=True, text=True)
+    return [json.loads(line) for line in out.stdout.strip().splitlines() if line.startswith("{")]
+
+
+def _grid_row(name: str, n: int, mode: str, i: dict) -> str:
+    mode = f"{mode}, {'first call' if i['call'] == 0 else 'warm'}"
+    if i.get("parallel"):
+        # Corner SDF and classes ran in the worker (slab 0 here), beside the search; their sums overlap it.
+        rest = i["total_s"] - i["pipeline_s"]
+        search = f"{i['relaxed_bdf_s']:.1f} + {i['worker_relaxed_bdf_s']:.1f}"
+    else:
+        rest = i["correction_s"] - i["relaxed_bdf_s"] - i["cell_sdf_s"]
+        search = f"{i['relaxed_bdf_s']:.1f}"
+    return (f"| {name} | {n}³ | {mode} | {i['total_s']:.1f} | {i['sdf_s']:.1f} | {i['cell_sdf_s']:.1f} | {search} | "
+            f"{rest:.1f} | {i['outside_cells']} | {_load()} |")
 
 
 def main(argv=None) -> int:
@@ -80,29 +107,48 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--brute-points", type=int, default=4000)
     ap.add_argument("--no-grids", action="store_true")
+    ap.add_argument("--no-ratios", action="store_true", help="only the grid table")
+    ap.add_argument("--modes", default="parallel,sequential",
+                    help="comma-separated mesh_grids modes for the grid table: parallel, sequential")
+    ap.add_argument("--warm", action="store_true", help="also a second, warm mesh_grids call in each process")
+    ap.add_argument("--one-grid", nargs=3, metavar=("MESH", "MODE", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--calls", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.one_grid:  # the child of `_fresh_grid_phases`: one JSON line
+        path, mode, n = args.one_grid
+        mesh, _ = load_normalized_mesh(pathlib.Path(path))
+        exact = ExactMesh(mesh)
+        for call in range(args.calls):
+            info = grid_phases(exact, int(n), parallel=(mode == "parallel"))
+            info["call"] = call
+            print(json.dumps({k: v for k, v in info.items() if isinstance(v, (int, float, bool))}), flush=True)
+        return 0
     paths = [pathlib.Path(p) for p in args.mesh] if args.mesh else [shared_mesh(m) for m in DEFAULT_MESHES]
     print(f"load before: {_load()}")
-    print("| mesh | faces | points (outside) | libigl SDF s | search BDF s | brute BDF s (scaled) | search/SDF | "
-          "brute/SDF | max err / size | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    exacts = {}
-    for path in paths:
-        mesh, _ = load_normalized_mesh(path)
-        exact = exacts[path.name] = ExactMesh(mesh)
-        r = bdf_ratios(exact, _points(exact, args.points, args.corners), args.rounds, args.brute_points)
-        print(f"| {path.name} | {len(mesh.faces)} | {r['points']} ({r['outside']}) | {r['sdf']:.2f} | {r['search']:.2f}"
-              f" | {r['brute']:.1f} | {r['search/sdf']:.2f} | {r['brute/sdf']:.1f} | "
-              f"{r['max |search − brute| / size']:.1e} | {_load()} |", flush=True)
+    if not args.no_ratios:
+        print("| mesh | faces | points (outside) | libigl SDF s | search BDF s | brute BDF s (scaled) | search/SDF | "
+              "brute/SDF | max err / size | load |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for path in paths:
+            mesh, _ = load_normalized_mesh(path)
+            exact = ExactMesh(mesh)
+            r = bdf_ratios(exact, _points(exact, args.points, args.corners), args.rounds, args.brute_points)
+            print(f"| {path.name} | {len(mesh.faces)} | {r['points']} ({r['outside']}) | {r['sdf']:.2f} | "
+                  f"{r['search']:.2f} | {r['brute']:.1f} | {r['search/sdf']:.2f} | {r['brute/sdf']:.1f} | "
+                  f"{r['max |search − brute| / size']:.1e} | {_load()} |", flush=True)
     if not args.no_grids:
-        print("\n| mesh | grid | total s | corner SDF s | cell classes s | relaxed BDF (search) s | "
-              "rest of correction s | outside cells | load |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for name, exact in exacts.items():
-            i = grid_phases(exact, args.grid)
-            rest = i["correction_s"] - i["relaxed_bdf_s"] - i["cell_sdf_s"]
-            print(f"| {name} | {args.grid}³ | {i['total_s']:.1f} | {i['sdf_s']:.1f} | {i['cell_sdf_s']:.1f} | "
-                  f"{i['relaxed_bdf_s']:.1f} | {rest:.1f} | {i['outside_cells']} | {_load()} |", flush=True)
+        modes = [m for m in args.modes.split(",") if m]
+        if any(m not in ("parallel", "sequential") for m in modes):
+            raise SystemExit(f"--modes: parallel or sequential, got {args.modes!r}")
+        print("\n| mesh | grid | mode | total s | corner SDF s | cell classes s | relaxed BDF (search) s, this "
+              "process + worker | rest s | outside cells | load after |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for k, path in enumerate(paths):
+            # Alternate the order per mesh, so that a drift of the machine's load favours no mode.
+            for mode in (modes if k % 2 == 0 else modes[::-1]):
+                for info in _fresh_grid_phases(path, args.grid, mode, 2 if args.warm else 1):
+                    print(_grid_row(path.name, args.grid, mode, info), flush=True)
+    print(f"load after: {_load()}")
     return 0
 
 

@@ -31,13 +31,20 @@ their sign. `tests/test_grids.py` checks both halves on a posed mesh against the
 """
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import functools
+import multiprocessing
+import os
+import threading
 import time
+import warnings
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from dmf.errors import DmfInputError
 from dmf.fields.field import Field
@@ -232,28 +239,95 @@ def _scatter_to_corners(per_offset, reduce, fill):
 
 
 def _gather_corners(values):
-    """The 8 corner values of every cell: {(dx, dy, dz): (n−1)³}."""
-    m = values.shape[0] - 1
-    return {(dx, dy, dz): values[dx:dx + m, dy:dy + m, dz:dz + m]
+    """The 8 corner values of every cell of a corner array (a + 1, b + 1, c + 1): {(dx, dy, dz): (a, b, c)}."""
+    a, b, c = (s - 1 for s in values.shape[:3])
+    return {(dx, dy, dz): values[dx:dx + a, dy:dy + b, dz:dz + c]
             for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)}
 
 
 OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
 
 
-def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: float, tau: float) -> np.ndarray:
-    """Φ(c) ≥ τ for every cell centre c (m³,), decided as the exact Φ(c) would be but mostly without it.
+class CellLattice(NamedTuple):
+    """The cells of one correction, as plain numbers so that a worker process can be sent them.
+
+    The grid's corners are sampled in the float64 box `corner_lo..corner_hi` (n a side); the cells, their
+    centres and sub-cells live in `lo..hi`, the grid's float32 box read back in float64, the box the trilinear
+    lookup uses. `k`: sub-cells per cell edge."""
+
+    n: int
+    corner_lo: np.ndarray
+    corner_hi: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    k: int
+    position_error: float  # how far a corner of the sample box may be from the same corner of the float32 box
+
+    @property
+    def m(self) -> int:  # cells a side
+        return self.n - 1
+
+    @property
+    def h(self) -> np.ndarray:
+        return (self.hi - self.lo) / (self.n - 1)
+
+    @property
+    def r_cell(self) -> float:
+        return 0.5 * float(np.linalg.norm(self.h))
+
+    @property
+    def tau(self) -> float:
+        return 3.0 * self.r_cell * (1 + 1e-3)
+
+    def corners(self, a: int, b: int) -> np.ndarray:
+        """The corner points (b − a, n, n, 3) whose first index is in [a, b) (the values of `grid_points`)."""
+        axes = [np.linspace(self.corner_lo[i], self.corner_hi[i], self.n) for i in range(3)]
+        return np.stack(np.meshgrid(axes[0][a:b], axes[1], axes[2], indexing="ij"), axis=-1)
+
+    def centre_axes(self) -> list:
+        h = self.h
+        return [np.linspace(self.lo[i] + h[i] / 2, self.hi[i] - h[i] / 2, self.m) for i in range(3)]
+
+    def centres(self, a: int, b: int) -> np.ndarray:
+        """The centres ((b − a)·m², 3) of the cells whose first index is in [a, b)."""
+        axes = self.centre_axes()
+        return np.stack(np.meshgrid(axes[0][a:b], axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def _lattice(grid: Grid, k: int, corner_box=None) -> CellLattice:
+    """The lattice of grid; corner_box: the float64 box its corners were sampled in, if known (else the corners
+    are taken to be within float32 rounding of the grid's box, as `_sample_mesh_grids` samples them)."""
+    lo32, hi32 = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
+    lo, hi = lo32.astype(np.float64), hi32.astype(np.float64)
+    if corner_box is None:
+        clo, chi = lo, hi
+        # Round to nearest: within half a float32 ulp; a whole ulp, and the linspace interpolation's rounding.
+        error = float(np.max(np.spacing(np.abs(np.concatenate([lo32, hi32]))).astype(np.float64))) * 1.01
+    else:
+        clo, chi = np.asarray(corner_box[0], np.float64), np.asarray(corner_box[1], np.float64)
+        error = float(np.max(np.abs(np.concatenate([clo - lo, chi - hi])))) * 1.01
+    error += 1e-15 * float(np.max(np.abs(np.concatenate([lo, hi]))))  # linspace's own float64 rounding
+    return CellLattice(n=int(grid.sdf.shape[0]), corner_lo=clo, corner_hi=chi, lo=lo, hi=hi, k=int(k),
+                       position_error=error)
+
+
+def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: float, tau: float,
+                   position_error: float = 0.0) -> np.ndarray:
+    """Φ(c) ≥ τ for every cell centre c, decided as the exact Φ(c) would be but mostly without it. corner_sdf
+    (a + 1, b + 1, c + 1) are the cells' corners, centres (a·b·c, 3) in the same order.
 
     Φ(c) ≥ τ > 0 iff c is not inside (winding number) and dist(c) ≥ τ. The unsigned distance is 1-Lipschitz
-    and every corner is r_cell from the centre, so max_x |Φ(x)| − r_cell ≤ dist(c) ≤ min_x |Φ(x)| + r_cell over
-    the cell's corners x: only cells whose bracket straddles τ need the distance query (a thin shell around the
-    level set), while the winding number, which has no such bound on an open mesh, is queried for all cells
-    that may be outside."""
+    and every corner is r_cell from the centre (plus `position_error`, the float64 sample box against the
+    float32 box of the centres), so max_x |Φ(x)| − r_cell ≤ dist(c) ≤ min_x |Φ(x)| + r_cell over the cell's
+    corners x: only cells whose bracket straddles τ need the distance query (a thin shell around the level set),
+    while the winding number, which has no such bound on an open mesh, is queried for all cells that may be
+    outside."""
     d = np.abs(np.asarray(corner_sdf, np.float64))
     corners = _gather_corners(d)
     hi = np.minimum.reduce(list(corners.values())).reshape(-1)
     lo = np.maximum.reduce(list(corners.values())).reshape(-1)
-    slack = r_cell * (1 + 1e-9) + 1e-12 * exact.size  # float64 rounding of libigl's distances
+    # float64 rounding of libigl's distances, and the corners' offset between the two boxes.
+    slack = r_cell * (1 + 1e-9) + 1e-12 * exact.size + 2.0 * position_error
     far = lo - slack >= tau
     maybe = ~far & (hi + slack >= tau)
     idx = np.nonzero(maybe)[0]
@@ -263,6 +337,197 @@ def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: f
     out[idx] = ~exact.inside(centres[idx])
     return out
 
+
+def _sub_cell_bounds(exact, lattice: CellLattice, cells: np.ndarray, progress: bool = False) -> np.ndarray:
+    """m_S = min_{T ∈ S_S} dist(c_S, T) − r_S for the k³ sub-cells S of each cell (flat indices (P,) into the m³
+    cells): (P, k, k, k). A cell's bounds depend only on its search tiles, cut from the outside cells of its
+    aligned group of g³ cells (`lattice_group`), so any split of the outside cells into whole groups (the slabs
+    of `_pipelined_classes_and_bounds`) gives the same values, bit for bit."""
+    k, m, h = lattice.k, lattice.m, lattice.h
+    sub_h = h / k
+    r_sub = 0.5 * float(np.linalg.norm(sub_h))
+    grid_k = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    offsets = (grid_k + 0.5) * sub_h - h / 2
+    m_sub = np.full((len(cells), k, k, k), np.inf)
+    if len(cells) == 0:
+        return m_sub
+    # The search's tiles are aligned groups of g³ cells (g³k³ ≥ 64 sub-cells, 2x2x2 cells for k = 2): cells in
+    # Morton order of their index, each cell's sub-cells in turn, make each group one compact run.
+    ijk = np.stack(np.unravel_index(cells, (m, m, m)), axis=1)
+    by_cell = np.argsort(morton_codes(ijk), kind="stable")
+    g = lattice_group(k)
+    group = np.repeat(morton_codes(ijk[by_cell] // g), k ** 3)
+    axes = lattice.centre_axes()
+    centres = np.stack([axes[i][ijk[by_cell, i]] for i in range(3)], axis=1)
+    sub = (centres[:, None, :] + offsets[None]).reshape(-1, 3)
+    relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress, tile_starts=grouped_tiles(group))
+    # 1e-5 of the size covers float32 face selection among near-ties (the winner is re-measured in float64).
+    m_sub[by_cell] = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(cells), k, k, k)
+    return m_sub
+
+
+def lattice_group(k: int) -> int:
+    """Edge g of the aligned groups of g³ cells that make one search tile (g³k³ ≥ 64 sub-cells)."""
+    return 1 << max(0, int(np.ceil(np.log2(4 / k))))
+
+
+# ---- the pipeline of `mesh_grids`: corner SDF, cell classes and sub-cell bounds, slab by slab, on two processes
+
+# Below 64³ cells the worker's start and its own compilations outweigh the work it can take (24³ at load 8.5:
+# 60 s against 22 s in one process).
+PARALLEL_MIN_CELLS = 1 << 18
+PARALLEL_MAX_BUSY = 0.5  # `worker_pays`: at least this much of a core idle beyond this process's own
+SLAB = 8  # cell planes per slab: a multiple of every group edge g, so that no search tile straddles two slabs
+
+
+def worker_pays(n: int) -> bool:
+    """Whether `mesh_grids` at n³ corners gains from its worker process: from `PARALLEL_MIN_CELLS` cells on, and
+    only while a core is free (1-minute load ≤ cores − `PARALLEL_MAX_BUSY`, this process included). Where other
+    jobs already fill the cores, the two processes together get about one core's share, and the worker's start
+    and its own compilations are a loss (bunny_20k at 128³ on 2 cores at load 8-10: 159 s against 129 s in one
+    process, and 0.8-1.2x over four more pairs)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # no load average on this platform: assume the cores are ours
+        load = 1.0
+    return (n - 1) ** 3 >= PARALLEL_MIN_CELLS and cores >= 2 and load <= cores - PARALLEL_MAX_BUSY
+
+
+def _slab_starts(m: int, g: int) -> list:
+    step = max(SLAB, g) // g * g
+    return list(range(0, m, step))
+
+
+def _classify_slab(exact, lattice: CellLattice, a: int, b: int, planes: dict) -> tuple:
+    """For the cells with first index in [a, b): (their corner planes [a, b) of the exact SDF, or [a, n) for the
+    last slab; the flat indices of the outside ones; corner SDF seconds; classification seconds). `planes` caches
+    corner planes by index (the next slab's cells share plane b)."""
+    n, m = lattice.n, lattice.m
+    last = b >= m
+    need = range(a, min(b + 1, n))
+    t0 = time.perf_counter()
+    missing = [i for i in need if i not in planes]
+    if missing:
+        values = exact.signed_distance(lattice.corners(missing[0], missing[-1] + 1).reshape(-1, 3))[0]
+        for j, i in enumerate(range(missing[0], missing[-1] + 1)):
+            planes[i] = values[j * n * n:(j + 1) * n * n].reshape(n, n)
+    t1 = time.perf_counter()
+    corner = np.stack([planes[i] for i in need])
+    cells_b = min(b, m)
+    outside = _outside_cells(exact, lattice.centres(a, cells_b), corner, lattice.r_cell, lattice.tau,
+                             lattice.position_error)
+    own = corner if last else corner[:-1]
+    for i in list(planes):
+        if i < b:
+            del planes[i]
+    return own, a * m * m + np.nonzero(outside)[0], t1 - t0, time.perf_counter() - t1
+
+
+_WORKER: dict = {}  # a worker process's state: its ExactMesh and cached corner planes
+
+
+def _worker_start(vertices: np.ndarray, faces: np.ndarray):
+    from dmf.geometry.exact import ExactMesh
+    from dmf.geometry.mesh import Mesh
+    _WORKER["exact"] = ExactMesh(Mesh(vertices, faces))
+    _WORKER["planes"] = {}
+
+
+def _worker_classify(lattice: CellLattice, a: int, b: int):
+    return _classify_slab(_WORKER["exact"], lattice, a, b, _WORKER["planes"])
+
+
+def _worker_bounds(lattice: CellLattice, cells: np.ndarray):
+    t0 = time.perf_counter()
+    m_sub = _sub_cell_bounds(_WORKER["exact"], lattice, cells)
+    return m_sub, time.perf_counter() - t0
+
+
+def _pipelined_classes_and_bounds(exact, lattice: CellLattice, workers: int = 1, progress: bool = False):
+    """(corner SDF (n, n, n) float64, outside cell indices (ascending), their m_S (P, k, k, k), timings), the same
+    values as sampling the SDF, `_outside_cells` and `_sub_cell_bounds` over the whole grid in one process.
+
+    The grid is cut into slabs of `SLAB` cell planes. The worker process (libigl and JAX of its own; spawned, as
+    JAX is not fork-safe) samples the corner SDF and classifies the cells slab by slab, while this process
+    classifies the first slab itself and then searches the sub-cell bounds slab by slab from the front; once the
+    worker has classified every slab it takes searches from the back, so both cores work to the end. The worker
+    always exits before this returns or raises."""
+    m, n = lattice.m, lattice.n
+    starts = _slab_starts(m, lattice_group(lattice.k))
+    ends = starts[1:] + [m]
+    S = len(starts)
+    sdf = np.empty((n, n, n))
+    cells: list = [None] * S
+    bounds: list = [None] * S
+    times = {"sdf_s": 0.0, "cell_sdf_s": 0.0, "relaxed_bdf_s": 0.0, "worker_relaxed_bdf_s": 0.0}
+    lock = threading.Lock()
+    unclaimed = collections.deque(range(1, S))  # slab searches not yet started; this process takes the front
+    failure: list = []
+
+    def store(j, result):
+        own, idx, t_sdf, t_cls = result
+        sdf[starts[j]:starts[j] + len(own)] = own
+        cells[j] = idx
+        times["sdf_s"] += t_sdf
+        times["cell_sdf_s"] += t_cls
+
+    ctx = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start,
+                                                  initargs=(exact.V, exact.F))
+    feeder = None
+    try:
+        classified = {j: pool.submit(_worker_classify, lattice, starts[j], ends[j]) for j in range(1, S)}
+
+        def feed():  # runs in a thread of this process; the worker's searches, from the back
+            try:
+                for j in range(1, S):
+                    classified[j].result()
+                while True:
+                    with lock:
+                        if not unclaimed or failure:
+                            return
+                        j = unclaimed.pop()
+                    bounds[j], t = pool.submit(_worker_bounds, lattice, classified[j].result()[1]).result()
+                    times["worker_relaxed_bdf_s"] += t
+            except BaseException as e:  # noqa: BLE001  (re-raised by the main thread)
+                failure.append(e)
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        store(0, _classify_slab(exact, lattice, starts[0], ends[0], {}))
+        j = 0
+        bar = tqdm(total=S, desc="bdf correction slabs", leave=False) if progress else None
+        while True:
+            if j > 0:
+                store(j, classified[j].result())
+            t0 = time.perf_counter()
+            bounds[j] = _sub_cell_bounds(exact, lattice, cells[j])
+            times["relaxed_bdf_s"] += time.perf_counter() - t0
+            if bar is not None:
+                bar.update(1)
+            with lock:
+                if not unclaimed or failure:
+                    break
+                j = unclaimed.popleft()
+        feeder.join()
+        if failure:
+            raise failure[0]
+        for j in range(1, S):
+            if cells[j] is None:
+                store(j, classified[j].result())
+        if bar is not None:
+            bar.close()
+    finally:
+        with lock:
+            unclaimed.clear()
+        pool.shutdown(wait=True, cancel_futures=True)
+        if feeder is not None:
+            feeder.join()
+    return sdf, np.concatenate(cells), np.concatenate(bounds), times
+
+
+# ---- the correction ----------------------------------------------------------------------------------
 
 def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False,
                 corner_sdf: Optional[np.ndarray] = None) -> tuple[Grid, dict]:
@@ -285,38 +550,28 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
     k = int(subdivisions)
     if k < 1:
         raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
-    sdf = np.asarray(grid.sdf, np.float64)
-    n = sdf.shape[0]
-    m = n - 1
-    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
-    h = (hi - lo) / (n - 1)
-    r_cell = 0.5 * float(np.linalg.norm(h))
-    centres = grid_points(m, lo + h / 2, hi - h / 2).reshape(-1, 3)
-    tau = 3.0 * r_cell * (1 + 1e-3)
+    lattice = _lattice(grid, k)
+    m = lattice.m
+    centres = lattice.centres(0, m)
     if corner_sdf is None:
-        outside = exact.signed_distance(centres)[0] >= tau
+        outside = exact.signed_distance(centres)[0] >= lattice.tau
     else:
-        outside = _outside_cells(exact, centres, corner_sdf, r_cell, tau)
+        outside = _outside_cells(exact, centres, corner_sdf, lattice.r_cell, lattice.tau, lattice.position_error)
     t1 = time.perf_counter()
-    # m_S for every sub-cell of every outside cell: (cells, k, k, k); relaxed ≥ |Φ| already, so no max with Φ.
-    sub_h = h / k
-    r_sub = 0.5 * float(np.linalg.norm(sub_h))
-    grid_k = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    offsets = (grid_k + 0.5) * sub_h - h / 2
     out_idx = np.nonzero(outside)[0]
-    m_sub = np.full((len(out_idx), k, k, k), np.inf)
-    if len(out_idx):
-        # The search's tiles are aligned groups of g³ cells (g³k³ ≥ 64 sub-cells, 2x2x2 cells for k = 2): cells
-        # in Morton order of their index, each cell's sub-cells in turn, make each group one compact run.
-        ijk = np.stack(np.unravel_index(out_idx, (m, m, m)), axis=1)
-        by_cell = np.argsort(morton_codes(ijk), kind="stable")
-        g = 1 << max(0, int(np.ceil(np.log2(4 / k))))
-        group = np.repeat(morton_codes(ijk[by_cell] // g), k ** 3)
-        sub = (centres[out_idx[by_cell]][:, None, :] + offsets[None]).reshape(-1, 3)
-        relaxed = relaxed_cell_bdf(exact, sub, sub_h / 2, progress=progress, tile_starts=grouped_tiles(group))
-        # 1e-5 of the size covers float32 face selection among near-ties (the winner is re-measured in float64).
-        m_sub[by_cell] = (relaxed - r_sub - 1e-5 * exact.size).reshape(len(out_idx), k, k, k)
+    m_sub = _sub_cell_bounds(exact, lattice, out_idx, progress=progress)
     t2 = time.perf_counter()
+    out, info = _finish_correction(exact, grid, lattice, out_idx, m_sub)
+    info.update({"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0})
+    return out, info
+
+
+def _finish_correction(exact, grid: Grid, lattice: CellLattice, out_idx: np.ndarray, m_sub: np.ndarray):
+    """The corrected grid from the outside cells (flat indices, ascending) and their sub-cell bounds m_S (the
+    lowering pass of `correct_bdf`), and the info without timings."""
+    del exact
+    k, m = lattice.k, lattice.m
+    sdf = np.asarray(grid.sdf, np.float64)
     # μ_q at the (k+1)³ sub-lattice points: min over the (up to 8) sub-cells containing q.
     padded = np.full((len(out_idx), k + 2, k + 2, k + 2), np.inf)
     padded[:, 1:-1, 1:-1, 1:-1] = m_sub
@@ -368,23 +623,63 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
         # but not conservative).
         raw_band = np.where(touches_band, sdf, np.asarray(grid.bdf_raw, np.float64))
         out = out._replace(bdf_raw_band=jnp.asarray(raw_band, jnp.float32))
-    info = {"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0,
-            "outside_cells": int(outside.sum()), "band_cells": int((~outside).sum()), "band_tau": tau,
-            "cell_radius": r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),
+    info = {"outside_cells": len(out_idx), "band_cells": m ** 3 - len(out_idx), "band_tau": lattice.tau,
+            "cell_radius": lattice.r_cell, "subdivisions": k, "lowered_cells": int((delta > 0).sum()),
             "sign_fixups": n_flagged}
     return out, info
 
 
 def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
-               subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
-    """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band)."""
+               subdivisions: int = 2, progress: bool = False,
+               parallel: Optional[bool] = False) -> tuple[Grid, dict]:
+    """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band).
+
+    `parallel`: run the corner SDF, the cell classes and part of the sub-cell search in a worker process beside
+    this one (`_pipelined_classes_and_bounds`; the same grids as in one process). None: where it may pay
+    (`worker_pays`). Off by default: its gain has not yet been measured on a machine with a free core (under
+    load it measured 0.8–1.2× one process; BUILD_NOTES, issue 15), and a spawned worker re-imports the
+    caller's main module, which a script without a ``__main__`` guard does not survive."""
     t0 = time.perf_counter()
-    grid, info, sdf64 = _sample_mesh_grids(exact, n, None, pad, raw_bdf)
-    if raw_bdf:
-        grid = grid._replace(bdf_raw=grid.bdf)
-    if correct:
-        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress, corner_sdf=sdf64)
+    if parallel is None:
+        parallel = worker_pays(n)
+    if not (correct and parallel):
+        grid, info, sdf64 = _sample_mesh_grids(exact, n, None, pad, raw_bdf)
+        if raw_bdf:
+            grid = grid._replace(bdf_raw=grid.bdf)
+        if correct:
+            grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress, corner_sdf=sdf64)
+            info.update(cinfo)
+    else:
+        k = int(subdivisions)
+        if n < 4:
+            raise DmfInputError(f"grid resolution must be at least 4, got {n}")
+        if k < 1:
+            raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
+        lo, hi = cubic_bounds(exact.mesh, pad)
+        box = Grid(sdf=jnp.zeros((n, 1, 1), jnp.float32), lo=jnp.asarray(lo, jnp.float32),
+                   hi=jnp.asarray(hi, jnp.float32))
+        lattice = _lattice(box, k, corner_box=(lo, hi))
+        try:
+            sdf64, out_idx, m_sub, info = _pipelined_classes_and_bounds(exact, lattice, progress=progress)
+        except concurrent.futures.BrokenExecutor as e:
+            # The worker could not start or died: e.g. a script that calls this at import time without an
+            # `if __name__ == "__main__":` guard, which a spawned process re-runs. One process gives the same grids.
+            warnings.warn(f"mesh_grids: the worker process failed ({e}); running in one process", RuntimeWarning,
+                          stacklevel=2)
+            return mesh_grids(exact, n, pad=pad, correct=correct, raw_bdf=raw_bdf, subdivisions=subdivisions,
+                              progress=progress, parallel=False)
+        info["pipeline_s"] = time.perf_counter() - t0
+        grid = box._replace(sdf=jnp.asarray(sdf64, jnp.float32))
+        if raw_bdf:
+            t1 = time.perf_counter()
+            bdf = exact.backface_distance(lattice.corners(0, n).reshape(-1, 3), sdf64.reshape(-1))
+            info["raw_bdf_s"] = time.perf_counter() - t1
+            grid = grid._replace(bdf=jnp.asarray(bdf.reshape(n, n, n), jnp.float32))
+            grid = grid._replace(bdf_raw=grid.bdf)
+        grid, cinfo = _finish_correction(exact, grid, lattice, out_idx, m_sub)
         info.update(cinfo)
+        info["correction_s"] = time.perf_counter() - t0
+        info["parallel"] = True
     if grid.bdf is not None:
         grid = with_stacked_bdf(grid)
     info["total_s"] = time.perf_counter() - t0

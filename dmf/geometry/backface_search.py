@@ -48,6 +48,8 @@ FACE_CHUNK = 64  # candidates per step of `_tile_nearest`
 DIST_MARGIN = 1e-5
 SIDE_MARGIN = 1e-5
 KERNEL_TILES = 128  # tiles per call of `_tile_nearest`: temporaries of KERNEL_TILES x FACE_CHUNK x TILE floats
+KERNEL_WIDTH_STEP = 8  # candidate widths of `_tile_nearest` calls: FACE_CHUNK times a power of this,
+KERNEL_WIDE = 4096  # up to this width (then powers of two)
 BLOCK_PAIRS = 1 << 19  # (tiles x opened faces) per call of `_tile_bound` and `_tile_candidates`
 
 
@@ -387,7 +389,14 @@ class _Nearest:
 
     def _run(self, ids: np.ndarray, cand: np.ndarray):
         steps = cand.shape[1] // FACE_CHUNK
-        K = _pow2(cand.shape[1], FACE_CHUNK)
+        # The loop runs `steps` chunks whatever K, so a wider K costs only its copy: up to KERNEL_WIDE, widths in
+        # steps of 8x compile fewer shapes (each compilation ~1 s, on the first call of a process); beyond, powers
+        # of two keep the copy within 2x.
+        K = FACE_CHUNK
+        while K < cand.shape[1]:
+            K *= KERNEL_WIDTH_STEP
+        if K > KERNEL_WIDE:
+            K = _pow2(cand.shape[1], FACE_CHUNK)
         padded = np.full((KERNEL_TILES, K), self.sentinel, np.int32)
         padded[:len(ids), :cand.shape[1]] = cand
         pts = _padded(self.tiles[ids], KERNEL_TILES)
