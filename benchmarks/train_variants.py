@@ -84,9 +84,13 @@ def _pool_key(config) -> str:
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
 
 
-def _cached(path: pathlib.Path, build):
+def _cached(path: pathlib.Path, build, keys=None):
+    """The arrays cached at path, or build() saved there. keys: the arrays the cache must hold; a cache of
+    another layout (one written before `Pools` gained `volume_bdf`, say) is rebuilt."""
     if path.is_file():
-        return dict(atomic.load_npz(path))
+        arrays = dict(atomic.load_npz(path))
+        if keys is None or set(arrays) == set(keys):
+            return arrays
     arrays = build()
     atomic.save_npz(path, arrays)
     return arrays
@@ -115,7 +119,8 @@ def main(argv=None) -> int:
         if args.iterations is not None:
             config = dc.replace(config, lbfgs_steps=args.iterations, time_budget_s=None)
         pools = training.Pools(**_cached(out / f"pools_{args.scene}_{_pool_key(config)}.npz",
-                                         lambda: training.build_pools(geometry, config, args.seed)._asdict()))
+                                         lambda: training.build_pools(geometry, config, args.seed)._asdict(),
+                                         keys=training.Pools._fields))
         t0 = time.perf_counter()
         result = training.train(geometry, config, seed=args.seed, pools=pools, show_progress=False,
                              time_budget_s=args.budget_s if args.iterations is None else float("inf"))

@@ -16,6 +16,7 @@ import dataclasses
 import os
 import pathlib
 import platform
+import shlex
 import sys
 import time
 import warnings
@@ -74,6 +75,7 @@ def main(name: str, parser: argparse.ArgumentParser, run: Callable[[argparse.Nam
          argv: Sequence[str] | None = None) -> int:
     warnings.filterwarnings("ignore", message=".*JAXopt is no longer maintained.*", category=DeprecationWarning)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     args.out = pathlib.Path(args.out or f"out/experiments/{name}{'_quick' if args.quick else ''}")
     args.models = pathlib.Path(args.models or "out/models")
     if args.out.exists() and not args.out.is_dir():
@@ -200,6 +202,11 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def command_line(name: str, args) -> str:
+    """The command as given (`main` keeps its argv), with the --out it resolved to."""
+    argv = getattr(args, "argv", None)
+    if argv is not None:
+        given = "--out" in argv or any(a.startswith("--out=") for a in argv)
+        return shlex.join(["python", "-m", f"experiments.{name}", *argv] + ([] if given else ["--out", str(args.out)]))
     parts = [f"python -m experiments.{name}"]
     if args.quick:
         parts.append("--quick")

@@ -111,6 +111,9 @@ def test_bdf_table_quick_spheres(tmp_path, models):
     assert e["BDF"]["time_percent"] == pytest.approx(100 * e["BDF"]["seconds"] / e["ST"]["seconds"])
     assert (out / "bdf_table.png").is_file() and any((out / "renders").glob("spheres_BDF_cap1000*.exr"))
     assert "Spheres" in (out / "results.md").read_text()
+    # The command recorded is the one given, every flag included.
+    assert res["meta"]["command"] == (f"python -m experiments.bdf_table --quick --scenes spheres --out {out} "
+                                      f"--models {models}")
 
 
 def test_physics_proxies_quick(tmp_path, models):
