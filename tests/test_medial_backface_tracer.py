@@ -7,31 +7,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.medial_backface_steps import rays_toward_scene
 from dmf.errors import DmfInputError
 from dmf.fields import field_from_functions, field_from_scene
 from dmf.geometry import scenes
 from dmf.render.tracers import Tracer, trace
 
 # Every scene with exact Φ, M and b (docs/derivations.md D3, D7), and the most its combined tracer's mean
-# iterations may be against the medial tracer's on these rays (measured, two ray sets: 1.006 sphere, 1.022
-# capsule, 0.93 torus, 0.73 spheres). On a convex part a b step lands inside where the medial step would have
+# iterations may be against the medial tracer's on these rays (`python -m benchmarks.medial_backface_steps`,
+# two ray sets: 1.006 sphere, 1.022 capsule, 0.93 torus, 0.73 spheres). On a convex part a b step lands inside where the medial step would have
 # landed just short of the surface, and one step back costs what it saved; where the ray passes concave
 # parts and gaps (the torus's hole, the lattice) b reaches past the exterior medial spheres.
 EXACT = {"sphere": 1.03, "capsule": 1.05, "torus": 0.95, "spheres": 0.8}
 
 
-def _rays(scene, n=3000, seed=0, start=1.6):
-    """Rays from a sphere of `start` × the scene's bounding radius towards random points of its box."""
-    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
-    centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
-    rng = np.random.default_rng(seed)
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    origins = centre + start * radius * u
-    targets = centre + 0.6 * (hi - lo) / 2 * rng.uniform(-1, 1, (n, 3))
-    d = targets - origins
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return jnp.asarray(origins, jnp.float32), jnp.asarray(d, jnp.float32), 3.5 * radius
+def _rays(scene, n=3000, seed=0):
+    return rays_toward_scene(scene, n, seed)
 
 
 @pytest.mark.parametrize("name", EXACT)
