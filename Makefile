@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install bench clean
+.PHONY: demo test test-all install bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +17,13 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/dmf demo --out demo_out
 
+# The fast tier: every oracle, architecture rule and command smoke run; the slow tier (`-m slow`) adds the
+# long trainings, the multi-process runs and the benchmarks' smoke tests.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 tests
+	DMF_FUZZ_EXAMPLES=25 $(BIN)/python -m pytest -n 2 -m "not slow" tests
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --durations=25 tests
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.exact_fields

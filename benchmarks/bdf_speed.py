@@ -2,17 +2,16 @@
 and against the brute force on the same points, and the BDF grid correction at scale.
 
     python -m benchmarks.bdf_speed [--mesh PATH ...] [--points N] [--corners C] [--grid 128] [--rounds 3]
-                                   [--brute-points 4000] [--no-grids] [--no-ratios]
-                                   [--modes parallel,sequential] [--warm]
+                                   [--brute-points 4000] [--no-grids] [--no-ratios] [--warm] [--out FILE]
 
 Per mesh: N points uniform in the padded box (`dmf.fields.grids.cubic_bounds`) plus the C³ corners of a grid over
 it, in interleaved rounds of (libigl signed distance, the search's BDF, the brute-force BDF on the first
 `--brute-points` outside points, scaled to all of them); medians and ratios. Then `mesh_grids(exact, G)`
-(corner SDF + corrected BDF, 2 subdivisions) per mesh and mode, each in a fresh Python process, so that every
-figure is the first call of a process, compilations included: `parallel` is `parallel=True` (a worker process
-beside this one, `dmf.fields.grids._pipelined_classes_and_bounds`; opt-in, `parallel=None` picks it at this size
-while a core is free, `dmf.fields.grids.worker_pays`), `sequential` is `parallel=False` (one process). The modes alternate per mesh. `--warm`: a second call in the same process too.
-Every figure is wall time on a shared machine: report `uptime` beside it (printed here).
+(corner SDF + corrected BDF, 2 subdivisions) per mesh, each in a fresh Python process, so that every figure is
+the first call of a process, compilations included. `--warm`: a second call in the same process too. (Issue 23
+removed the two-process grid mode this table compared against; its figures are docs/levers.md L2.)
+Every figure is wall time on a shared machine: report `uptime` beside it (printed here). `--out`: the rows
+as JSON too.
 """
 from __future__ import annotations
 
@@ -26,6 +25,7 @@ import time
 
 import numpy as np
 
+from dmf.atomic import save_json
 from dmf.fields import grids
 from dmf.geometry import shared_mesh
 from dmf.geometry.exact import ExactMesh
@@ -70,32 +70,25 @@ def bdf_ratios(exact: ExactMesh, P: np.ndarray, rounds: int, brute_points: int) 
             "brute/sdf": med["brute"] / med["sdf"], "max |search − brute| / size": err}
 
 
-def grid_phases(exact: ExactMesh, n: int, parallel: bool) -> dict:
+def grid_phases(exact: ExactMesh, n: int) -> dict:
     t0 = time.perf_counter()
-    _, info = grids.mesh_grids(exact, n, parallel=parallel)
+    _, info = grids.mesh_grids(exact, n)
     info["wall_s"] = time.perf_counter() - t0
     return info
 
 
-def _fresh_grid_phases(path: pathlib.Path, n: int, mode: str, calls: int) -> list:
-    """`grid_phases` `calls` times in one fresh Python process: the first call of a process (compilations and the
-    worker's start included), then warm ones."""
-    out = subprocess.run([sys.executable, "-m", "benchmarks.bdf_speed", "--one-grid", str(path), mode, str(n),
+def _fresh_grid_phases(path: pathlib.Path, n: int, calls: int) -> list:
+    """`grid_phases` `calls` times in one fresh Python process: the first call of a process (compilations
+    included), then warm ones."""
+    out = subprocess.run([sys.executable, "-m", "benchmarks.bdf_speed", "--one-grid", str(path), str(n),
                           "--calls", str(calls)], check=True, capture_output=True, text=True)
     return [json.loads(line) for line in out.stdout.strip().splitlines() if line.startswith("{")]
 
 
-def _grid_row(name: str, n: int, mode: str, i: dict) -> str:
-    mode = f"{mode}, {'first call' if i['call'] == 0 else 'warm'}"
-    if i.get("parallel"):
-        # Corner SDF and classes ran in the worker (slab 0 here), beside the search; their sums overlap it.
-        rest = i["total_s"] - i["pipeline_s"]
-        search = f"{i['relaxed_bdf_s']:.1f} + {i['worker_relaxed_bdf_s']:.1f}"
-    else:
-        rest = i["correction_s"] - i["relaxed_bdf_s"] - i["cell_sdf_s"]
-        search = f"{i['relaxed_bdf_s']:.1f}"
-    return (f"| {name} | {n}³ | {mode} | {i['total_s']:.1f} | {i['sdf_s']:.1f} | {i['cell_sdf_s']:.1f} | {search} | "
-            f"{rest:.1f} | {i['outside_cells']} | {_load()} |")
+def _grid_row(name: str, n: int, i: dict) -> str:
+    rest = i["correction_s"] - i["relaxed_bdf_s"] - i["cell_sdf_s"]
+    return (f"| {name} | {n}³ | {'first call' if i['call'] == 0 else 'warm'} | {i['total_s']:.1f} | {i['sdf_s']:.1f} | "
+            f"{i['cell_sdf_s']:.1f} | {i['relaxed_bdf_s']:.1f} | {rest:.1f} | {i['outside_cells']} | {_load()} |")
 
 
 def main(argv=None) -> int:
@@ -108,22 +101,22 @@ def main(argv=None) -> int:
     ap.add_argument("--brute-points", type=int, default=4000)
     ap.add_argument("--no-grids", action="store_true")
     ap.add_argument("--no-ratios", action="store_true", help="only the grid table")
-    ap.add_argument("--modes", default="parallel,sequential",
-                    help="comma-separated mesh_grids modes for the grid table: parallel, sequential")
     ap.add_argument("--warm", action="store_true", help="also a second, warm mesh_grids call in each process")
-    ap.add_argument("--one-grid", nargs=3, metavar=("MESH", "MODE", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=None, help="also write the rows to this .json")
+    ap.add_argument("--one-grid", nargs=2, metavar=("MESH", "N"), help=argparse.SUPPRESS)
     ap.add_argument("--calls", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one_grid:  # the child of `_fresh_grid_phases`: one JSON line
-        path, mode, n = args.one_grid
+        path, n = args.one_grid
         mesh, _ = load_normalized_mesh(pathlib.Path(path))
         exact = ExactMesh(mesh)
         for call in range(args.calls):
-            info = grid_phases(exact, int(n), parallel=(mode == "parallel"))
+            info = grid_phases(exact, int(n))
             info["call"] = call
             print(json.dumps({k: v for k, v in info.items() if isinstance(v, (int, float, bool))}), flush=True)
         return 0
     paths = [pathlib.Path(p) for p in args.mesh] if args.mesh else [shared_mesh(m) for m in DEFAULT_MESHES]
+    results = {"load_before": os.getloadavg(), "ratios": [], "grids": []}
     print(f"load before: {_load()}")
     if not args.no_ratios:
         print("| mesh | faces | points (outside) | libigl SDF s | search BDF s | brute BDF s (scaled) | search/SDF | "
@@ -133,22 +126,22 @@ def main(argv=None) -> int:
             mesh, _ = load_normalized_mesh(path)
             exact = ExactMesh(mesh)
             r = bdf_ratios(exact, _points(exact, args.points, args.corners), args.rounds, args.brute_points)
+            results["ratios"].append({"mesh": path.name, "faces": int(len(mesh.faces)), **r})
             print(f"| {path.name} | {len(mesh.faces)} | {r['points']} ({r['outside']}) | {r['sdf']:.2f} | "
                   f"{r['search']:.2f} | {r['brute']:.1f} | {r['search/sdf']:.2f} | {r['brute/sdf']:.1f} | "
                   f"{r['max |search − brute| / size']:.1e} | {_load()} |", flush=True)
     if not args.no_grids:
-        modes = [m for m in args.modes.split(",") if m]
-        if any(m not in ("parallel", "sequential") for m in modes):
-            raise SystemExit(f"--modes: parallel or sequential, got {args.modes!r}")
-        print("\n| mesh | grid | mode | total s | corner SDF s | cell classes s | relaxed BDF (search) s, this "
-              "process + worker | rest s | outside cells | load after |")
+        print("\n| mesh | grid | call | total s | corner SDF s | cell classes s | relaxed BDF (search) s | rest s | "
+              "outside cells | load after |")
         print("|---|---|---|---|---|---|---|---|---|---|")
-        for k, path in enumerate(paths):
-            # Alternate the order per mesh, so that a drift of the machine's load favours no mode.
-            for mode in (modes if k % 2 == 0 else modes[::-1]):
-                for info in _fresh_grid_phases(path, args.grid, mode, 2 if args.warm else 1):
-                    print(_grid_row(path.name, args.grid, mode, info), flush=True)
+        for path in paths:
+            for info in _fresh_grid_phases(path, args.grid, 2 if args.warm else 1):
+                results["grids"].append({"mesh": path.name, "grid": args.grid, **info})
+                print(_grid_row(path.name, args.grid, info), flush=True)
+    results["load_after"] = os.getloadavg()
     print(f"load after: {_load()}")
+    if args.out:
+        save_json(args.out, results)
     return 0
 
 

@@ -2,6 +2,7 @@
 the speed of the exact backface distance on a 64³ grid of a 20k-face mesh.
 
     python -m benchmarks.exact_fields [--out out/bench_exact] [--mesh ../shared/meshes/bunny_20k.ply]
+                                      [--points 400] [--repeats 3] [--grid 64]
 
 Prints a markdown table and writes results.json. Numbers in BUILD_NOTES.md come from this command.
 """
@@ -109,6 +110,7 @@ def main(argv=None):
     ap.add_argument("--mesh", default=str(shared_mesh("bunny_20k.ply")))
     ap.add_argument("--points", type=int, default=400)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--grid", type=int, default=64, help="grid resolution of the BDF timing (default 64)")
     args = ap.parse_args(argv)
 
     sphere_in = lambda p: np.linalg.norm(p, axis=1) < 0.69
@@ -120,7 +122,7 @@ def main(argv=None):
         interior_error("torus 160x48", trimesh.creation.torus(major_radius=1.0, minor_radius=0.3, major_sections=160, minor_sections=48), torus_in, 0.3, -1.3, 1.3, args.points, 2, 0.31),
     ]
     exterior, outer = torus_exterior(4 * args.points, 6, 0.31)
-    bdf = bdf_grid_timing(args.mesh, 64, args.repeats) if pathlib.Path(args.mesh).exists() else None
+    bdf = bdf_grid_timing(args.mesh, args.grid, args.repeats) if pathlib.Path(args.mesh).exists() else None
 
     lines = ["| shape | faces | points | interior M error p50 | p95 | max | ms/point |", "|---|---|---|---|---|---|---|"]
     for r in interior:
@@ -131,7 +133,7 @@ def main(argv=None):
     lines.append(f"\nOuter-half exterior spokes (truly unbounded) reported finite: {outer['outer_half_finite']} of {outer['outer_half_points']}")
     if bdf:
         lines.append(
-            f"\nExact BDF on a 64³ grid of {pathlib.Path(bdf['mesh']).name} ({bdf['faces']} faces): "
+            f"\nExact BDF on a {bdf['grid']}³ grid of {pathlib.Path(bdf['mesh']).name} ({bdf['faces']} faces): "
             f"median {bdf['median_seconds_sdf_plus_bdf']:.1f} s (SDF alone {bdf['median_seconds_sdf_only']:.2f} s) over {bdf['repeats']} runs"
         )
     lines.append(f"\nErrors are in units of the mesh size (largest extent). Machine: {platform.machine()}, {__import__('os').cpu_count()} cores.")

@@ -2,7 +2,7 @@
 shape) against sequential runs, and how far a group's shapes drift from the same shapes trained alone.
 
     python -m benchmarks.scaling [--ks 1 2 4 8] [--batching vmap map] [--steps 40] [--devices 1]
-                                 [--drift-steps 4 40 60] [--processes 2 4] [--render]
+                                 [--drift-steps 4 40 60] [--processes 2 4] [--render] [--out FILE]
 
 Throughput: the quick preset's ArmijoSGD step (its network and batches; pools of 4000/4000/1000 points) on
 analytic scenes, one group per K, timed from the first logged step to the last so that compilation is left
@@ -18,7 +18,7 @@ from each shape's train_log.csv (first to last logged step, compilation left out
 interleaved rounds (--rounds), medians. Render (--render): rays per second of `trace_in_chunks` on a default
 preset network (random init: the cost is its evaluations), split over 1 against 2 host devices, interleaved
 rounds, medians; start Python with XLA_FLAGS=--xla_force_host_platform_device_count=2 (the benchmark sets it
-when unset).
+when unset). --out: every table's rows as JSON too.
 """
 from __future__ import annotations
 
@@ -40,6 +40,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dmf.atomic import save_json
 from dmf.geometry import load_geometry
 from dmf.model import network, training
 from dmf.model.training import shapes
@@ -220,30 +221,33 @@ def main(argv=None) -> int:
     ap.add_argument("--process-steps", type=int, default=60, help="ArmijoSGD steps per process run")
     ap.add_argument("--render", action="store_true", help="rays per second on 1 against 2 host devices")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of --processes and --render")
+    ap.add_argument("--out", default=None, help="also write the rows to this .json")
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} CPUs, {len(jax.devices())} devices; load before: {os.getloadavg()}", flush=True)
+    results = {"cpus": os.cpu_count(), "devices": len(jax.devices()), "load_before": os.getloadavg()}
     if args.ks:
-        rows = throughput(args.ks, args.steps, args.devices, args.batching)
+        rows = results["throughput"] = throughput(args.ks, args.steps, args.devices, args.batching)
         print("| K | batching | shape-steps/s | × sequential |")
         print("|---|---|---|---|")
         for r in rows:
             print(f"| {r['K']} | {r['batching']} | {r['shape_steps_per_s']:.2f} | {r['ratio']:.2f} |")
     if args.drift_steps:
-        for batching in args.batching:
-            drift(args.drift_steps, batching)
+        results["drift"] = [row for batching in args.batching for row in drift(args.drift_steps, batching)]
     if args.processes:
-        rows = processes(args.processes, args.process_steps, args.rounds)
+        rows = results["processes"] = processes(args.processes, args.process_steps, args.rounds)
         print("| K | 1 process (core 0) | 2 processes (cores 0, 1) | ratio |")
         print("|---|---|---|---|")
         for r in rows:
             print(f"| {r['K']} | {r['one']:.2f} | {r['two']:.2f} | {r['ratio']:.2f} |")
     if args.render:
-        rows = render_rates(args.rounds)
+        rows = results["render"] = render_rates(args.rounds)
         print("| devices | rays/s | mean iterations |")
         print("|---|---|---|")
         for r in rows:
             print(f"| {r['devices']} | {r['rays_per_s']:.0f} | {r['iterations']:.2f} |")
     print(f"load after: {os.getloadavg()}")
+    if args.out:
+        save_json(args.out, {**results, "load_after": os.getloadavg()})
     return 0
 
 

@@ -4,10 +4,10 @@
                                            [--grids 64] [--grid-mesh bunny_20k.ply] [--out results.json]
     python -m benchmarks.tracer_throughput --skip-network --grids --res 256 --compare 3   # issue 13 item 6
 
-Compare section (--compare ROUNDS, issue 13 item 6): render rays/s of sphere and medial tracing on the fast path
-(the default) and the previous one (Tracer(fast=False): all four heads every medial step, two Φ-gradients on
-every ray at the end), the fixed 100-step Φ-only baseline and a faithful copy of the release's tracer (all heads
-plus the autodiff input gradient every step, 100 fixed steps, ×0.95), timed alternately in one process.
+Compare section (--compare ROUNDS, issue 13 item 6): render rays/s of sphere and medial tracing, the fixed
+100-step Φ-only baseline and a faithful copy of the release's tracer (all heads plus the autodiff input gradient
+every step, 100 fixed steps, ×0.95), timed alternately in one process. (Issue 23 removed the previous tracer path
+that this section also timed; its figures are docs/levers.md L1.)
 
 Network section (docs/algorithms.md §2, issue 4 item 8):
 - the network has `dmf.model.training.preset("default")`'s architecture. Without --model its backbone is the random
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
 import time
 
@@ -197,10 +198,9 @@ def release_baseline(params, origins, directions, steps: int = 100, chunk: int =
 
 def compare_section(args, rounds: int):
     """Issue 13 item 6: rays/s of the full per-ray render (march, Newton step, normals, shading) for sphere and
-    medial tracing, fast path (Tracer(fast=True), the default) and the previous path (fast=False), with the
-    fixed 100-step Φ-only baseline and the release-faithful baseline, timed alternately round after round in
-    one process; medians of the per-round rays/s. The fixed-step baselines do the same work for every ray,
-    so they are timed on the first --baseline-rays rays of the view (a multiple of their 4096-ray chunk)."""
+    medial tracing, with the fixed 100-step Φ-only baseline and the release-faithful baseline, timed alternately
+    round after round in one process; medians of the per-round rays/s. The fixed-step baselines do the same work for every ray,
+    so they are timed on the first --baseline-rays rays of the view (a multiple of their chunk, min(4096, rays))."""
     if args.model:
         params, _ = load_model(args.model)
         source = f"trained model {args.model}"
@@ -212,17 +212,17 @@ def compare_section(args, rounds: int):
     n = int(origins.shape[0])
     nb = int(min(args.baseline_rays, n))
     ob, db = origins[:nb], directions[:nb]
+    bc = min(4096, nb)
     fns, rays, iters = {}, {}, {}
     for kind in ("sphere", "medial"):
-        for fast in (True, False):
-            tr = Tracer(kind, epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=args.lanes, fast=fast)
-            name = f"{kind}{'' if fast else ' (before)'}"
-            fns[name] = (_compiled(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk),
-                                   params, origins, directions)[0], (params, origins, directions))
-            rays[name] = n
-    fns["fixed 100 steps, Φ only"] = (_compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, 4096),
+        tr = Tracer(kind, epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=args.lanes)
+        fns[kind] = (_compiled(lambda p, o, d, tr=tr: render_rays(field, p, o, d, tr, chunk_size=args.chunk),
+                               params, origins, directions)[0], (params, origins, directions))
+        rays[kind] = n
+    fns["fixed 100 steps, Φ only"] = (_compiled(lambda p, o, d: fixed_step_baseline(field, p, o, d, 100, bc),
                                                 params, ob, db)[0], (params, ob, db))
-    fns["release (all heads + ∇Φ, 100 steps)"] = (_compiled(release_baseline, params, ob, db)[0], (params, ob, db))
+    fns["release (all heads + ∇Φ, 100 steps)"] = (_compiled(lambda p, o, d: release_baseline(p, o, d, chunk=bc),
+                                                            params, ob, db)[0], (params, ob, db))
     rays["fixed 100 steps, Φ only"] = rays["release (all heads + ∇Φ, 100 steps)"] = nb
     load_start = os.getloadavg()
     times = {k: [] for k in fns}
@@ -235,20 +235,13 @@ def compare_section(args, rounds: int):
     per_round = {k: [rays[k] / t for t in v] for k, v in times.items()}
     rate = {k: float(np.median(v)) for k, v in per_round.items()}
     ratio = lambda a, b: float(np.median([x / y for x, y in zip(per_round[a], per_round[b])]))  # noqa: E731
-    for k in ("sphere", "medial", "sphere (before)", "medial (before)"):
+    for k in ("sphere", "medial"):
         o = outputs[k]
         iters[k] = {"iterations_mean": float(np.asarray(o.iterations).mean()),
                     "hit_fraction": float(np.asarray(o.hit).mean())}
-    same = all(np.array_equal(np.asarray(outputs[k].iterations), np.asarray(outputs[f"{k} (before)"].iterations))
-               and np.array_equal(np.asarray(outputs[k].hit), np.asarray(outputs[f"{k} (before)"].hit))
-               for k in ("sphere", "medial"))
     out = {"source": source, "res": args.res, "rays": n, "baseline_rays": nb, "rounds": rounds, "lanes": args.lanes,
            "chunk": args.chunk, "load_start": load_start, "load_end": load_end, "times_s": times,
-           "rays_per_s": rate, "tracing": iters, "same_hits_and_iterations_as_before": bool(same),
-           "medial_over_sphere": ratio("medial", "sphere"),
-           "medial_over_sphere_before": ratio("medial (before)", "sphere (before)"),
-           "medial_now_over_before": ratio("medial", "medial (before)"),
-           "sphere_now_over_before": ratio("sphere", "sphere (before)")}
+           "rays_per_s": rate, "tracing": iters, "medial_over_sphere": ratio("medial", "sphere")}
     lines = [f"rays/s at {args.res}², medians of {rounds} interleaved rounds (load {load_start[0]:.2f} → "
              f"{load_end[0]:.2f}; {source}):",
              f"  {'':38s} {'rays/s':>9s}  iterations  hit"]
@@ -256,9 +249,7 @@ def compare_section(args, rounds: int):
         it = iters.get(k)
         extra = f"  {it['iterations_mean']:10.2f}  {it['hit_fraction']:.3f}" if it else f"  (first {nb} rays)"
         lines.append(f"  {k:38s} {r:9.0f}{extra}")
-    lines += [f"  medial/sphere now x{out['medial_over_sphere']:.2f}, before x{out['medial_over_sphere_before']:.2f}",
-              f"  medial now/before x{out['medial_now_over_before']:.2f}; sphere now/before x{out['sphere_now_over_before']:.2f}",
-              f"  same hits and iterations as before: {same}"]
+    lines.append(f"  medial/sphere x{out['medial_over_sphere']:.2f}")
     print("\n".join(lines), file=sys.stderr)
     return out
 
@@ -327,7 +318,7 @@ def network_section(args, repeats):
         evals = int(np.asarray(iters).sum())
         rec = {"march_s": march_s, "march_rays_per_s": n / march_s, "render_s": full_s, "render_rays_per_s": n / full_s,
                "compile_s": compile_s, "iterations_mean": float(np.asarray(iters).mean()),
-               "iterations_hit_mean": float(np.asarray(iters)[np.asarray(hit)].mean()),
+               "iterations_hit_mean": float(np.asarray(iters)[np.asarray(hit)].mean()) if np.any(hit) else float("nan"),
                "hit_fraction": float(np.asarray(hit).mean()), "evaluations": evals,
                "matmul_peak_beside": peak_here, "march_flops_fraction_of_peak": evals * flops / march_s / peak_here}
         results["tracers"][kind] = rec
@@ -361,7 +352,8 @@ def network_section(args, repeats):
 
 
 def grid_section(args, repeats):
-    mesh, _ = load_normalized_mesh(shared_mesh(args.grid_mesh))
+    given = pathlib.Path(args.grid_mesh)
+    mesh, _ = load_normalized_mesh(given if given.is_file() else shared_mesh(args.grid_mesh))
     exact = ExactMesh(mesh)
     out = {"mesh": args.grid_mesh, "faces": int(len(mesh.faces)), "resolutions": {}}
     render_jit = jax.jit(render)
@@ -416,15 +408,16 @@ def main(argv=None):
     p.add_argument("--model", default=None)
     p.add_argument("--skip-network", action="store_true")
     p.add_argument("--grids", type=int, nargs="*", default=[64])
-    p.add_argument("--grid-mesh", default="bunny_20k.ply")
+    p.add_argument("--grid-mesh", default="bunny_20k.ply", help="a mesh of ../shared/meshes, or a mesh path")
     p.add_argument("--grid-res", type=int, default=256)
     p.add_argument("--subdivisions", type=int, default=2)
     p.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
                    help="also time sphere/medial against the baseline alternately for ROUNDS rounds")
     p.add_argument("--compare", type=int, default=0, metavar="ROUNDS",
-                   help="issue 13 item 6: fast vs previous sphere/medial render and both baselines, ROUNDS rounds")
+                   help="issue 13 item 6: sphere/medial render against both baselines, ROUNDS rounds")
     p.add_argument("--baseline-rays", type=int, default=16384,
-                   help="--compare: rays of the view that the fixed-step baselines trace (a multiple of 4096)")
+                   help="--compare: rays of the view that the fixed-step baselines trace (a multiple of 4096, "
+                        "or fewer)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     results = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "jax": jax.__version__,

@@ -16,7 +16,6 @@ This module imports no JAX at the top, so that `dmf --help` stays instant.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import os
 import re
@@ -48,32 +47,23 @@ class Processes(NamedTuple):
 ONE_PROCESS = Processes(0, 1)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("several processes (jax.distributed; srun and mpirun are detected without flags)")
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="address of process 0's coordination service (the same on every process)")
-    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="how many processes take part")
-    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index, 0 to N-1")
-    g.add_argument("--join-timeout", type=float, default=JOIN_TIMEOUT_S, metavar="S",
-                   help=f"seconds to wait for the other processes at the start (default {JOIN_TIMEOUT_S:g})")
-
-
-def check_arguments(args) -> None:
-    """One-line errors for the flags, before anything is started."""
-    given = [getattr(args, n, None) is not None for n in ("coordinator", "num_processes", "process_id")]
+def check_layout(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+                 timeout_s: float = JOIN_TIMEOUT_S) -> None:
+    """One-line errors for a layout of processes, before anything is started. They name the `dmf` flags
+    that give each value (dmf.cli.distributed_options), the only way users set them."""
+    given = [v is not None for v in (coordinator, num_processes, process_id)]
     if any(given) and not all(given):
         raise DmfInputError("--coordinator, --num-processes and --process-id go together: give all three")
-    timeout = getattr(args, "join_timeout", JOIN_TIMEOUT_S)
-    if not (timeout > 0 and timeout < 1e6):
-        raise DmfInputError(f"--join-timeout must be a positive number of seconds, got {timeout}")
+    if not (timeout_s > 0 and timeout_s < 1e6):
+        raise DmfInputError(f"--join-timeout must be a positive number of seconds, got {timeout_s}")
     if not all(given):
         return
-    if not re.fullmatch(r"[^\s:]+:\d{1,5}", args.coordinator) or not 0 < int(args.coordinator.rsplit(":", 1)[1]) < 65536:
-        raise DmfInputError(f"--coordinator takes HOST:PORT with a port in 1-65535, got {args.coordinator!r}")
-    if args.num_processes < 1:
-        raise DmfInputError(f"--num-processes must be >= 1, got {args.num_processes}")
-    if not 0 <= args.process_id < args.num_processes:
-        raise DmfInputError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+    if not re.fullmatch(r"[^\s:]+:\d{1,5}", coordinator) or not 0 < int(coordinator.rsplit(":", 1)[1]) < 65536:
+        raise DmfInputError(f"--coordinator takes HOST:PORT with a port in 1-65535, got {coordinator!r}")
+    if num_processes < 1:
+        raise DmfInputError(f"--num-processes must be >= 1, got {num_processes}")
+    if not 0 <= process_id < num_processes:
+        raise DmfInputError(f"--process-id must be in [0, {num_processes}), got {process_id}")
 
 
 def launcher_size(environ=os.environ) -> tuple[int, str | None]:
@@ -85,17 +75,18 @@ def launcher_size(environ=os.environ) -> tuple[int, str | None]:
     return 1, None
 
 
-def initialize(args, timeout_s: float | None = None) -> Processes:
-    """Start jax.distributed from the flags, or from srun's / mpirun's environment, before any JAX
-    computation; the single process otherwise. On CPU the collectives are gloo's (XLA's CPU default has none
-    across processes)."""
-    check_arguments(args)
-    timeout_s = float(getattr(args, "join_timeout", JOIN_TIMEOUT_S) if timeout_s is None else timeout_s)
-    flags = getattr(args, "coordinator", None) is not None
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               timeout_s: float = JOIN_TIMEOUT_S) -> Processes:
+    """Start jax.distributed from an explicit layout (all three of coordinator, num_processes, process_id), or
+    from srun's / mpirun's environment, before any JAX computation; the single process otherwise. On CPU the
+    collectives are gloo's (XLA's CPU default has none across processes)."""
+    check_layout(coordinator, num_processes, process_id, timeout_s)
+    timeout_s = float(timeout_s)
+    flags = coordinator is not None
     tasks, launcher = launcher_size()
     if not flags and launcher is None:
         return ONE_PROCESS
-    if flags and args.num_processes == 1:
+    if flags and num_processes == 1:
         return ONE_PROCESS
     import sys
 
@@ -103,19 +94,19 @@ def initialize(args, timeout_s: float | None = None) -> Processes:
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     # A peer that never comes shows as a silent wait until the timeout: say what is being waited for.
-    print(f"dmf: joining {f'{args.num_processes} processes at {args.coordinator}' if flags else f'{launcher} ({tasks} tasks)'}"
-          f"{f' as process {args.process_id}' if flags else ''} (waiting up to {timeout_s:g} s for the others)",
+    print(f"dmf: joining {f'{num_processes} processes at {coordinator}' if flags else f'{launcher} ({tasks} tasks)'}"
+          f"{f' as process {process_id}' if flags else ''} (waiting up to {timeout_s:g} s for the others)",
           file=sys.stderr, flush=True)
     if flags:
-        _reach_coordinator(args.coordinator, args.process_id, args.num_processes, timeout_s)
+        _reach_coordinator(coordinator, process_id, num_processes, timeout_s)
     try:
         if flags:
-            jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                       process_id=args.process_id, initialization_timeout=max(1, int(timeout_s)))
+            jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                                       process_id=process_id, initialization_timeout=max(1, int(timeout_s)))
         else:
             jax.distributed.initialize(initialization_timeout=max(1, int(timeout_s)))
     except (RuntimeError, ValueError) as e:
-        where = f"--coordinator {args.coordinator}" if flags else f"{launcher}'s environment ({tasks} tasks)"
+        where = f"--coordinator {coordinator}" if flags else f"{launcher}'s environment ({tasks} tasks)"
         reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
         raise DmfInputError(f"could not start {where} as one of several processes: {reason}") from None
     return Processes(jax.process_index(), jax.process_count())
@@ -260,14 +251,6 @@ def agree(text: str, what: str, processes: Processes) -> None:
         raise DmfInputError(f"the processes were given different {what}: process{'es' if len(differ) > 1 else ''} "
                             f"{', '.join(str(i) for i in differ)} differ from process 0 (start every process with "
                             f"the same command, apart from --process-id)")
-
-
-def agree_on_arguments(args, processes: Processes) -> None:
-    """`agree` on a command's parsed arguments, all but --process-id."""
-    import json
-
-    given = {k: v for k, v in sorted(vars(args).items()) if k not in ("process_id", "func")}
-    agree(json.dumps(given, sort_keys=True, default=repr), "arguments", processes)
 
 
 def all_succeed(error: DmfInputError | None, processes: Processes) -> None:

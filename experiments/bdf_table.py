@@ -1,7 +1,7 @@
 """The BDF paper's table: ST time per frame and RT, ET, BDF as % of ST, at caps 32 and 1000, shadows off/on.
 
     python -m experiments.bdf_table [--quick] [--scenes NAMES_OR_MESH_PATHS ...] [--out DIR] [--res N]
-                                    [--repeats R] [--grid N]
+                                    [--repeats R] [--grid N] [--frame-time]
 
 Scenes: Spheres, Gears, Mountain (analytic `dmf.geometry.scenes`, their exact or conservative BDFs) and Bunny mesh,
 Skull mesh (discrete N³ SDF grid and the conservatively corrected BDF grid, `dmf.fields.grids.mesh_grids`, from
@@ -16,6 +16,10 @@ interleaved rounds so that a changing load hits them alike; we quote the median 
 mean iterations per pixel (primary + shadow rays). RT/ET/BDF are given as % of ST's time and iterations.
 `agreement` (`dmf.render.metrics.depth_agreement`) is the fraction of pixels where the tracer and ST both miss or both hit within 1e-3 in depth.
 Target: BDF ≤ 80% of ST's time and ≤ 70% of its iterations on every scene (paper: 71–91% in time).
+
+--frame-time (the probe of benchmarks.bdf_frame_time, which issue 23 folded in here): ST and BDF only, cap
+1000, no shadows, the analytic scenes by default. Fewer compiles, and the two frames alternate round by round,
+so the BDF/ST time and iteration ratios come quickly and a changing load hits both alike.
 """
 from __future__ import annotations
 
@@ -47,6 +51,7 @@ QUICK_MESH_SCENES = {"bunny": "bunny_2k.ply"}
 LABELS = {"spheres": "Spheres", "gears": "Gears", "mountain": "Mountain", "bunny": "Bunny mesh", "skull": "Skull mesh"}
 TRACERS = {"ST": "sphere", "RT": "relaxed", "ET": "enhanced", "ART": "auto_relaxed", "BDF": "backface"}
 COMPARED = ("RT", "ET", "ART", "BDF")  # each as % of ST
+FRAME_TIME = {"tracers": ["ST", "BDF"], "caps": [1000], "shadows": [False]}
 CAPS = (32, 1000)
 EPSILON = 1e-4
 # docs/algorithms.md §6: (ST s, RT %, ET %, BDF %) without and with shadows.
@@ -68,7 +73,9 @@ def settings(args) -> dict:
     # Quick mode drops the shadow columns: each (tracer, cap, shadows) is its own compile, and compiles dominate.
     quick = {"resolution": 32, "repeats": 3, "grid": 24, "caps": list(CAPS), "shadows": [False]}
     full = {"resolution": 256, "repeats": 5, "grid": 64, "caps": list(CAPS), "shadows": [False, True]}
-    cfg = dict(quick if args.quick else full)
+    cfg = dict(quick if args.quick else full, tracers=list(TRACERS))
+    if args.frame_time:
+        cfg.update(FRAME_TIME)
     for k in ("resolution", "repeats", "grid"):
         v = getattr(args, k if k != "resolution" else "res")
         if v is not None:
@@ -140,7 +147,7 @@ def run_scene(spec, cfg, args) -> dict:
     timed = {}
     for cap, shadows in common.progress(groups, f"{spec.name} (cap, shadows) groups"):
         tracers = {label: Tracer(kind, epsilon=EPSILON, t_max=distance + 2 * radius, max_iterations=cap)
-                   for label, kind in TRACERS.items()}
+                   for label, kind in TRACERS.items() if label in cfg["tracers"]}
         for label, value in time_configs(field, params, origins, directions, tracers, light, shadows,
                                          cfg["repeats"]).items():
             timed[(cap, shadows, label)] = value
@@ -166,7 +173,7 @@ def run_scene(spec, cfg, args) -> dict:
             st = rows[(cap, shadows, "ST")]
             entry = {"ST": {"seconds": st["seconds"], "iterations": st["iterations"], "compile_s": st["compile_s"],
                             "hit_fraction": st["hit_fraction"]}}
-            for label in COMPARED:
+            for label in compared(cfg):
                 r = rows[(cap, shadows, label)]
                 entry[label] = {"seconds": r["seconds"], "iterations": r["iterations"], "compile_s": r["compile_s"],
                                 "time_percent": 100 * r["seconds"] / st["seconds"],
@@ -179,30 +186,35 @@ def run_scene(spec, cfg, args) -> dict:
             "grid": cfg["grid"] if spec.path is not None else None, "grid_info": info}
 
 
+def compared(cfg: dict) -> list[str]:
+    """The tracers given as % of ST, in the table's order."""
+    return [k for k in COMPARED if k in cfg["tracers"]]
+
+
 def targets_met(row: dict) -> bool:
     return all(e["BDF"]["time_percent"] <= 80 and e["BDF"]["iterations_percent"] <= 70 for e in row["table"].values())
 
 
 def _table_rows(results: dict, cfg: dict, st_cell, percent_key: str, last_cell) -> list[list]:
     """One row per (scene, cap): ST's value and RT/ET/BDF as % of ST, shadows off then on, then `last_cell`."""
-    rows = []
+    rows, others = [], compared(cfg)
     for name, r in results["scenes"].items():
         for cap in cfg["caps"]:
             cells = [r["label"], cap]
             for shadows in ("noshadows", "shadows"):
                 e = r["table"].get(f"cap{cap}_{shadows}")
                 if e is None:
-                    cells += ["–"] * (1 + len(COMPARED))
+                    cells += ["–"] * (1 + len(others))
                     continue
                 cells.append(st_cell(e["ST"]))
-                cells += [f"{e[k][percent_key]:.0f}%" for k in COMPARED]
+                cells += [f"{e[k][percent_key]:.0f}%" for k in others]
             cells.append(last_cell(name, cap, r))
             rows.append(cells)
     return rows
 
 
 def markdown(results: dict, cfg: dict) -> str:
-    out = []
+    out, others = [], compared(cfg)
 
     def paper_cell(name, cap, r):
         paper = PAPER.get((name, cap))
@@ -210,16 +222,16 @@ def markdown(results: dict, cfg: dict) -> str:
 
     def agreement_cell(name, cap, r):
         e = r["table"][f"cap{cap}_noshadows"]
-        return " ".join(f"{e[k]['agreement']:.4f}" for k in COMPARED)
+        return " ".join(f"{e[k]['agreement']:.4f}" for k in others)
 
     rows = _table_rows(results, cfg, lambda st: f"{st['seconds']:.4f}", "time_percent", paper_cell)
-    out.append("### Time per frame: ST (s) and RT, ET, ART (auto-relaxed), BDF as % of ST\n\n")
-    out.append(common.md_table(["scene", "cap", "ST", *COMPARED, "ST (shadows)", *COMPARED,
+    out.append(f"### Time per frame: ST (s) and {', '.join(others)} as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", *others, "ST (shadows)", *others,
                                 "paper ST RT ET BDF (no shadows / shadows)"], rows))
     rows = _table_rows(results, cfg, lambda st: f"{st['iterations']:.2f}", "iterations_percent", agreement_cell)
-    out.append("\n### Mean iterations per pixel: ST and RT, ET, ART, BDF as % of ST\n\n")
-    out.append(common.md_table(["scene", "cap", "ST", *COMPARED, "ST (shadows)", *COMPARED,
-                                f"agreement with ST ({' '.join(COMPARED)})"], rows))
+    out.append(f"\n### Mean iterations per pixel: ST and {', '.join(others)} as % of ST\n\n")
+    out.append(common.md_table(["scene", "cap", "ST", *others, "ST (shadows)", *others,
+                                f"agreement with ST ({' '.join(others)})"], rows))
     met = {r["label"]: targets_met(r) for r in results["scenes"].values()}
     out.append(f"\nMedian over {cfg['repeats']} warm frames at {cfg['resolution']}² (one orbit view, azimuth 30°, "
                f"elevation 20°), ε = {EPSILON}; mesh scenes use {cfg['grid']}³ grids (BDF: conservatively corrected). "
@@ -232,20 +244,22 @@ def markdown(results: dict, cfg: dict) -> str:
 def plot(results: dict, out) -> None:
     plt = common.pyplot()
     names = list(results["scenes"])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
-    for ax, cap in zip(axes, results["settings"]["caps"]):
+    caps, others = results["settings"]["caps"], compared(results["settings"])
+    width = 0.8 / len(others)
+    fig, axes = plt.subplots(1, len(caps), figsize=(6 * len(caps), 3.8), sharey=True, squeeze=False)
+    for ax, cap in zip(axes[0], caps):
         x = np.arange(len(names))
-        for k, label in enumerate(COMPARED):
+        for k, label in enumerate(others):
             vals = [results["scenes"][n]["table"][f"cap{cap}_noshadows"][label]["time_percent"] for n in names]
-            ax.bar(x + (k - 1.5) * 0.2, vals, 0.19, label=f"ours {label}")
+            ax.bar(x + (k - (len(others) - 1) / 2) * width, vals, 0.95 * width, label=f"ours {label}")
         paper = [PAPER[(n, cap)][0][3] if (n, cap) in PAPER else np.nan for n in names]
         ax.scatter(x + 0.3, paper, marker="_", s=250, color="k", zorder=3, label="paper BDF")
         ax.axhline(100, color="grey", lw=0.8)
         ax.axhline(80, color="tab:red", lw=0.8, ls="--", label="target BDF 80%")
         ax.set_xticks(x, [results["scenes"][n]["label"] for n in names], rotation=15)
         ax.set_title(f"time as % of ST, cap {cap}, no shadows", fontsize=9)
-    axes[0].set_ylabel("% of ST time per frame")
-    axes[0].legend(fontsize=7)
+    axes[0, 0].set_ylabel("% of ST time per frame")
+    axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     common.save_figure(fig, out / "bdf_table.png")
 
@@ -257,6 +271,8 @@ def run(args) -> int:
         raise common.DmfInputError("--res must be >= 8, --repeats >= 1 and --grid >= 8")
     known = {**MESH_SCENES, **(QUICK_MESH_SCENES if args.quick else {})}
     default = ["spheres", "bunny"] if args.quick else list(ANALYTIC) + list(MESH_SCENES)
+    if args.frame_time:
+        default = ["spheres"] if args.quick else list(ANALYTIC)
     specs = common.resolve_scenes(args.scenes, known, default, analytic=ANALYTIC,
                                   builtin_dir=args.models / "builtin")
     results = {"scenes": {}, "settings": cfg,
@@ -283,6 +299,8 @@ def parser():
     p.add_argument("--res", type=int, default=None, help="image width and height (default 256; quick 32)")
     p.add_argument("--repeats", type=int, default=None, help="timed frames per configuration (default 5; quick 3)")
     p.add_argument("--grid", type=int, default=None, help="mesh grid resolution N³ (default 64; quick 24)")
+    p.add_argument("--frame-time", action="store_true",
+                   help="ST and BDF only, cap 1000, no shadows; default scenes the analytic ones")
     return p
 
 

@@ -1,6 +1,8 @@
 """DMF Fig. 7: sphere collision proxies by furthest sphere sampling, and % MAE against # floats.
 
     python -m experiments.physics_proxies [--quick] [--scenes NAMES_OR_PATHS ...] [--out DIR]
+    python -m experiments.physics_proxies --sweep --scenes spot [--ks 8 16 ...] [--epsilons 0.3 1e-3]
+                                          [--separations points centers] [--random-seeds 3]
 
 Scenes: 3D meshes (default bunny = bunny_20k, armadillo = armadillo_20k) and 2D silhouettes (default
 maple and octopus from ../shared/shapes2d); a .png path is a 2D scene, any other path a mesh. For each:
@@ -13,6 +15,13 @@ exact shape. Baselines (`dmf.apps.proxies`): K random learned spheres; eq. 12 on
 (`dmf.apps.proxies.proxy_error`, with the volume IoU). A sphere costs d + 1 floats.
 Outputs: proxies_<scene>.png (the proxies drawn over the shape), mae_vs_floats.png, and for 3D scenes an
 EXR/PNG render of the largest furthest-sphere proxy set (sphere-traced union of spheres).
+
+--sweep (3D scenes; the measurement of benchmarks.proxies_error, which issue 23 folded in here): the candidates
+come from the emcee interior sampler (`dmf.apps.proxies.interior_points`) on the exact Φ for the exact medial
+spheres, and on the learned Φ for the learned ones, which are then shrunk into the exact solid. Eq. 12 runs at
+every --epsilons and --separations, random selection is the median over --random-seeds, and the baselines are
+voxel grids of ⌊(4K)^(1/3)⌋³ cells (about the floats of K spheres), the convex hull and the oriented box, plus
+the learned spheres unshrunk. Rows go to results.json (`sweep` of each scene) and a section of results.md.
 """
 from __future__ import annotations
 
@@ -22,11 +31,14 @@ import time
 
 import jax.numpy as jnp
 import numpy as np
+import trimesh
 from matplotlib.patches import Circle
 
 from dmf.apps import proxies
 from dmf.fields import field_from_functions
 from dmf.geometry import load_geometry
+from dmf.geometry.exact import ExactMesh
+from dmf.geometry.mesh import mesh_from_trimesh
 from dmf.render import default_light
 from dmf.render.camera import camera_rays
 from dmf.render.exr import write_preview_png, write_render_exr
@@ -42,6 +54,7 @@ SHAPES = ("giraffe", "koch", "m", "maple", "octopus", "statue")
 # docs/findings.md F9 (not the paper, which shows a figure only): furthest sphere sampling on the *exact* medial
 # field of a held-out organic shape, % MAE by sphere count (random selection in brackets).
 REFERENCE_EXACT = {16: (2.87, 3.84), 64: (0.97, 1.19), 256: (0.23, 0.21)}
+SWEEP_KS = (8, 16, 32, 64, 128, 256, 512)
 
 
 def settings(quick: bool) -> dict:
@@ -94,7 +107,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  overrides=common.quick_overrides(args), show_progress=not args.quiet)
     params = model.params
-    _, net_field = proxies.network_functions(params)
+    net_sdf, net_field = proxies.network_functions(params)
     lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))
     margin = 0.05 * float(np.max(hi - lo))
     points = interior_points(geometry.signed_distance, cfg["points"], lo - margin, hi + margin, args.seed)
@@ -139,7 +152,110 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     row = {"dim": dim, "methods": methods, "source": str(spec.path), "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "interior_points": int(len(points)),
            "diagonal": diag}
+    if args.sweep and dim == 3:
+        row["sweep"] = sweep(geometry, params, net_sdf, net_field, (q, phi_exact, diag), args, cfg)
+    elif args.sweep:
+        common.say(f"{NAME}: {spec.name}: --sweep measures 3D scenes only; skipped")
     return row, {"sets": sets, "geometry": geometry}
+
+
+def _sphere_rows(candidates, ks, evaluation, inside_sdf, args) -> list:
+    """Per K: eq. 12 at every (separation, ε), and the median over the random seeds of random selection."""
+    q, phi, diag = evaluation
+    rows = []
+    for k in ks:
+        row = {"spheres": int(k), "floats": 4 * int(k), "furthest": {}, "random": {}}
+        for sep in args.separations:
+            row["furthest"][sep] = {}
+            for eps in args.epsilons:
+                s = proxies.select_proxies(*candidates, k, "furthest", inside_sdf=inside_sdf, epsilon=eps,
+                                           separation=sep)
+                row["furthest"][sep][f"{eps:g}"] = proxies.proxy_error(
+                    proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)
+        rand = [proxies.proxy_error(proxies.union_of_spheres_sdf(*proxies.select_proxies(
+            *candidates, k, "random", seed=sd, inside_sdf=inside_sdf), q), phi, diag)
+            for sd in range(args.random_seeds)]
+        row["random"] = {m: float(np.median([r[m] for r in rand])) for m in ("mae_percent", "iou")}
+        rows.append(row)
+    return rows
+
+
+def sweep(geometry, params, net_sdf, net_field, evaluation, args, cfg) -> dict:
+    """benchmarks.proxies_error's table on one mesh: exact and learned medial spheres from emcee samples of
+    their own Φ, every ε and separation, random medians, and the fixed baselines (module docstring)."""
+    q, phi, diag = evaluation
+    ks = args.ks or (cfg["spheres"] if args.quick else list(SWEEP_KS))
+    lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))
+    margin = 0.05 * float(np.max(hi - lo))
+    exact_sdf = geometry.signed_distance
+    out = {"ks": [int(k) for k in ks], "epsilons": args.epsilons, "separations": args.separations,
+           "random_seeds": args.random_seeds, "sampler": "emcee (dmf.apps.proxies.interior_points)"}
+    t0 = time.perf_counter()
+    pts = proxies.interior_points(exact_sdf, cfg["points"], lo - margin, hi + margin, args.seed)
+    exact = (pts,) + tuple(proxies.exact_candidates(geometry.exact, pts))
+    out["exact_candidates_s"] = time.perf_counter() - t0
+    out["exact"] = _sphere_rows(exact, ks, evaluation, None, args)
+    t0 = time.perf_counter()
+    pts = proxies.interior_points(net_sdf, cfg["points"], lo - margin, hi + margin, args.seed)
+    c, r = proxies.learned_candidates(net_field, params, pts.astype(np.float32))
+    out["learned_candidates_s"] = time.perf_counter() - t0
+    # How far the learned spheres reach out of the exact solid before they are shrunk into it.
+    out["learned_inside_violation_before_shrink"] = float(np.max(r + exact_sdf(c)))
+    out["learned"] = _sphere_rows((pts, c, r), ks, evaluation, exact_sdf, args)
+    k = 64 if 64 in ks else ks[0]
+    s = proxies.select_proxies(pts, c, r, k, "furthest", epsilon=args.epsilons[0], separation=args.separations[0])
+    out["learned_unshrunk"] = {"spheres": k, "floats": s.floats,
+                               **proxies.proxy_error(proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag)}
+    voxels = []
+    for n in sorted({int(np.floor((4 * k) ** (1 / 3) + 1e-9)) for k in ks}):
+        grid = proxies.voxel_grid(lambda x: exact_sdf(x) < 0, lo, hi, n)
+        if grid.occupied.any():
+            voxels.append({"cells": n, "floats": grid.floats,
+                           **proxies.proxy_error(proxies.voxel_sdf(grid, q), phi, diag)})
+    out["voxels"] = voxels
+    mesh = geometry.mesh
+    hull = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).convex_hull
+    out["convex_hull"] = {"floats": int(3 * len(hull.vertices)), "faces": int(len(hull.faces)), **proxies.proxy_error(
+        ExactMesh(mesh_from_trimesh(hull)).signed_distance(q)[0], phi, diag)}
+    centre, rot, half = proxies.oriented_box(mesh.vertices)
+    out["oriented_box"] = {"floats": 10,
+                           **proxies.proxy_error(proxies.oriented_box_sdf(centre, rot, half, q), phi, diag)}
+    return out
+
+
+def sweep_markdown(results, cfg) -> str:
+    parts = []
+    for name, r in results["scenes"].items():
+        sw = r.get("sweep")
+        if sw is None:
+            continue
+        combos = [(sep, f"{eps:g}") for sep in sw["separations"] for eps in sw["epsilons"]]
+        head = ["K", "floats"] + [f"{m} M furthest, {sep}, ε = {eps}" for m in ("exact", "learned")
+                                  for sep, eps in combos]
+        head += ["exact M random", "learned M random", "learned furthest IoU"]
+        rows = []
+        for ex, le in zip(sw["exact"], sw["learned"]):
+            cells = [ex["spheres"], ex["floats"]]
+            cells += [f"{row['furthest'][sep][eps]['mae_percent']:.3f}" for row in (ex, le) for sep, eps in combos]
+            sep, eps = combos[0]
+            cells += [f"{ex['random']['mae_percent']:.3f}", f"{le['random']['mae_percent']:.3f}",
+                      f"{le['furthest'][sep][eps]['iou']:.3f}"]
+            rows.append(cells)
+        base = [[f"voxels {v['cells']}³", v["floats"], f"{v['mae_percent']:.3f}", f"{v['iou']:.3f}"]
+                for v in sw["voxels"]]
+        for key in ("convex_hull", "oriented_box"):
+            v = sw[key]
+            base.append([key.replace("_", " "), v["floats"], f"{v['mae_percent']:.3f}", f"{v['iou']:.3f}"])
+        u = sw["learned_unshrunk"]
+        base.append([f"learned M furthest unshrunk, K = {u['spheres']}", u["floats"], f"{u['mae_percent']:.3f}",
+                     f"{u['iou']:.3f}"])
+        parts.append(f"\n### Sweep: {name} (% MAE)\n\n" + common.md_table(head, rows) + "\n"
+                     + common.md_table(["baseline", "# floats", "% MAE", "IoU"], base)
+                     + f"\nCandidates: {cfg['points']} emcee samples of each field's own Φ (learned spheres shrunk "
+                       "into the exact solid; before that they reach "
+                       f"{sw['learned_inside_violation_before_shrink']:.4f} out of it); random = median over "
+                       f"{sw['random_seeds']} seeds.\n")
+    return "".join(parts)
 
 
 def draw_proxies(spec, row, extra, cfg, out) -> None:
@@ -251,6 +367,8 @@ def markdown(results, cfg) -> str:
 def run(args) -> int:
     t0 = time.perf_counter()
     cfg = settings(args.quick)
+    if args.sweep and (args.random_seeds < 1 or any(k < 1 for k in args.ks or [1])):
+        raise common.DmfInputError("--sweep needs --random-seeds >= 1 and every --ks >= 1")
     specs = resolve(args)
     results = {"scenes": {}, "settings": cfg, "reference_exact_field": {str(k): {"furthest": v[0], "random": v[1]}
                                                                        for k, v in REFERENCE_EXACT.items()}}
@@ -265,7 +383,8 @@ def run(args) -> int:
         if best:
             common.say(f"{NAME}: {spec.name}: " + ", ".join(f"K={m['spheres']} {m['mae_percent']:.2f}%" for m in best))
     plot_mae(results, args.out)
-    common.write_results(args.out, NAME, args, results, markdown(results, cfg), time.perf_counter() - t0)
+    common.write_results(args.out, NAME, args, results, markdown(results, cfg) + sweep_markdown(results, cfg),
+                         time.perf_counter() - t0)
     common.say(f"{NAME}: wrote {args.out}/results.json, results.md and the figures")
     return 0
 
@@ -273,6 +392,15 @@ def run(args) -> int:
 def parser():
     p = common.experiment_parser(NAME, __doc__)
     p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    g = p.add_argument_group("--sweep", "the error sweep of each 3D scene (module docstring)")
+    g.add_argument("--sweep", action="store_true", help="also run the sweep")
+    g.add_argument("--ks", type=int, nargs="+", default=None,
+                   help=f"sphere counts (default {' '.join(map(str, SWEEP_KS))}; quick: the quick sphere counts)")
+    g.add_argument("--epsilons", type=float, nargs="+", default=[proxies.SEPARATION_EPSILON, 1e-3],
+                   help="ε of eq. 12 (default 0.3 1e-3)")
+    g.add_argument("--separations", nargs="+", choices=proxies.SEPARATIONS, default=[proxies.SEPARATION],
+                   help="what eq. 12's x_n are: the sample points or the sphere centres (default points)")
+    g.add_argument("--random-seeds", type=int, default=3, help="random selections per K (the median is reported)")
     return p
 
 

@@ -16,6 +16,7 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(
     os.path.abspath(__file__))), ".pytest_cache", "jax-compilation-cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
+import fcntl  # noqa: E402
 import pathlib  # noqa: E402
 
 import jax  # noqa: E402
@@ -26,6 +27,8 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 from dmf.geometry import shared_dir  # noqa: E402  (after the strict modes: dmf's import-time arrays obey them too)
+from dmf.cli import main as dmf_main  # noqa: E402
+from training_testing import icosphere_ply  # noqa: E402
 
 # CI must not be flaky: there hypothesis draws the same examples every run (locally it keeps exploring).
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
@@ -47,3 +50,25 @@ def shared_mesh(name: str) -> pathlib.Path:
 @pytest.fixture
 def key():
     return jax.random.PRNGKey(0)
+
+
+TINY_MODEL_ARGS = ["--preset", "quick", "--steps", "30", "--lbfgs-steps", "0", "--no-ao-calibration", "--quiet"]
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """(model directory, mesh) of one tiny trained model shared by the whole run: the commands' checks need a
+    real model directory with a surface, not a good one, so it is trained once (30 SGD steps on an icosphere: the
+    fewest that leave a zero set and a solid for `dmf mesh` and `dmf proxies`; no MFAO
+    calibration). Under xdist the workers share it through a lock file in the run's common temp folder, so
+    it is trained once per run, not once per worker. Tests copy it before changing anything in it."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "dmf-tiny-model"
+    root.mkdir(exist_ok=True)
+    mesh, model = root / "sphere.ply", root / "m"
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the first worker trains; the other waits, then finds the model
+        if not (model / "params.npz").exists():
+            icosphere_ply(root)
+            assert dmf_main(["train", str(mesh), "--out", str(model), *TINY_MODEL_ARGS]) == 0
+    return model, mesh

@@ -89,6 +89,7 @@ def _trace_mfao(model, tmp_path) -> dict:
     return load_npz(tmp_path / "t.npz")
 
 
+@pytest.mark.slow
 def test_train_writes_calibrated_constants_and_trace_mfao_varies(torus_mesh, torus_stands_in, tmp_path, capsys):
     model = tmp_path / "model"
     assert main(["train", str(torus_mesh), "--out", str(model), *TRAIN]) == 0

@@ -27,6 +27,7 @@ def _log_error(b, target, s=0.1):
     return float(np.median(np.abs(np.log(np.maximum(b, 0) + s) - np.log(target + s))))
 
 
+@pytest.mark.slow
 def test_train_with_bdf_learns_the_backface_distance_beyond_phi(torus_with_bdf):
     params, config = model_io.load_model(torus_with_bdf)
     assert config["network"]["backface_head"] and config["train"]["weights"]["backface"] == 10.0
@@ -44,6 +45,7 @@ def test_train_with_bdf_learns_the_backface_distance_beyond_phi(torus_with_bdf):
     assert _log_error(b[far], b_exact[far]) < 0.6 * _log_error(phi[far], b_exact[far])
 
 
+@pytest.mark.slow
 def test_backface_tracing_on_the_trained_network_stops_on_its_zero_set(torus_with_bdf, tmp_path):
     exr = tmp_path / "b.exr"
     assert main(["render", "--model", str(torus_with_bdf), "--tracer", "backface", "--res", "24", "--out",

@@ -19,10 +19,11 @@ import trimesh
 
 from dmf import atomic
 from dmf.cli import main as cli_main
-from dmf.cli.commands.train import LOCK, Terminated, default_out, out_lock, sigterm_raises
+from dmf.model.training.run_dir import LOCK, Terminated, default_out, out_lock, sigterm_raises
 from dmf.errors import DmfInputError
 from dmf.geometry import shape2d
 from dmf.model import model_io, network, training
+from dmf.model.training import run_dir
 
 
 def test_cli_user_errors(tmp_path, capsys):
@@ -37,6 +38,7 @@ def test_cli_user_errors(tmp_path, capsys):
     assert cli_main(["train", str(bad), "--out", str(tmp_path / "o2")]) == 2
 
 
+@pytest.mark.slow
 def test_train_2d_silhouette(tmp_path):
     png = tmp_path / "disk.png"
     shape2d.write_disk_png(png, size=96, radius_fraction=0.3)
@@ -64,7 +66,8 @@ def test_importing_training_prints_no_jaxopt_warning():
 
 # ---- one run per model directory (issue 12): resume the same run only, refuse another, --overwrite ----
 
-TINY = ["--preset", "quick", "--steps", "4", "--lbfgs-steps", "0", "--checkpoint-every", "2", "--seed", "1", "--quiet"]
+TINY = ["--preset", "quick", "--steps", "4", "--lbfgs-steps", "0", "--checkpoint-every", "2", "--seed", "1", "--quiet",
+        "--no-ao-calibration"]  # the MFAO calibration has its own tests (test_ao_defaults)
 
 
 def _files(directory):
@@ -197,7 +200,7 @@ def test_overwrite_trains_the_new_run(meshes, model_dir, monkeypatch):
                      model_io.is_model_directory(directory)))
         discard(directory)
 
-    monkeypatch.setattr(training, "discard_model", recording_discard)
+    monkeypatch.setattr(run_dir, "discard_model", recording_discard)
     assert cli_main(["train", str(meshes[1]), "--out", str(model_dir), *TINY, "--overwrite"]) == 0
     (first_step, first_run), had_model = seen[0]
     assert first_step == 2 and first_run["source"]["sha256"] == training.file_sha256(meshes[1]) and had_model

@@ -16,6 +16,7 @@ from dmf.cli import main as cli_main
 from dmf.cli.commands import demo
 from dmf.geometry import load_geometry
 from dmf.model import network, training
+from dmf.model.training import run_dir
 
 FILES = ("slice.exr", "slice.png", "torus.ply", "model/params.npz", "model/config.json", "render_sphere.exr",
          "render_medial.exr", "render_sphere.png", "render_medial.png", "demo.png", "summary.json")
@@ -40,6 +41,7 @@ def small_quick(monkeypatch):
                                    volume_batch=64, medial_batch=32) if name == "quick" else cfg
 
     monkeypatch.setattr(training, "preset", smaller)
+    monkeypatch.setattr(run_dir, "preset", smaller)  # where the demo's training (dmf train's) reads it
     monkeypatch.setattr(demo, "EVAL_POINTS", 300)
 
 

@@ -68,6 +68,7 @@ def test_physics_proxies_scenes_fall_back_to_builtins(tmp_path, capsys, monkeypa
 
 # ---- quick modes ----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_tracing_iterations_quick(tmp_path, models):
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "ti"
@@ -99,6 +100,7 @@ def test_tracing_iterations_quick(tmp_path, models):
     assert again.cached and str(again.directory) == row["model"]
 
 
+@pytest.mark.slow
 def test_bdf_table_quick_spheres(tmp_path, models):
     out = tmp_path / "bdf"
     assert _run(bdf_table, ["--quick", "--scenes", "spheres", "--out", str(out), "--models", str(models)]) == 0
@@ -116,6 +118,7 @@ def test_bdf_table_quick_spheres(tmp_path, models):
                                       f"--models {models}")
 
 
+@pytest.mark.slow
 def test_physics_proxies_quick(tmp_path, models):
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "pp"
@@ -131,6 +134,7 @@ def test_physics_proxies_quick(tmp_path, models):
     assert (out / "mae_vs_floats.png").is_file() and (out / "proxies_bunny.png").is_file()
 
 
+@pytest.mark.slow
 def test_mfao_quick(tmp_path, models):
     shared_mesh("bunny_2k.ply")
     out = tmp_path / "ao"
@@ -143,6 +147,7 @@ def test_mfao_quick(tmp_path, models):
     assert (out / "view_consistency.png").is_file() and (out / "mfao_bunny.png").is_file()
 
 
+@pytest.mark.slow
 def test_medial_2d_quick(tmp_path, models):
     out = tmp_path / "m2d"
     argv = ["--quick", "--quiet", "--out", str(out), "--models", str(models)]

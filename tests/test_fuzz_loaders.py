@@ -31,7 +31,7 @@ from dmf.model.training import save_trained_model
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGALRM"), reason="the hang guard needs POSIX SIGALRM")
 
-EXAMPLES = int(os.environ.get("DMF_FUZZ_EXAMPLES", "100"))  # raise it locally to fuzz longer
+EXAMPLES = int(os.environ.get("DMF_FUZZ_EXAMPLES", "100"))  # `make test` runs 25, CI 100; raise it locally to fuzz longer
 DEADLINE_MS = 2000
 HANG_SECONDS = 10  # well past the deadline: only a case that would never finish reaches it
 FUZZ = settings(max_examples=EXAMPLES, deadline=DEADLINE_MS,

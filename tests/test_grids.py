@@ -173,54 +173,15 @@ def test_with_bdf_gives_only_the_arrays_the_field_reads(posed_grids):
         field_from_grid("medial")
 
 
-def _small_torus():
+def test_a_grid_with_no_outside_cells_keeps_the_discrete_sdf():
+    """At 8³ around a small icosphere every cell is in the surface band (τ = 3 cell radii), so the correction
+    has nothing to lower; it used to fail reshaping zero cells' sub-cell bounds."""
     import trimesh
 
     from dmf.geometry.exact import ExactMesh
     from dmf.geometry.mesh import Mesh
 
-    tm = trimesh.creation.torus(major_radius=1.0, minor_radius=0.4, major_sections=24, minor_sections=12)
-    return ExactMesh(Mesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces)))
-
-
-def test_pipelined_mesh_grids_equal_the_single_process_grids(monkeypatch):
-    """The worker process (corner SDF, cell classes, part of the search, slab by slab) changes nothing."""
-    import multiprocessing
-
-    em = _small_torus()
-    monkeypatch.setattr(grids, "SLAB", 4)  # 5 slabs of a 21³ grid: slab 0 here, the others classified there
-    one, info_one = grids.mesh_grids(em, 21, raw_bdf=True, parallel=False)
-    two, info_two = grids.mesh_grids(em, 21, raw_bdf=True, parallel=True)
-    assert info_two.get("parallel") and not info_one.get("parallel")
-    for name in ("sdf", "lo", "hi", "bdf", "bdf_raw", "bdf_raw_band", "bdf_sdf"):
-        np.testing.assert_array_equal(np.asarray(getattr(one, name)), np.asarray(getattr(two, name)), err_msg=name)
-    for key in ("outside_cells", "lowered_cells", "sign_fixups"):
-        assert info_one[key] == info_two[key], key
-    assert multiprocessing.active_children() == []
-
-
-def test_pipelined_mesh_grids_stop_their_worker_on_error(monkeypatch):
-    import multiprocessing
-
-    def fail(*args, **kwargs):
-        raise RuntimeError("injected")
-
-    monkeypatch.setattr(grids, "_sub_cell_bounds", fail)  # in this process only: the worker imports its own
-    with pytest.raises(RuntimeError, match="injected"):
-        grids.mesh_grids(_small_torus(), 21, parallel=True)
-    assert multiprocessing.active_children() == []
-
-
-def test_mesh_grids_fall_back_to_one_process_when_the_worker_breaks(monkeypatch):
-    import concurrent.futures
-
-    def broken(*args, **kwargs):
-        raise concurrent.futures.BrokenExecutor("injected")
-
-    em = _small_torus()
-    one, _ = grids.mesh_grids(em, 12, parallel=False)
-    monkeypatch.setattr(grids, "_pipelined_classes_and_bounds", broken)
-    with pytest.warns(RuntimeWarning, match="one process"):
-        fallback, info = grids.mesh_grids(em, 12, parallel=True)
-    assert not info.get("parallel")
-    np.testing.assert_array_equal(np.asarray(one.bdf_sdf), np.asarray(fallback.bdf_sdf))
+    ico = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    grid, info = grids.mesh_grids(ExactMesh(Mesh(np.asarray(ico.vertices), np.asarray(ico.faces))), 8)
+    assert info["outside_cells"] == 0
+    np.testing.assert_array_equal(np.asarray(grid.bdf), np.asarray(grid.sdf))

@@ -2,8 +2,9 @@
 (`dmf: error: ...` naming the file or argument), exit code 2, and no output or temporary file.
 
 Rows are (class, command); a class is a way of breaking one kind of input (a model directory, a mesh, a points
-or rays file), a command is every CLI entry point that reads that kind. The model is trained once per module
-(5 steps: only the checks are under test); each case breaks a copy of it.
+or rays file), a command is every CLI entry point that reads that kind. The model is trained once per run
+(conftest.tiny_model: only the checks are under test); each case breaks a copy of it. The fast tier runs each
+class and each command once (tiers.diagonal_cases), the slow tier the whole table.
 """
 import json
 import pathlib
@@ -11,7 +12,7 @@ import shutil
 
 import numpy as np
 import pytest
-from training_testing import icosphere_ply
+from tiers import diagonal_cases
 
 from dmf import atomic, inputs
 from dmf.cli import main
@@ -19,14 +20,9 @@ from dmf.model import model_io
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory):
-    """(model directory, mesh) of a tiny trained model, shared by the module and never modified."""
-    root = tmp_path_factory.mktemp("good")
-    mesh = icosphere_ply(root)
-    model = root / "m"
-    assert main(["train", str(mesh), "--out", str(model), "--preset", "quick", "--steps", "5", "--lbfgs-steps", "0",
-                 "--quiet"]) == 0
-    return model, mesh
+def good(tiny_model):
+    """(model directory, mesh) of the run's tiny trained model; tests copy it before breaking anything."""
+    return tiny_model
 
 
 def _params(model):
@@ -143,8 +139,7 @@ def _refused(capsys, argv, roots, phrase):
     return lines[0]
 
 
-@pytest.mark.parametrize("command", list(MODEL_COMMANDS))
-@pytest.mark.parametrize("case", list(MODEL_CLASSES))
+@pytest.mark.parametrize("case,command", diagonal_cases(MODEL_CLASSES, MODEL_COMMANDS))
 def test_a_broken_model_is_refused_by_every_command(case, command, good, tmp_path, capsys):
     model, mesh = good
     copy = tmp_path / "model"
@@ -192,8 +187,7 @@ MESH_COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("command", list(MESH_COMMANDS))
-@pytest.mark.parametrize("case", list(MESH_CLASSES))
+@pytest.mark.parametrize("case,command", diagonal_cases(MESH_CLASSES, MESH_COMMANDS))
 def test_a_bad_mesh_is_refused_by_every_command(case, command, good, tmp_path, capsys):
     model, _ = good
     work = _work(tmp_path)
@@ -235,8 +229,7 @@ ARRAY_COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("command", list(ARRAY_COMMANDS))
-@pytest.mark.parametrize("case", list(ARRAY_CLASSES))
+@pytest.mark.parametrize("case,command", diagonal_cases(ARRAY_CLASSES, ARRAY_COMMANDS))
 def test_a_bad_points_or_rays_file_is_refused(case, command, good, tmp_path, capsys):
     model, _ = good
     work = _work(tmp_path)

@@ -7,25 +7,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks.medial_backface_steps import rays_toward_scene
 from dmf.errors import DmfInputError
 from dmf.fields import field_from_functions, field_from_scene
 from dmf.geometry import scenes
 from dmf.render.tracers import Tracer, trace
+from dmf.render.views import rays_toward_bounds
 
 # Every scene with exact Φ, M and b (docs/derivations.md D3, D7), and the most its combined tracer's mean
-# iterations may be against the medial tracer's on these rays (`python -m benchmarks.medial_backface_steps`,
-# two ray sets: 1.006 sphere, 1.022 capsule, 0.93 torus, 0.73 spheres). On a convex part a b step lands inside where the medial step would have
+# iterations may be against the medial tracer's on these rays (`python -m benchmarks.tracer_steps --scenes
+# sphere capsule torus spheres --cap 400`, two ray sets: 1.006 sphere, 1.022 capsule, 0.93 torus, 0.73
+# spheres). On a convex part a b step lands inside where the medial step would have
 # landed just short of the surface, and one step back costs what it saved; where the ray passes concave
 # parts and gaps (the torus's hole, the lattice) b reaches past the exterior medial spheres.
 EXACT = {"sphere": 1.03, "capsule": 1.05, "torus": 0.95, "spheres": 0.8}
 
 
 def _rays(scene, n=3000, seed=0):
-    return rays_toward_scene(scene, n, seed)
+    return rays_toward_bounds(scene.bounds, n, seed)
 
 
-@pytest.mark.parametrize("name", EXACT)
+# The fast tier keeps the concave torus (the case where the combined step differs most); the slow tier all four.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "torus" else pytest.mark.slow) for n in EXACT])
 def test_every_sphere_tracing_hit_is_found_and_concave_scenes_take_fewer_steps(name):
     scene = scenes.get_scene(name)
     field = field_from_scene(scene)
@@ -74,6 +76,7 @@ def test_a_b_below_the_medial_step_gives_the_medial_tracer(weak):
     np.testing.assert_allclose(np.asarray(both.t), np.asarray(med.t), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_rays_that_start_inside_are_traced_as_by_the_medial_tracer():
     # Inside a scene b = Φ: for the complement's march it bounds nothing, so the combined tracer is medial's.
     for name in ("torus", "spheres"):

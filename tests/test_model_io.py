@@ -47,3 +47,25 @@ def test_not_a_model_directory(tmp_path):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(DmfInputError, match="cannot read the model"):
         model_io.load_model(tmp_path)
+
+
+def test_a_model_saved_with_the_removed_grid_keys_loads_as_before(tmp_path, key):
+    """config.json files written while the feature-grid encoding existed (removed in issue 23) hold its keys;
+    without a grid (grid_levels 0) the model loads exactly as before, with a grid it is refused in one line."""
+    net = training.preset("quick").network
+    params = network.init(key, net)
+    old = {**net.as_dict(), "grid_levels": 0, "grid_base": 16, "grid_features": 4, "grid_extent": 0.75}
+    model_io.save_model(tmp_path / "old", params, {"network": old, "preset": "quick"})
+    loaded, cfg = model_io.load_model(tmp_path / "old")
+    assert cfg["network"] == old
+    x = jnp.full((2, 3), 0.1, jnp.float32)
+    np.testing.assert_array_equal(np.asarray(network.apply(loaded, x).sdf), np.asarray(network.apply(params, x).sdf))
+    gridded = {k: np.asarray(v) for k, v in model_io.flatten_params(params).items()}
+    gridded["grid/level_0"] = np.zeros((17, 17, 17, 4), np.float32)
+    gridded["constants/grid_extent"] = np.float32(0.75)
+    model_io.save_model(tmp_path / "grid", model_io.unflatten_params(gridded), {"network": {**old, "grid_levels": 1}})
+    with pytest.raises(DmfInputError, match="config.json: network config: grid_levels is 1.*removed in issue 23"):
+        model_io.load_model(tmp_path / "grid")
+    model_io.save_model(tmp_path / "grid_no_config", model_io.unflatten_params(gridded), {})
+    with pytest.raises(DmfInputError, match="params.npz: the params hold feature grids"):
+        model_io.load_model(tmp_path / "grid_no_config")

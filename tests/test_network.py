@@ -44,6 +44,34 @@ def test_config_from_dict_rejects_unknown_keys():
         NetworkConfig.from_dict({**SMALL.as_dict(), "widht": 8, "depht": 2})
 
 
+# What config.json held for every model while the feature-grid encoding existed (removed in issue 23).
+NO_GRID_KEYS = {"grid_levels": 0, "grid_base": 16, "grid_features": 4, "grid_extent": 0.75}
+
+
+def test_config_from_dict_drops_the_removed_grid_keys_and_refuses_a_grid():
+    assert NetworkConfig.from_dict({**SMALL.as_dict(), **NO_GRID_KEYS}) == SMALL
+    assert NetworkConfig.from_dict({"grid_levels": 0}) == NetworkConfig()
+    for levels in (2, True, 1.0):
+        with pytest.raises(DmfInputError, match="grid_levels is .*feature-grid encoding was removed"):
+            NetworkConfig.from_dict({**SMALL.as_dict(), **NO_GRID_KEYS, "grid_levels": levels})
+    params = network.init(jax.random.PRNGKey(0), SMALL)
+    with pytest.raises(DmfInputError, match="feature grids"):
+        network.config_from_params({**params, "grid": {"level_0": jnp.zeros((5, 5, 5, 2))}})
+
+
+def test_the_activation_is_softplus_to_float32_rounding():
+    """softplus_shared_exp (one exp per unit, a custom jvp) against jax.nn.softplus(βz)/β: value, first and
+    second derivative (the losses differentiate ∇Φ again)."""
+    z = jnp.linspace(-0.3, 0.3, 2001)
+    beta = jnp.float32(100.0)
+    act = lambda t: network.softplus_shared_exp(t, beta)  # noqa: E731
+    ref = lambda t: jax.nn.softplus(beta * t) / beta  # noqa: E731
+    np.testing.assert_allclose(act(z), ref(z), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(jax.vmap(jax.grad(act))(z), jax.vmap(jax.grad(ref))(z), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(jax.vmap(jax.grad(jax.grad(act)))(z), jax.vmap(jax.grad(jax.grad(ref)))(z),
+                               rtol=1e-4, atol=1e-3)
+
+
 def test_signed_medial_takes_each_head_on_its_side():
     out = network.NetworkOutput(sdf=jnp.array([-0.1, 0.0, 0.2]), grad=jnp.zeros((3, 3)),
                                 medial_inner=jnp.array([1.0, 2.0, 3.0]), medial_outer=jnp.array([4.0, 5.0, 6.0]))

@@ -58,15 +58,10 @@ def read_only(folder: pathlib.Path):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """(model directory, mesh) of a tiny model, trained once for the module: only the commands' checks are
-    under test, not the model's quality."""
-    root = tmp_path_factory.mktemp("model")
-    mesh = icosphere_ply(root)
-    model = root / "m"
-    assert main(["train", str(mesh), "--out", str(model), "--preset", "quick", "--steps", "5", "--lbfgs-steps", "0",
-                 "--quiet"]) == 0
-    return model, mesh
+def trained(tiny_model):
+    """(model directory, mesh) of the run's tiny model (conftest): only the commands' checks are under test;
+    the tests copy it before changing anything."""
+    return tiny_model
 
 
 @pytest.fixture
@@ -397,6 +392,7 @@ def test_full_disk_keeps_the_previous_checkpoint_and_model(tmp_path):
                                       np.asarray(params["backbone"]["layer_0"]["w"]))
 
 
+@pytest.mark.slow
 def test_full_disk_during_training_is_one_line_and_keeps_the_checkpoint(tmp_path, capsys):
     """Room for one checkpoint but not for its successor (the temp file and the old one exist together): the
     run stops at its second checkpoint with one line, the first stays intact, and with room again the same

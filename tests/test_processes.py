@@ -63,6 +63,7 @@ def test_owned_shapes_are_dealt_in_turn():
     assert distributed.owned(1, distributed.ONE_PROCESS) == [0]
 
 
+@pytest.mark.slow
 def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     out = tmp_path / "group"
     procs = _launch(_train_args(out), _free_port())
@@ -110,6 +111,7 @@ def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     assert float(np.max(np.abs(network.sdf(torus, x) - network.sdf(capsule, x)))) > 0.01
 
 
+@pytest.mark.slow
 def test_two_processes_render_one_image(tmp_path):
     base = ["render", "--scene", "torus", "--tracer", "medial", "--res", "40", "32", "--shadows"]
     codes, errs = _finish(_launch(base + ["--out", tmp_path / "two.exr"], _free_port()))
@@ -124,6 +126,7 @@ def test_two_processes_render_one_image(tmp_path):
     np.testing.assert_allclose(pa[np.isfinite(pa)], pb[np.isfinite(pb)], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_processes_given_different_arguments_stop_with_one_line(tmp_path):
     port = _free_port()
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
@@ -140,16 +143,23 @@ def test_processes_given_different_arguments_stop_with_one_line(tmp_path):
 
 
 def test_distributed_flags_are_checked_before_anything_starts():
+    from dmf.cli import distributed_options
+
     class Args:
         coordinator, num_processes, process_id = "host:12", 2, None
     with pytest.raises(DmfInputError, match="go together"):
-        distributed.check_arguments(Args())
+        distributed_options.check_arguments(Args())
     Args.process_id = 2
     with pytest.raises(DmfInputError, match="process-id"):
-        distributed.check_arguments(Args())
+        distributed_options.check_arguments(Args())
     Args.process_id, Args.coordinator = 0, "host"
     with pytest.raises(DmfInputError, match="HOST:PORT"):
-        distributed.check_arguments(Args())
+        distributed_options.check_arguments(Args())
+    # The library's own check, with typed values: the same errors.
+    with pytest.raises(DmfInputError, match="join-timeout"):
+        distributed.check_layout(timeout_s=0.0)
+    with pytest.raises(DmfInputError, match="num-processes"):
+        distributed.check_layout("host:12", 0, 0)
     assert distributed.launcher_size({"SLURM_STEP_NUM_TASKS": "4"}) == (4, "srun")
     assert distributed.launcher_size({"SLURM_NTASKS": "4"}) == (1, None)  # an salloc shell: one process
     assert distributed.launcher_size({"OMPI_COMM_WORLD_SIZE": "1"}) == (1, None)

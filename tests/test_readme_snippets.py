@@ -42,7 +42,10 @@ def workdir(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("line,code", python_blocks(), ids=lambda v: f"README.md:{v}" if isinstance(v, int) else "")
+# Snippets that split work over several devices are the slow tier's (they compile the sharded program).
+@pytest.mark.parametrize("line,code", [
+    pytest.param(line, code, id=f"README.md:{line}", marks=pytest.mark.slow if "set_mesh" in code else ())
+    for line, code in python_blocks()])
 def test_readme_snippet_runs(line, code, workdir, tmp_path):
     script = tmp_path / f"readme_line_{line}.py"
     script.write_text(code, encoding="utf-8")

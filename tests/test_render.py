@@ -191,6 +191,7 @@ def test_render_gradient_with_respect_to_the_camera():
     assert float(jax.jit(jax.grad(centre_depth))(2.0)) == pytest.approx(1.0, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_hard_shadows_of_a_sphere_on_a_plane():
     def sdf(x):
         ball = jnp.linalg.norm(x - jnp.broadcast_to(jnp.array([0.0, 0.5, 0.0]), x.shape), axis=-1) - 0.3
@@ -209,13 +210,19 @@ def test_hard_shadows_of_a_sphere_on_a_plane():
     shading = np.asarray(im.shading)
     np.testing.assert_allclose(shading[clear & (r < 0.3)], 0.2, atol=1e-5)  # ambient only
     assert (np.asarray(im.shadow_iterations)[clear] > 0).all()
-    for lanes in (4096, 0):  # shadow rays skip the final step now (trace_hits); the same shadows as before
+    # Shadow rays skip the final step (trace_hits): their hits and iterations are those of one plain while loop per
+    # shadow ray from the same start, through the lane pool and the vmapped loops alike.
+    from dmf.render.tracers import march
+
+    for lanes in (4096, 0):
         tr = Tracer("sphere", t_max=8.0, max_iterations=300, lanes=lanes)
-        fast = render(field, None, cam, tr, light=light, shadows=True)
-        slow = render(field, None, cam, tr.replace(fast=False), light=light, shadows=True)
-        for k in ("hit", "iterations", "shadow", "shadow_iterations"):
-            np.testing.assert_array_equal(np.asarray(getattr(fast, k)), np.asarray(getattr(slow, k)))
-        np.testing.assert_allclose(np.asarray(fast.shading), np.asarray(slow.shading), atol=1e-5)
+        got = render(field, None, cam, tr, light=light, shadows=True)
+        np.testing.assert_array_equal(np.asarray(got.hit), np.asarray(im.hit))
+        start = (got.position + got.normal * 8.0 * tr.epsilon).reshape(-1, 3)
+        _, s_hit, s_it = jax.vmap(lambda o: march(field, None, o, light, tr))(start)
+        hit = np.asarray(got.hit).reshape(-1)
+        np.testing.assert_array_equal(np.asarray(got.shadow).reshape(-1), hit & np.asarray(s_hit))
+        np.testing.assert_array_equal(np.asarray(got.shadow_iterations).reshape(-1), np.where(hit, np.asarray(s_it), 0))
 
 
 # ---- the dmf render command ----------------------------------------------------------------------------
@@ -257,17 +264,29 @@ def test_render_command_errors_exit_2_and_write_nothing(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_render_gradient_of_the_fast_path_equals_the_previous_path(tiny_params):
-    """The hits-only final step (issue 13 item 6) gives the previous path's values and parameter gradients."""
+@pytest.mark.slow
+def test_render_gradient_of_the_fast_path_equals_the_reference(tiny_params):
+    """The hits-only final step (issue 13 item 6) gives the values and parameter gradients of a Newton step and
+    normal on every ray (tracing_testing.reference_trace), shaded the same way."""
+    from dmf.render.renderer import default_light, shade
+    from tracing_testing import reference_trace
+
     field = _tiny_network_field()
     cam = orbit(20.0, 10.0, 1.8, width=10)
+    tr = Tracer("sphere", epsilon=1e-6, max_iterations=200)
+    light = default_light(cam)
 
-    def scalar(params, fast):
-        im = render(field, params, cam, Tracer("sphere", epsilon=1e-6, max_iterations=200, fast=fast), chunk_size=64)
+    def fast(params):
+        im = render(field, params, cam, tr, chunk_size=64)
         return jnp.sum(jnp.where(im.hit, im.depth, 0.0)) + jnp.sum(im.shading) + jnp.sum(im.normal[..., 0])
 
-    (v_fast, g_fast), (v_slow, g_slow) = (jax.jit(jax.value_and_grad(scalar), static_argnums=1)(tiny_params, f)
-                                          for f in (True, False))
-    np.testing.assert_allclose(float(v_fast), float(v_slow), rtol=1e-5)
-    for a, b in zip(jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_slow)):
+    def reference(params):
+        o, d = camera_rays(cam)
+        res = reference_trace(field, params, o, d, tr)
+        return (jnp.sum(jnp.where(res.hit, res.t, 0.0)) + jnp.sum(shade(res.normal, res.hit, light))
+                + jnp.sum(res.normal[..., 0]))
+
+    (v_fast, g_fast), (v_ref, g_ref) = (jax.jit(jax.value_and_grad(f))(tiny_params) for f in (fast, reference))
+    np.testing.assert_allclose(float(v_fast), float(v_ref), rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_ref)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)

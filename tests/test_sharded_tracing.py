@@ -21,6 +21,7 @@ def _rays(n=1001, seed=0):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tracer", ["medial"])  # the split is the caller's, the same for every tracer
 def test_rays_over_two_devices_match_one(tracer, tmp_path):
     assert len(jax.devices()) >= 2
@@ -40,6 +41,7 @@ def test_rays_over_two_devices_match_one(tracer, tmp_path):
         np.testing.assert_allclose(one.normal[one.hit], two.normal[one.hit], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_render_command_on_all_devices(tmp_path):
     base = ["render", "--scene", "torus", "--tracer", "medial", "--res", "40", "32"]
     assert main(base + ["--out", str(tmp_path / "one.exr")]) == 0
@@ -54,6 +56,7 @@ def test_render_command_on_all_devices(tmp_path):
     np.testing.assert_allclose(pa[finite], pb[finite], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_a_jitted_render_under_a_mesh_splits_the_rays_over_its_devices():
     from dmf.render import render
     from dmf.render.camera import orbit

@@ -1,4 +1,5 @@
-"""Field sources, the chunked host-side tracing path and its typed outputs, and the CLI's option registry."""
+"""Field sources, the chunked host-side tracing path and its typed outputs (the CLI's copies of their names
+and defaults: tests/test_cli_constants.py)."""
 import subprocess
 import sys
 
@@ -6,13 +7,12 @@ import jax
 import numpy as np
 import pytest
 
-from dmf import source_options
 from dmf.apps.ambient_occlusion import DEFAULT_CONSTANTS, medial_field_ao
 from dmf.apps.sources import MODEL_BOUNDS, FieldSource, framed_orbit, load_field_source, render_metadata, render_source
 from dmf.errors import DmfInputError
 from dmf.render.camera import framing_distance
 from dmf.render import OVERHEAD_LIGHT, Images, RayOutputs, images_from_rays, render, render_rays, trace_in_chunks
-from dmf.render.tracers import TRACERS, Tracer
+from dmf.render.tracers import Tracer
 
 
 def test_a_scene_source_is_a_typed_pytree():
@@ -92,16 +92,6 @@ def test_render_source_gives_depth_in_source_units_and_mfao():
     with pytest.raises(DmfInputError, match="provides no medial"):
         medial_field_ao(load_field_source(scene="gears").field, None, np.zeros((1, 3)), np.zeros((1, 3)),
                         np.ones(1, bool))
-
-
-def test_the_cli_choices_are_the_librarys():
-    from dmf.geometry import scenes
-    from dmf.model import training
-
-    assert tuple(source_options.TRACER_NAMES) == TRACERS and "medial" in source_options.TRACER_NAMES
-    assert tuple(source_options.SCENE_NAMES) == scenes.SCENE_NAMES
-    assert tuple(source_options.PRESET_NAMES) == training.PRESETS
-    assert str(source_options.SCENE_NAMES) == " ".join(scenes.SCENE_NAMES)
 
 
 def test_building_the_parser_imports_no_jax():

@@ -67,3 +67,15 @@ def test_mesh_command_writes_the_zero_set_in_mesh_units(tmp_path):
     assert main(["mesh", str(tmp_path / "m"), "--out", str(tmp_path / "bad.txt")]) == 2
     assert main(["mesh", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad.ply")]) == 2
     assert not list(tmp_path.glob("bad*"))
+
+
+def test_a_level_never_crossed_is_reported_in_the_users_units(tmp_path, capsys):
+    params = network.init(jax.random.PRNGKey(0), training.preset("quick").network)
+    norm = Normalization(center=np.zeros(3), scale=3.0)
+    model_io.save_model(tmp_path / "m", params, {"normalization": norm.as_dict(), "preset": "quick"})
+    assert main(["mesh", str(tmp_path / "m"), "--res", "8", "--level", "100", "--out", str(tmp_path / "s.ply"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    # 100 mesh units are 300 normalised ones: the line gives the user's 100.
+    assert len(err) == 1 and "--level 100 (mesh units)" in err[0] and "300" not in err[0]
+    assert not (tmp_path / "s.ply").exists()

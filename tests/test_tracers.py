@@ -10,115 +10,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from dmf.fields import Field, field_from_functions, field_from_scene
 from dmf.geometry import scenes
 from dmf.render.tracers import TRACERS, Tracer, medial_step, trace
-
-# ---- exact intersections in float64 ------------------------------------------------------------------
-
-
-def _sphere_roots(o, d, c, r):
-    """Smallest t ≥ 0 where the ray meets the sphere (inf if none); |d| = 1."""
-    oc = o - c
-    b = np.sum(oc * d, -1)
-    disc = b * b - (np.sum(oc * oc, -1) - r * r)
-    sq = np.sqrt(np.maximum(disc, 0))
-    t0, t1 = -b - sq, -b + sq
-    t = np.where(t0 >= 0, t0, np.where(t1 >= 0, t1, np.inf))
-    return np.where(disc >= 0, t, np.inf)
-
-
-def exact_sphere(o, d, radius=1.0):
-    return _sphere_roots(o, d, np.zeros(3), radius)
-
-
-def exact_spheres(o, d, radius=0.35, cells=2):
-    ks = np.arange(-cells, cells) + 0.5
-    centres = np.stack(np.meshgrid(ks, ks, ks, indexing="ij"), -1).reshape(-1, 3)
-    return np.min(np.stack([_sphere_roots(o, d, c, radius) for c in centres]), axis=0)
-
-
-def exact_box(o, d, half=0.5):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1 = (-half - o) / d
-        t2 = (half - o) / d
-    tn = np.max(np.minimum(t1, t2), -1)
-    tf = np.min(np.maximum(t1, t2), -1)
-    hit = (tf >= np.maximum(tn, 0))
-    return np.where(hit, np.where(tn >= 0, tn, tf), np.inf)
-
-
-def exact_torus(o, d, R=1.0, r=0.3):
-    """Smallest positive real root of (|p|² + R² − r²)² = 4R²(px² + py²), p = o + t·d (around z)."""
-    out = np.full(len(o), np.inf)
-    for i in range(len(o)):
-        oo, dd = o[i], d[i]
-        a = 1.0
-        b = 2 * oo @ dd
-        c = oo @ oo + R * R - r * r
-        # (t² + b t + c)² − 4R²((ox + t dx)² + (oy + t dy)²)
-        quad = np.polymul([a, b, c], [a, b, c])
-        ex = np.polymul([dd[0], oo[0]], [dd[0], oo[0]]) + np.polymul([dd[1], oo[1]], [dd[1], oo[1]])
-        poly = quad - np.concatenate([[0, 0], 4 * R * R * ex])
-        roots = np.roots(poly)
-        real = roots[np.abs(roots.imag) < 1e-7].real
-        real = real[real >= 0]
-        if len(real):
-            out[i] = real.min()
-    return out
-
-
-def exact_sdf64(name, p):
-    if name == "sphere":
-        return np.linalg.norm(p, axis=-1) - 1.0
-    if name == "box":
-        q = np.abs(p) - 0.5
-        return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
-    if name == "torus":
-        rho = np.hypot(p[..., 0], p[..., 1])
-        return np.hypot(rho - 1.0, p[..., 2]) - 0.3
-    if name == "spheres":
-        c = np.clip(np.floor(p), -2, 1) + 0.5
-        return np.linalg.norm(p - c, axis=-1) - 0.35
-    raise KeyError(name)
-
-
-EXACT = {"sphere": exact_sphere, "box": exact_box, "torus": exact_torus, "spheres": exact_spheres}
-
-
-def random_rays(key, n, bounds, inside_fraction=0.0):
-    """Origins on a sphere around the bounds, aimed at random points in the bounds (plus some inside starts)."""
-    lo, hi = (np.asarray(b, np.float64) for b in bounds)
-    centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
-    k1, k2, k3 = jax.random.split(key, 3)
-    u = np.asarray(jax.random.normal(k1, (n, 3)), np.float64)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = centre + u * radius * 1.3
-    target = lo + (hi - lo) * np.asarray(jax.random.uniform(k2, (n, 3)), np.float64) * 1.2 - (hi - lo) * 0.1
-    n_in = int(n * inside_fraction)
-    if n_in:
-        o[:n_in] = lo + (hi - lo) * np.asarray(jax.random.uniform(k3, (n_in, 3)), np.float64)
-    d = target - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return o, d
-
-
-def unambiguous(name, o, d, t_exact, margin=2e-3, t_max=10.0):
-    """Drop rays that graze the surface (a miss passing within `margin`, or a hit at a shallow angle), for which
-    the hit mask within ε of the silhouette is a matter of float32 rounding, not of the tracer."""
-    ts = np.linspace(0, t_max, 4000)
-    pts = o[:, None, :] + ts[None, :, None] * d[:, None, :]
-    phi = exact_sdf64(name, pts)
-    miss = ~np.isfinite(t_exact)
-    near = phi.min(1) < margin
-    keep = ~(miss & near)
-    eps = 1e-5
-    hit_p = o + np.where(miss, 0, t_exact)[:, None] * d
-    grad = np.stack([(exact_sdf64(name, hit_p + eps * e) - exact_sdf64(name, hit_p - eps * e)) / (2 * eps)
-                     for e in np.eye(3)], -1)
-    cos = np.abs(np.sum(grad * d, -1)) / np.maximum(np.linalg.norm(grad, axis=-1), 1e-12)
-    keep &= miss | (cos > 0.02)
-    # Origins closer to the surface than the hit tolerance are ambiguous too.
-    keep &= np.abs(exact_sdf64(name, o)) > margin
-    return keep
-
+from tracing_testing import EXACT, exact_sdf64, exact_sphere, exact_spheres, random_rays, reference_trace, unambiguous
 
 CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS
          if not (s == "box" and t in ("medial", "medial_backface"))]  # the box has no medial field
@@ -271,8 +163,12 @@ def test_backface_step_back_that_leaves_by_rounding_is_a_hit():
     np.testing.assert_allclose(np.asarray(res.t, np.float64), t_exact, atol=1e-3)
 
 
-@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("auto_relaxed"), Tracer("backface"),
-                                    Tracer("medial"), Tracer("medial", medial_check=1.0)], ids=lambda t: t.kind)
+# The fast tier checks the lane pool on the sphere and medial tracers (the two state machines every other
+# one is a variant of); the slow tier on all of them.
+@pytest.mark.parametrize("tracer", [
+    pytest.param(t, marks=() if t.kind in ("sphere", "medial") and not t.medial_check else pytest.mark.slow, id=t.kind)
+    for t in (Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("auto_relaxed"), Tracer("backface"),
+              Tracer("medial"), Tracer("medial", medial_check=1.0))])
 def test_lane_pool_matches_per_ray_loops(tracer, key):
     """The lane pool (refills from the ray queue, then shrinks 600 → 75 lanes) against one vmapped while loop
     per ray: the same per-ray state machine, so the same hits, depths and iteration counts."""
@@ -548,12 +444,12 @@ def test_network_medial_split_equals_apply(random_tiny_network):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("medial"), Tracer("medial", medial_check=1.0)],
-                         ids=["sphere", "medial", "medial_check"])
-def test_fast_path_equals_previous_path_on_a_random_network(tracer, random_tiny_network):
+@pytest.mark.parametrize("tracer", [pytest.param(Tracer("sphere"), id="sphere"), pytest.param(Tracer("medial"), id="medial"),
+                                    pytest.param(Tracer("medial", medial_check=1.0), id="medial_check", marks=pytest.mark.slow)])
+def test_fast_path_equals_the_reference_on_a_random_network(tracer, random_tiny_network):
     """Rays from random points in a box (about half start inside, so the lane pool evaluates M⁻ on some
     steps and not on others), through the lane pool and the chunked final step (groups of 128 rays, the
-    last part-filled), against Tracer(fast=False): same hits and iterations, depths within 1e-5."""
+    last part-filled), against `reference_trace`: same hits and iterations, depths within 1e-5."""
     from dmf.fields import field_from_network
     from dmf.render.tracers import trace_chunked
 
@@ -564,17 +460,18 @@ def test_fast_path_equals_previous_path_on_a_random_network(tracer, random_tiny_
     d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
     tr = tracer.replace(epsilon=1e-4, t_max=4.0, max_iterations=100, lanes=256)
     fast = trace_chunked(field, random_tiny_network, o, d, tr, chunk_size=128)
-    slow = trace_chunked(field, random_tiny_network, o, d, tr.replace(fast=False), chunk_size=128)
-    h = np.asarray(slow.hit)
+    ref = reference_trace(field, random_tiny_network, o, d, tr)
+    h = np.asarray(ref.hit)
     assert 0.2 < h.mean() < 0.98
     inside = np.asarray(field.sdf(random_tiny_network, o)) < 0
     assert 0.1 < inside.mean() < 0.9
-    _assert_same_trace(fast, slow)
+    _assert_same_trace(fast, ref)
     unchunked = trace(field, random_tiny_network, o, d, tr)
-    _assert_same_trace(unchunked, slow)
+    _assert_same_trace(unchunked, ref)
 
 
-def test_fast_medial_path_equals_previous_path_on_camera_rays(tiny_sphere_network):
+@pytest.mark.slow
+def test_fast_medial_path_equals_the_reference_on_camera_rays(tiny_sphere_network):
     """Camera rays all start outside: the lane pool never evaluates the M⁻ head, and nothing changes."""
     from dmf.fields import field_from_network
     from dmf.render.camera import camera_rays, orbit
@@ -584,24 +481,24 @@ def test_fast_medial_path_equals_previous_path_on_camera_rays(tiny_sphere_networ
     o, d = camera_rays(orbit(30.0, 15.0, 1.6, width=32))
     tr = Tracer("medial", epsilon=1e-5, max_iterations=300, lanes=512)
     fast = trace_chunked(field, tiny_sphere_network, o, d, tr)
-    slow = trace_chunked(field, tiny_sphere_network, o, d, tr.replace(fast=False))
-    assert 0.1 < np.asarray(slow.hit).mean() < 0.9
-    _assert_same_trace(fast, slow)
+    ref = reference_trace(field, tiny_sphere_network, o, d, tr)
+    assert 0.1 < np.asarray(ref.hit).mean() < 0.9
+    _assert_same_trace(fast, ref)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", TRACERS)
-def test_fast_path_equals_previous_path_on_a_scene(kind, key):
+def test_fast_path_equals_the_reference_on_a_scene(kind, key):
     from dmf.render.tracers import trace_chunked
 
     scene = scenes.get_scene("torus")
     field = field_from_scene(scene)
     o, d = random_rays(key, 700, scene.bounds, inside_fraction=0.1)
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    ref = reference_trace(field, None, o, d, Tracer(kind, epsilon=1e-5, t_max=10.0, max_iterations=300))
     for lanes in (300, 0):
         tr = Tracer(kind, epsilon=1e-5, t_max=10.0, max_iterations=300, lanes=lanes)
-        fast = trace_chunked(field, None, o, d, tr, chunk_size=256)
-        slow = trace_chunked(field, None, o, d, tr.replace(fast=False), chunk_size=256)
-        _assert_same_trace(fast, slow)
+        _assert_same_trace(trace_chunked(field, None, o, d, tr, chunk_size=256), ref)
 
 
 def test_auto_relaxed_keeps_sphere_tracings_hits_in_fewer_steps(key):

@@ -11,11 +11,12 @@ import pytest
 import trimesh
 
 from dmf.cli import main
-from dmf.cli.commands.train import shape_names, sources_of
+from dmf.cli.commands.train import sources_of
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import model_io, network, training
 from dmf.model.training import shapes, steps
+from dmf.model.training.run_dir import shape_names
 
 SCENES = ("torus", "capsule")
 
@@ -53,6 +54,7 @@ def _bitwise_equal(a, b) -> bool:
                for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("devices", [1, 2])
 def test_a_group_trains_each_shape_as_it_trains_alone(alone, one_device_group, devices):
     config, geometries, pools, results = alone
@@ -88,6 +90,7 @@ def test_an_unknown_batching_is_an_input_error():
         steps.resolve_batching("pmap", shapes.shape_mesh(jax.devices()[:1]))
 
 
+@pytest.mark.slow
 def test_data_parallel_training_of_one_shape_matches_one_device(alone):
     config, geometries, pools, results = alone
     mesh = training.data_parallel_mesh(jax.devices()[:2])
@@ -97,6 +100,7 @@ def test_data_parallel_training_of_one_shape_matches_one_device(alone):
     np.testing.assert_allclose([r["loss"] for r in parallel.log], [r["loss"] for r in results[0].log], rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_a_stopped_group_resumes_bitwise(alone, one_device_group, tmp_path):
     config, geometries, pools, _ = alone
     run = shapes.group_run_record([training.run_record(s, config, 0) for s in SCENES], list(SCENES))
@@ -134,6 +138,7 @@ def test_shape_names_and_the_list_file(tmp_path):
         sources_of(Args())
 
 
+@pytest.mark.slow
 def test_train_command_with_several_meshes(tmp_path, capsys):
     trimesh.creation.icosphere(2, 0.5).export(tmp_path / "ball.ply")
     trimesh.creation.box((0.8, 0.5, 0.4)).export(tmp_path / "box.ply")

@@ -26,7 +26,9 @@ def test_trained_once_then_loaded(tmp_path):
         assert (first.directory / name).is_file(), name
     assert first.config["source_sha256"] == training.file_sha256(source)
     metrics = json.loads((first.directory / training.METRICS).read_text())
-    assert list(metrics) == ["steps", "param_count", "wall_s", "pool_s", "final"] and metrics["final"]["step"] == 5
+    # The metrics of `dmf train` (the cache trains with its library function).
+    assert list(metrics) == ["steps", "steps_done", "param_count", "wall_s", "pool_s", "final"]
+    assert metrics["final"]["step"] == 5 and metrics["steps_done"] == 5
 
     again = training.trained_model(geometry, source, "quick", models, seed=1, overrides=overrides)
     assert again.cached and again.directory == first.directory and again.train_config == first.train_config

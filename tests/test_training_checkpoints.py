@@ -1,6 +1,7 @@
 """dmf.model.training.checkpoints: a checkpoint round trip, a checkpoint that does not fit the solver state,
 run records and what a damaged checkpoint raises."""
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -68,3 +69,17 @@ def test_a_damaged_checkpoint_is_an_input_error(tmp_path, content):
     for read in (training.checkpoint_info, training.checkpoint_phase, lambda p: training.load_checkpoint(p, ())):
         with pytest.raises(DmfInputError, match="not a readable checkpoint"):
             read(path)
+
+
+def test_a_run_recorded_with_the_retired_grid_keys_is_the_same_run():
+    """Runs recorded before issue 23 name the removed feature-grid keys (grid_levels 0 for every real run): such
+    a checkpoint or model directory resumes as before, and a gridded record still differs."""
+    from dmf.model import training
+    from dmf.model.training.checkpoints import run_differences
+
+    wanted = training.run_record("torus", training.preset("quick", 3), 0)
+    old = json.loads(json.dumps(wanted))
+    old["train"]["network"].update(grid_levels=0, grid_base=16, grid_features=4, grid_extent=0.75)
+    assert run_differences(old, wanted) == []
+    old["train"]["network"]["grid_levels"] = 2
+    assert run_differences(old, wanted) and "grid_levels" in run_differences(old, wanted)[0]

@@ -16,7 +16,7 @@ from training_testing import dmf_command, icosphere_ply
 
 from dmf import atomic
 from dmf.cli import main as cli_main
-from dmf.cli.commands.train import LOCK
+from dmf.model.training.run_dir import LOCK
 from dmf.errors import DmfInputError
 from dmf.geometry import load_geometry
 from dmf.model import losses, training
@@ -28,6 +28,7 @@ def sphere_path(tmp_path_factory):
     return icosphere_ply(tmp_path_factory.mktemp("mesh"))
 
 
+@pytest.mark.slow
 def test_kill_and_resume_gives_the_uninterrupted_params(sphere_path, tmp_path):
     common = ["--preset", "quick", "--steps", "200", "--lbfgs-steps", "0", "--checkpoint-every", "20", "--quiet", "--seed", "3"]
     cmd_a, env = dmf_command("train", sphere_path, "--out", tmp_path / "a", *common)
@@ -79,6 +80,7 @@ def _collect(stream, chunks):
         chunks.append(chunk)
 
 
+@pytest.mark.slow
 def test_sigint_and_sigterm_write_a_checkpoint_and_resume_bitwise(sphere_path, tmp_path):
     # One periodic checkpoint, at 60 of 120; the signal goes once the progress bar shows a step past it, so
     # the interrupt's checkpoint is a later one, whatever the machine's load.
@@ -187,6 +189,7 @@ def test_log_round_trip_keeps_the_known_columns(tmp_path):
     assert (tmp_path / "empty.csv").read_text().strip() == "step,loss,seconds"
 
 
+@pytest.mark.slow
 def test_plain_gradient_descent_logs_its_loss_as_the_weighted_sum_of_its_terms():
     # jaxopt.GradientDescent's state keeps no value: its loss rides in the aux (solvers.make_solver), from the
     # evaluation its terms come from. (ArmijoSGD's value and aux come from different evaluations.)

@@ -120,3 +120,20 @@ def test_load_train_config_rejects_unknown_keys_and_a_missing_config(tmp_path, k
     model_io.save_model(tmp_path / "n", params, {"preset": "quick"})
     with pytest.raises(DmfInputError, match="records no train config"):
         training.load_train_config(tmp_path / "n")
+
+
+def test_model_config_reads_config_json_as_its_fields(tmp_path, key):
+    _, config, config_dict = _model(tmp_path, key)
+    model_io.save_model(tmp_path / "m", network.init(key, config.network), config_dict)
+    typed = model_io.load_model_config(tmp_path / "m")
+    assert (typed.dim, typed.kind, typed.preset, typed.seed, typed.scene) == (3, "mesh", "quick", 3, None)
+    assert typed.source == config_dict["source"] and typed.source_sha256 == training.file_sha256(tmp_path / "src.ply")
+    assert typed.network == config.network and training.TrainConfig.from_dict(typed.train) == config
+    assert np.array_equal(typed.normalization.center, np.zeros(3)) and typed.normalization.scale == 1.0
+    assert typed.bounds == ((-0.5, -0.25, -0.125), (0.5, 0.25, 0.125))
+    assert typed.run_record() == training.run_record(tmp_path / "src.ply", config, 3)
+    # What an older dmf wrote: the network alone, so no run record, no frame and the network's dimension.
+    older = model_io.ModelConfig.from_dict({"network": dataclasses.replace(config.network, dim=2).as_dict()})
+    assert (older.dim, older.normalization, older.bounds, older.train, older.run_record()) == (2, None, None, None, None)
+    with pytest.raises(DmfInputError, match="normalization or bounds cannot be read"):
+        model_io.ModelConfig.from_dict({**config_dict, "bounds": {"lo": 1}})

@@ -7,6 +7,8 @@ the MFAO benchmark run on top of the field functions of `dmf.apps.ambient_occlus
 """
 from __future__ import annotations
 
+import pathlib
+import sys
 from typing import Any, NamedTuple
 
 import jax
@@ -14,12 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmf import fields
+from dmf.apps import ambient_occlusion
 from dmf.apps.ambient_occlusion import AOConstants, mfao, mfao_at, reference_ao, ssao
 from dmf.chunking import map_chunked
 from dmf.errors import DmfInputError
+from dmf.geometry import MeshGeometry
 from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import Normalization, load_mesh, normalize_mesh
-from dmf.model.model_io import load_model, load_normalization
+from dmf.model.model_io import ModelConfig, load_model, load_normalization
 from dmf.render.camera import camera_rays
 from dmf.render.tracers import Tracer, trace_chunked
 
@@ -36,7 +40,7 @@ class ModelAndMesh(NamedTuple):
 def load_model_and_mesh(model_dir, mesh_path) -> ModelAndMesh:
     """The network field of MODEL_DIR and MESH normalised by the model's normalisation (the training mesh's)."""
     params, config = load_model(model_dir)
-    if int(config.get("dim", 3)) != 3:
+    if ModelConfig.from_dict(config).dim != 3:
         raise DmfInputError(f"{model_dir}: ambient occlusion needs a 3D model")
     norm = load_normalization(config)
     mesh, _ = normalize_mesh(load_mesh(mesh_path), norm)
@@ -98,4 +102,38 @@ def ao_images(field, params, exact, camera, constants: AOConstants, key, samples
     return out
 
 
-__all__ = ["ModelAndMesh", "load_model_and_mesh", "field_medial_numpy", "ao_images"]
+# `dmf train`'s end-of-training calibration: ~10 s for the quick preset's net on a 1k-face torus on a 2-core CPU
+# at load 6-8 (the fit 4.8 s of it, mostly its JAX compile); `dmf ao calibrate` refits with 4096 x 256.
+TRAINED_POINTS, TRAINED_RAYS = 2048, 128
+
+
+def calibrate_trained_model(out: pathlib.Path, params, geometry, seed: int, points: int = TRAINED_POINTS,
+                            rays: int = TRAINED_RAYS) -> bool:
+    """Fit the MFAO constants of a just-trained network against embree AO on its training mesh and store them
+    as out/ao.json (atomically); whether it did. Run after the model is saved, so that an interrupted
+    calibration leaves a whole model.
+
+    Skipped (the model keeps the default constants) without a mesh: a silhouette has no AO, and an analytic
+    scene has no triangles to ray-trace the reference on. A failure is one warning line, never a failed run:
+    the model is already written and usable. Ctrl-C / SIGTERM still interrupt (they are not Exceptions)."""
+    if not isinstance(geometry, MeshGeometry):
+        return False
+    print(f"dmf train: calibrating MFAO against embree AO at {points} surface points ({rays} rays each) "
+          f"-> {out / ambient_occlusion.AO_FILE}", file=sys.stderr)
+    try:
+        # Looked up on the modules at call time, so that a test can stand in for the network or the fit.
+        medial_at, normal_at = field_medial_numpy(fields.field_from_network(), params)
+        constants, report = ambient_occlusion.calibrate_on_mesh(medial_at, normal_at, geometry.exact, points, rays,
+                                                                seed)
+        report["mesh"] = geometry.path
+        ambient_occlusion.save_constants(out, constants, report)
+    except Exception as e:  # noqa: BLE001 - any failure: the model stands, with the defaults
+        reason = (str(e).strip().splitlines() or [""])[0]  # one line, whatever the exception says
+        print(f"dmf train: warning: MFAO calibration failed ({type(e).__name__}: {reason}); {out} uses the default AO "
+              f"constants ('dmf ao calibrate' retries)", file=sys.stderr)
+        return False
+    return True
+
+
+__all__ = ["ModelAndMesh", "TRAINED_POINTS", "TRAINED_RAYS", "ao_images", "calibrate_trained_model",
+           "field_medial_numpy", "load_model_and_mesh"]

@@ -25,11 +25,17 @@ from dmf.fields import Field, field_from_network, field_from_scene, grids
 from dmf.fields.grids import field_from_grid
 from dmf.geometry import MeshGeometry, scenes
 from dmf.geometry.mesh import Normalization
-from dmf.model.model_io import load_model, model_bounds
+from dmf.model.model_io import ModelConfig, load_model
 from dmf.render import Images, default_light, images_from_rays, iteration_stats, trace_in_chunks
 from dmf.render.camera import Camera, camera_rays, framing_distance, orbit
-from dmf.source_options import DEFAULT_GRID, GRID_RANGE, GRID_SUBDIVISIONS
 
+# A mesh source's N³ grids: N by default and its range (N³ float32 values per grid, sampled at every call).
+DEFAULT_GRID = 64
+GRID_RANGE = (4, 512)
+# The BDF correction of a source's grid uses the plain whole-cell rule (k = 1): the grid is rebuilt on every
+# `dmf render --mesh`, and k³ sub-cells cost k³ times the face search. `dmf.fields.grids` defaults to 2 for the
+# stored grids of the experiments; each value is what its users have always had.
+GRID_SUBDIVISIONS = 1
 # A trained model lives in the normalised frame (largest extent 1), so this box frames any of them: the
 # framing of a model whose config.json records no bounds (an older dmf wrote it).
 MODEL_BOUNDS = ((-0.5,) * 3, (0.5,) * 3)
@@ -79,9 +85,10 @@ def load_field_source(model=None, scene: str | None = None, mesh=None, grid: int
                            {"kind": "scene", "name": s.name})
     if model is not None:
         params, config = load_model(model)
-        norm = config.get("normalization")
-        normalization = Normalization.from_dict(norm) if norm else Normalization.identity()
-        return FieldSource(field_from_network(params), params, normalization, model_bounds(config, MODEL_BOUNDS),
+        recorded = ModelConfig.from_dict(config)
+        normalization = Normalization.identity() if recorded.normalization is None else recorded.normalization
+        return FieldSource(field_from_network(params), params, normalization,
+                           MODEL_BOUNDS if recorded.bounds is None else recorded.bounds,
                            {"kind": "model", "path": str(model)})
     return mesh_grid_source(mesh, DEFAULT_GRID if grid is None else int(grid), need_bdf, raw_bdf, subdivisions,
                             progress)

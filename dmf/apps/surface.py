@@ -19,6 +19,15 @@ from dmf.errors import DmfInputError
 DEFAULT_SLAB = 32  # cells per slab: 33 layers of 512² float32 values are 35 MB
 
 
+class LevelNotCrossed(DmfInputError):
+    """The field is on one side of the level everywhere on the grid. `side` ("below" or "above") and `res`
+    let a caller that took the level in other units say it in those."""
+
+    def __init__(self, side: str, level: float, res: int):
+        super().__init__(f"the field is {side} the level {level:g} everywhere on the {res}^3 grid: no surface")
+        self.side, self.level, self.res = side, level, res
+
+
 def grid_axes(lo, hi, res: int) -> list[np.ndarray]:
     """The res samples of each axis, corners included (float64)."""
     return [np.linspace(float(a), float(b), res) for a, b in zip(lo, hi)]
@@ -30,7 +39,7 @@ def extract_surface(values_at: Callable[[np.ndarray], np.ndarray], lo, hi, res: 
     """(vertices (V, 3) float64 in the field's coordinates, faces (F, 3) int64) of {values_at = level} over
     the res³ grid spanning the box [lo, hi]. Faces are wound so that their normals point towards larger
     values (outwards, for a signed distance). `progress` wraps the iterable of slab starts (a tqdm).
-    Raises DmfInputError when the level is not crossed anywhere on the grid."""
+    Raises LevelNotCrossed (a DmfInputError) when the level is not crossed anywhere on the grid."""
     if res < 2 or slab < 1:
         raise DmfInputError(f"the grid needs res >= 2 and slab >= 1, got {res} and {slab}")
     from skimage import measure
@@ -65,7 +74,7 @@ def extract_surface(values_at: Callable[[np.ndarray], np.ndarray], lo, hi, res: 
         count += len(verts)
     if not pieces_v:
         side = "below" if seen_below else "above"
-        raise DmfInputError(f"the field is {side} the level {level:g} everywhere on the {res}^3 grid: no surface")
+        raise LevelNotCrossed(side, level, res)
     vertices = np.concatenate(pieces_v)
     faces = np.concatenate(pieces_f)
     # The shared planes' vertices come twice, bit for bit: merge exactly, then drop faces that collapsed.

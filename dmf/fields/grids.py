@@ -31,20 +31,13 @@ their sign. `tests/test_grids.py` checks both halves on a posed mesh against the
 """
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import functools
-import multiprocessing
-import os
-import threading
 import time
-import warnings
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from dmf.errors import DmfInputError
 from dmf.fields.field import Field
@@ -249,19 +242,14 @@ OFFSETS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
 
 
 class CellLattice(NamedTuple):
-    """The cells of one correction, as plain numbers so that a worker process can be sent them.
-
-    The grid's corners are sampled in the float64 box `corner_lo..corner_hi` (n a side); the cells, their
-    centres and sub-cells live in `lo..hi`, the grid's float32 box read back in float64, the box the trilinear
-    lookup uses. `k`: sub-cells per cell edge."""
+    """The cells of one correction: they, their centres and sub-cells live in `lo..hi`, the grid's float32 box
+    read back in float64, the box the trilinear lookup uses (n corners a side). `k`: sub-cells per cell edge."""
 
     n: int
-    corner_lo: np.ndarray
-    corner_hi: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
     k: int
-    position_error: float  # how far a corner of the sample box may be from the same corner of the float32 box
+    position_error: float  # how far a sampled corner (float64 box) may be from the same corner of the float32 box
 
     @property
     def m(self) -> int:  # cells a side
@@ -279,11 +267,6 @@ class CellLattice(NamedTuple):
     def tau(self) -> float:
         return 3.0 * self.r_cell * (1 + 1e-3)
 
-    def corners(self, a: int, b: int) -> np.ndarray:
-        """The corner points (b − a, n, n, 3) whose first index is in [a, b) (the values of `grid_points`)."""
-        axes = [np.linspace(self.corner_lo[i], self.corner_hi[i], self.n) for i in range(3)]
-        return np.stack(np.meshgrid(axes[0][a:b], axes[1], axes[2], indexing="ij"), axis=-1)
-
     def centre_axes(self) -> list:
         h = self.h
         return [np.linspace(self.lo[i] + h[i] / 2, self.hi[i] - h[i] / 2, self.m) for i in range(3)]
@@ -294,21 +277,15 @@ class CellLattice(NamedTuple):
         return np.stack(np.meshgrid(axes[0][a:b], axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-def _lattice(grid: Grid, k: int, corner_box=None) -> CellLattice:
-    """The lattice of grid; corner_box: the float64 box its corners were sampled in, if known (else the corners
-    are taken to be within float32 rounding of the grid's box, as `_sample_mesh_grids` samples them)."""
+def _lattice(grid: Grid, k: int) -> CellLattice:
+    """The lattice of grid, whose corners are taken to be within float32 rounding of the grid's box (as
+    `_sample_mesh_grids` samples them)."""
     lo32, hi32 = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
     lo, hi = lo32.astype(np.float64), hi32.astype(np.float64)
-    if corner_box is None:
-        clo, chi = lo, hi
-        # Round to nearest: within half a float32 ulp; a whole ulp, and the linspace interpolation's rounding.
-        error = float(np.max(np.spacing(np.abs(np.concatenate([lo32, hi32]))).astype(np.float64))) * 1.01
-    else:
-        clo, chi = np.asarray(corner_box[0], np.float64), np.asarray(corner_box[1], np.float64)
-        error = float(np.max(np.abs(np.concatenate([clo - lo, chi - hi])))) * 1.01
+    # Round to nearest: within half a float32 ulp; a whole ulp, and the linspace interpolation's rounding.
+    error = float(np.max(np.spacing(np.abs(np.concatenate([lo32, hi32]))).astype(np.float64))) * 1.01
     error += 1e-15 * float(np.max(np.abs(np.concatenate([lo, hi]))))  # linspace's own float64 rounding
-    return CellLattice(n=int(grid.sdf.shape[0]), corner_lo=clo, corner_hi=chi, lo=lo, hi=hi, k=int(k),
-                       position_error=error)
+    return CellLattice(n=int(grid.sdf.shape[0]), lo=lo, hi=hi, k=int(k), position_error=error)
 
 
 def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: float, tau: float,
@@ -340,9 +317,8 @@ def _outside_cells(exact, centres: np.ndarray, corner_sdf: np.ndarray, r_cell: f
 
 def _sub_cell_bounds(exact, lattice: CellLattice, cells: np.ndarray, progress: bool = False) -> np.ndarray:
     """m_S = min_{T ∈ S_S} dist(c_S, T) − r_S for the k³ sub-cells S of each cell (flat indices (P,) into the m³
-    cells): (P, k, k, k). A cell's bounds depend only on its search tiles, cut from the outside cells of its
-    aligned group of g³ cells (`lattice_group`), so any split of the outside cells into whole groups (the slabs
-    of `_pipelined_classes_and_bounds`) gives the same values, bit for bit."""
+    cells): (P, k, k, k), searched in tiles cut from the outside cells of aligned groups of g³ cells
+    (`lattice_group`)."""
     k, m, h = lattice.k, lattice.m, lattice.h
     sub_h = h / k
     r_sub = 0.5 * float(np.linalg.norm(sub_h))
@@ -369,162 +345,6 @@ def _sub_cell_bounds(exact, lattice: CellLattice, cells: np.ndarray, progress: b
 def lattice_group(k: int) -> int:
     """Edge g of the aligned groups of g³ cells that make one search tile (g³k³ ≥ 64 sub-cells)."""
     return 1 << max(0, int(np.ceil(np.log2(4 / k))))
-
-
-# ---- the pipeline of `mesh_grids`: corner SDF, cell classes and sub-cell bounds, slab by slab, on two processes
-
-# Below 64³ cells the worker's start and its own compilations outweigh the work it can take (24³ at load 8.5:
-# 60 s against 22 s in one process).
-PARALLEL_MIN_CELLS = 1 << 18
-PARALLEL_MAX_BUSY = 0.5  # `worker_pays`: at least this much of a core idle beyond this process's own
-SLAB = 8  # cell planes per slab: a multiple of every group edge g, so that no search tile straddles two slabs
-
-
-def worker_pays(n: int) -> bool:
-    """Whether `mesh_grids` at n³ corners gains from its worker process: from `PARALLEL_MIN_CELLS` cells on, and
-    only while a core is free (1-minute load ≤ cores − `PARALLEL_MAX_BUSY`, this process included). Where other
-    jobs already fill the cores, the two processes together get about one core's share, and the worker's start
-    and its own compilations are a loss (bunny_20k at 128³ on 2 cores at load 8-10: 159 s against 129 s in one
-    process, and 0.8-1.2x over four more pairs)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # no load average on this platform: assume the cores are ours
-        load = 1.0
-    return (n - 1) ** 3 >= PARALLEL_MIN_CELLS and cores >= 2 and load <= cores - PARALLEL_MAX_BUSY
-
-
-def _slab_starts(m: int, g: int) -> list:
-    step = max(SLAB, g) // g * g
-    return list(range(0, m, step))
-
-
-def _classify_slab(exact, lattice: CellLattice, a: int, b: int, planes: dict) -> tuple:
-    """For the cells with first index in [a, b): (their corner planes [a, b) of the exact SDF, or [a, n) for the
-    last slab; the flat indices of the outside ones; corner SDF seconds; classification seconds). `planes` caches
-    corner planes by index (the next slab's cells share plane b)."""
-    n, m = lattice.n, lattice.m
-    last = b >= m
-    need = range(a, min(b + 1, n))
-    t0 = time.perf_counter()
-    missing = [i for i in need if i not in planes]
-    if missing:
-        values = exact.signed_distance(lattice.corners(missing[0], missing[-1] + 1).reshape(-1, 3))[0]
-        for j, i in enumerate(range(missing[0], missing[-1] + 1)):
-            planes[i] = values[j * n * n:(j + 1) * n * n].reshape(n, n)
-    t1 = time.perf_counter()
-    corner = np.stack([planes[i] for i in need])
-    cells_b = min(b, m)
-    outside = _outside_cells(exact, lattice.centres(a, cells_b), corner, lattice.r_cell, lattice.tau,
-                             lattice.position_error)
-    own = corner if last else corner[:-1]
-    for i in list(planes):
-        if i < b:
-            del planes[i]
-    return own, a * m * m + np.nonzero(outside)[0], t1 - t0, time.perf_counter() - t1
-
-
-_WORKER: dict = {}  # a worker process's state: its ExactMesh and cached corner planes
-
-
-def _worker_start(vertices: np.ndarray, faces: np.ndarray):
-    from dmf.geometry.exact import ExactMesh
-    from dmf.geometry.mesh import Mesh
-    _WORKER["exact"] = ExactMesh(Mesh(vertices, faces))
-    _WORKER["planes"] = {}
-
-
-def _worker_classify(lattice: CellLattice, a: int, b: int):
-    return _classify_slab(_WORKER["exact"], lattice, a, b, _WORKER["planes"])
-
-
-def _worker_bounds(lattice: CellLattice, cells: np.ndarray):
-    t0 = time.perf_counter()
-    m_sub = _sub_cell_bounds(_WORKER["exact"], lattice, cells)
-    return m_sub, time.perf_counter() - t0
-
-
-def _pipelined_classes_and_bounds(exact, lattice: CellLattice, workers: int = 1, progress: bool = False):
-    """(corner SDF (n, n, n) float64, outside cell indices (ascending), their m_S (P, k, k, k), timings), the same
-    values as sampling the SDF, `_outside_cells` and `_sub_cell_bounds` over the whole grid in one process.
-
-    The grid is cut into slabs of `SLAB` cell planes. The worker process (libigl and JAX of its own; spawned, as
-    JAX is not fork-safe) samples the corner SDF and classifies the cells slab by slab, while this process
-    classifies the first slab itself and then searches the sub-cell bounds slab by slab from the front; once the
-    worker has classified every slab it takes searches from the back, so both cores work to the end. The worker
-    always exits before this returns or raises."""
-    m, n = lattice.m, lattice.n
-    starts = _slab_starts(m, lattice_group(lattice.k))
-    ends = starts[1:] + [m]
-    S = len(starts)
-    sdf = np.empty((n, n, n))
-    cells: list = [None] * S
-    bounds: list = [None] * S
-    times = {"sdf_s": 0.0, "cell_sdf_s": 0.0, "relaxed_bdf_s": 0.0, "worker_relaxed_bdf_s": 0.0}
-    lock = threading.Lock()
-    unclaimed = collections.deque(range(1, S))  # slab searches not yet started; this process takes the front
-    failure: list = []
-
-    def store(j, result):
-        own, idx, t_sdf, t_cls = result
-        sdf[starts[j]:starts[j] + len(own)] = own
-        cells[j] = idx
-        times["sdf_s"] += t_sdf
-        times["cell_sdf_s"] += t_cls
-
-    ctx = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start,
-                                                  initargs=(exact.V, exact.F))
-    feeder = None
-    try:
-        classified = {j: pool.submit(_worker_classify, lattice, starts[j], ends[j]) for j in range(1, S)}
-
-        def feed():  # runs in a thread of this process; the worker's searches, from the back
-            try:
-                for j in range(1, S):
-                    classified[j].result()
-                while True:
-                    with lock:
-                        if not unclaimed or failure:
-                            return
-                        j = unclaimed.pop()
-                    bounds[j], t = pool.submit(_worker_bounds, lattice, classified[j].result()[1]).result()
-                    times["worker_relaxed_bdf_s"] += t
-            except BaseException as e:  # noqa: BLE001  (re-raised by the main thread)
-                failure.append(e)
-
-        feeder = threading.Thread(target=feed, daemon=True)
-        feeder.start()
-        store(0, _classify_slab(exact, lattice, starts[0], ends[0], {}))
-        j = 0
-        bar = tqdm(total=S, desc="bdf correction slabs", leave=False) if progress else None
-        while True:
-            if j > 0:
-                store(j, classified[j].result())
-            t0 = time.perf_counter()
-            bounds[j] = _sub_cell_bounds(exact, lattice, cells[j])
-            times["relaxed_bdf_s"] += time.perf_counter() - t0
-            if bar is not None:
-                bar.update(1)
-            with lock:
-                if not unclaimed or failure:
-                    break
-                j = unclaimed.popleft()
-        feeder.join()
-        if failure:
-            raise failure[0]
-        for j in range(1, S):
-            if cells[j] is None:
-                store(j, classified[j].result())
-        if bar is not None:
-            bar.close()
-    finally:
-        with lock:
-            unclaimed.clear()
-        pool.shutdown(wait=True, cancel_futures=True)
-        if feeder is not None:
-            feeder.join()
-    return sdf, np.concatenate(cells), np.concatenate(bounds), times
 
 
 # ---- the correction ----------------------------------------------------------------------------------
@@ -561,15 +381,14 @@ def correct_bdf(exact, grid: Grid, subdivisions: int = 2, progress: bool = False
     out_idx = np.nonzero(outside)[0]
     m_sub = _sub_cell_bounds(exact, lattice, out_idx, progress=progress)
     t2 = time.perf_counter()
-    out, info = _finish_correction(exact, grid, lattice, out_idx, m_sub)
+    out, info = _finish_correction(grid, lattice, out_idx, m_sub)
     info.update({"correction_s": time.perf_counter() - t0, "relaxed_bdf_s": t2 - t1, "cell_sdf_s": t1 - t0})
     return out, info
 
 
-def _finish_correction(exact, grid: Grid, lattice: CellLattice, out_idx: np.ndarray, m_sub: np.ndarray):
+def _finish_correction(grid: Grid, lattice: CellLattice, out_idx: np.ndarray, m_sub: np.ndarray):
     """The corrected grid from the outside cells (flat indices, ascending) and their sub-cell bounds m_S (the
     lowering pass of `correct_bdf`), and the info without timings."""
-    del exact
     k, m = lattice.k, lattice.m
     sdf = np.asarray(grid.sdf, np.float64)
     # μ_q at the (k+1)³ sub-lattice points: min over the (up to 8) sub-cells containing q.
@@ -606,7 +425,7 @@ def _finish_correction(exact, grid: Grid, lattice: CellLattice, out_idx: np.ndar
     # Keep the sign of outside corners: where lowering reached 0, fall back to the whole-cell rule for the
     # cells around those corners (corner ≤ min over its cells of m_C = min_S m_S > 0), which is safe by the
     # convex-combination argument and only lowers the other corners of those cells.
-    m_cell = cell_field(m_sub.reshape(len(out_idx), -1).min(axis=1), np.inf)
+    m_cell = cell_field(m_sub.reshape(len(out_idx), k ** 3).min(axis=1), np.inf)  # k³ columns: also for no rows
     whole_cell = _scatter_to_corners({o: m_cell for o in OFFSETS}, np.minimum, np.inf)
     flagged = (sdf > 0) & (corrected <= 0)
     n_flagged = int(flagged.sum())
@@ -630,58 +449,18 @@ def _finish_correction(exact, grid: Grid, lattice: CellLattice, out_idx: np.ndar
 
 
 def mesh_grids(exact, n: int, pad: float = 0.1, correct: bool = True, raw_bdf: bool = False,
-               subdivisions: int = 2, progress: bool = False,
-               parallel: Optional[bool] = False) -> tuple[Grid, dict]:
+               subdivisions: int = 2, progress: bool = False) -> tuple[Grid, dict]:
     """The SDF grid plus the corrected BDF grid (and optionally the raw one, as bdf_raw, and bdf_raw_band).
-
-    `parallel`: run the corner SDF, the cell classes and part of the sub-cell search in a worker process beside
-    this one (`_pipelined_classes_and_bounds`; the same grids as in one process). None: where it may pay
-    (`worker_pays`). Off by default: its gain has not yet been measured on a machine with a free core (under
-    load it measured 0.8–1.2× one process; BUILD_NOTES, issue 15), and a spawned worker re-imports the
-    caller's main module, which a script without a ``__main__`` guard does not survive."""
+    One process: a variant that ran the corner SDF and the cell classes in a worker process beside the search
+    did not pay on two cores and was removed in issue 23 (docs/levers.md)."""
     t0 = time.perf_counter()
-    if parallel is None:
-        parallel = worker_pays(n)
-    if not (correct and parallel):
-        grid, info, sdf64 = _sample_mesh_grids(exact, n, None, pad, raw_bdf)
-        if raw_bdf:
-            grid = grid._replace(bdf_raw=grid.bdf)
-        if correct:
-            grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress, corner_sdf=sdf64)
-            info.update(cinfo)
-    else:
-        k = int(subdivisions)
-        if n < 4:
-            raise DmfInputError(f"grid resolution must be at least 4, got {n}")
-        if k < 1:
-            raise DmfInputError(f"subdivisions must be >= 1, got {subdivisions}")
-        lo, hi = cubic_bounds(exact.mesh, pad)
-        box = Grid(sdf=jnp.zeros((n, 1, 1), jnp.float32), lo=jnp.asarray(lo, jnp.float32),
-                   hi=jnp.asarray(hi, jnp.float32))
-        lattice = _lattice(box, k, corner_box=(lo, hi))
-        try:
-            sdf64, out_idx, m_sub, info = _pipelined_classes_and_bounds(exact, lattice, progress=progress)
-        except concurrent.futures.BrokenExecutor as e:
-            # The worker could not start or died: e.g. a script that calls this at import time without an
-            # `if __name__ == "__main__":` guard, which a spawned process re-runs. One process gives the same grids.
-            warnings.warn(f"mesh_grids: the worker process failed ({e}); running in one process", RuntimeWarning,
-                          stacklevel=2)
-            return mesh_grids(exact, n, pad=pad, correct=correct, raw_bdf=raw_bdf, subdivisions=subdivisions,
-                              progress=progress, parallel=False)
-        info["pipeline_s"] = time.perf_counter() - t0
-        grid = box._replace(sdf=jnp.asarray(sdf64, jnp.float32))
-        if raw_bdf:
-            t1 = time.perf_counter()
-            bdf = exact.backface_distance(lattice.corners(0, n).reshape(-1, 3), sdf64.reshape(-1))
-            info["raw_bdf_s"] = time.perf_counter() - t1
-            grid = grid._replace(bdf=jnp.asarray(bdf.reshape(n, n, n), jnp.float32))
-            grid = grid._replace(bdf_raw=grid.bdf)
-        grid, cinfo = _finish_correction(exact, grid, lattice, out_idx, m_sub)
+    grid, info, sdf64 = _sample_mesh_grids(exact, n, None, pad, raw_bdf)
+    if raw_bdf:
+        grid = grid._replace(bdf_raw=grid.bdf)
+    if correct:
+        grid, cinfo = correct_bdf(exact, grid, subdivisions=subdivisions, progress=progress, corner_sdf=sdf64)
         info.update(cinfo)
-        info["correction_s"] = time.perf_counter() - t0
-        info["parallel"] = True
     if grid.bdf is not None:
         grid = with_stacked_bdf(grid)
     info["total_s"] = time.perf_counter() - t0
     return grid, info
-

@@ -25,6 +25,8 @@ from dmf.model import network
 
 NEAR_BAND = 0.05
 VIOLATION_TOLERANCE = 1e-3
+# The chamfer's marching-cubes grid per axis by dimension: a 2D contour grid costs N², a 3D one N³.
+CHAMFER_RESOLUTION = {3: 128, 2: 512}
 
 
 def field_values(params, x: np.ndarray) -> dict[str, np.ndarray]:
@@ -134,7 +136,7 @@ def evaluate(params, geometry, n_points: int = 20000, seed: int = 1, resolution:
     rate = metrics.pop("network_points_per_s")
     t_ch = time.perf_counter()
     metrics["chamfer"] = reconstruction_chamfer(
-        params, geometry, resolution or (128 if geometry.dim == 3 else 512), n=min(n_points, 50000), seed=seed)
+        params, geometry, resolution or CHAMFER_RESOLUTION[geometry.dim], n=min(n_points, 50000), seed=seed)
     t_ch = time.perf_counter() - t_ch
     metrics["timings"] = {
         "ground_truth_medial_s": round(float(truth["medial_s"]), 3),

@@ -168,54 +168,26 @@ TERMS = (
 )
 
 
-def _value_and_input_grad(params, x, activation="softplus"):
+def _value_and_input_grad(params, x):
     """Network output and ∇Φ at each point."""
-    out, _, _, grad = _value_radii_and_input_grad(params, x, activation)
+    out, _, _, grad = _value_radii_and_input_grad(params, x)
     return out, grad
 
 
-def _value_radii_and_input_grad(params, x, activation="softplus"):
-    """Network output, the medial radii and ∇Φ at each point, from one forward pass."""
+def _value_radii_and_input_grad(params, x):
+    """Network output, the medial radii and ∇Φ at each point, from one forward pass (∇Φ by a per-point
+    reverse-mode gradient: forward-mode and hand-propagated ∇Φ cost more, docs/levers.md)."""
     def single(p):
         def sdf_with_aux(q):
-            out, r_in, r_out = network.apply_with_radii(params, q, activation)
+            out, r_in, r_out = network.apply_with_radii(params, q)
             return out.sdf, (out, r_in, r_out)
         (_, (out, r_in, r_out)), g = jax.value_and_grad(sdf_with_aux, has_aux=True)(p)
         return out, r_in, r_out, g
     return jax.vmap(single)(x)
 
 
-INPUT_GRADIENT_MODES = ("reverse", "forward", "analytic")
-
-
-def value_radii_and_input_grad_forward(params, x, activation="softplus"):
-    """As _value_radii_and_input_grad, with ∇Φ in forward mode: one linearisation of the batched network at
-    x (n, d) and its jvp along the d unit tangents (broadcast over the batch, vmapped), so each layer carries
-    d tangent rows beside the primal one. Exact because the network is pointwise (each output depends on its
-    own point only). A reverse pass for the parameters then differentiates forward-mode derivatives
-    (reverse-over-forward) instead of reverse-over-reverse. Optional (issue 13 lever); not the default."""
-    d = x.shape[-1]
-    (out, r_in, r_out), lin = jax.linearize(lambda q: network.apply_with_radii(params, q, activation), x)
-    tangents = jnp.broadcast_to(jnp.eye(d, dtype=x.dtype)[:, None, :], (d,) + x.shape)
-    dsdf = jax.vmap(lambda t: lin(t)[0].sdf)(tangents)  # (d, n): ∂Φ/∂x_k
-    return out, r_in, r_out, jnp.moveaxis(dsdf, 0, -1)
-
-
-def value_radii_and_input_grad(params, x, mode="reverse", activation="softplus"):
-    """Network output, the medial radii and ∇Φ at points x (n, d). ``mode`` "reverse" is the training
-    default (a per-point reverse-mode gradient); "forward" is value_radii_and_input_grad_forward; "analytic" is
-    network.apply_with_radii_and_sdf_gradient (the Jacobian propagated through the layers by hand)."""
-    if mode == "reverse":
-        return _value_radii_and_input_grad(params, x, activation)
-    if mode == "forward":
-        return value_radii_and_input_grad_forward(params, x, activation)
-    if mode == "analytic":
-        return network.apply_with_radii_and_sdf_gradient(params, x, activation)
-    raise ValueError(f"unknown input-gradient mode {mode!r} (expected one of {', '.join(INPUT_GRADIENT_MODES)})")
-
-
-def _medial_and_grad(params, x, activation="softplus"):
-    return jax.vmap(jax.value_and_grad(lambda p: network.signed_medial(network.apply(params, p, activation))))(x)
+def _medial_and_grad(params, x):
+    return jax.vmap(jax.value_and_grad(lambda p: network.signed_medial(network.apply(params, p))))(x)
 
 
 def hessian_times_gradient(sdf_single: Callable[[jax.Array], jax.Array], x: jax.Array) -> jax.Array:
@@ -242,23 +214,12 @@ class Batch(NamedTuple):
     volume_bdf: jax.Array | None = None  # (n_v,) the exact BDF at the volume points; None when unweighted
 
 
-def loss_terms(params, batch: Batch, weights: LossWeights, input_gradient: str = "reverse",
-               activation: str = "softplus") -> dict[str, jax.Array]:
-    """Every term with a non-zero weight (unweighted).
-
-    Optional, off by default (issue 13's levers, measured by benchmarks.train_step): ``input_gradient``
-    "forward" takes the surface and volume points' ∇Φ in forward mode (value_radii_and_input_grad_forward),
-    "analytic" by propagating the Jacobian through the layers (network.apply_with_radii_and_sdf_gradient);
-    ``activation`` names the network's hidden activation (network.ACTIVATIONS). The curvature and medial
-    terms keep their reverse-mode input derivatives either way."""
+def loss_terms(params, batch: Batch, weights: LossWeights) -> dict[str, jax.Array]:
+    """Every term with a non-zero weight (unweighted)."""
     w = weights
     terms: dict[str, jax.Array] = {}
-    if input_gradient == "reverse":
-        out_s, grad_s = _value_and_input_grad(params, batch.surface, activation)
-        out_v, grad_v = _value_and_input_grad(params, batch.volume, activation)
-    else:
-        out_s, _, _, grad_s = value_radii_and_input_grad(params, batch.surface, input_gradient, activation)
-        out_v, _, _, grad_v = value_radii_and_input_grad(params, batch.volume, input_gradient, activation)
+    out_s, grad_s = _value_and_input_grad(params, batch.surface)
+    out_v, grad_v = _value_and_input_grad(params, batch.volume)
     if w.zero_set_sdf:
         terms["zero_set_sdf"] = zero_set_sdf(out_s.sdf)
     if w.zero_set_gradient:
@@ -282,25 +243,25 @@ def loss_terms(params, batch: Batch, weights: LossWeights, input_gradient: str =
         if batch.curvature is None:
             raise ValueError("the curvature term is weighted but the batch has no curvature points")
         terms["curvature"] = curvature(
-            hessian_times_gradient(lambda q: network.apply(params, q, activation).sdf, batch.curvature))
+            hessian_times_gradient(lambda q: network.apply(params, q).sdf, batch.curvature))
 
     need_medial = w.maximality or w.inscription or w.orthogonality or w.medial_inner or w.medial_outer
     if need_medial:
         xm = batch.medial
         # The supervised terms read the raw head radii (see network.apply_with_radii: no dead zone below |Φ|).
         if w.inscription or w.orthogonality:
-            out_m, radius_inner, radius_outer, grad_m_sdf = _value_radii_and_input_grad(params, xm, activation)
+            out_m, radius_inner, radius_outer, grad_m_sdf = _value_radii_and_input_grad(params, xm)
         else:  # supervision and maximality need values only: skip the input gradient's double backprop
-            (out_m, radius_inner, radius_outer), grad_m_sdf = network.apply_with_radii(params, xm, activation), None
+            (out_m, radius_inner, radius_outer), grad_m_sdf = network.apply_with_radii(params, xm), None
         m = network.signed_medial(out_m)
         if w.maximality:
             terms["maximality"] = maximality(m, out_m.sdf)
         if w.inscription:
             terms["inscription"] = inscription(
-                lambda c: network.apply(params, c, activation).sdf, xm, out_m.sdf, grad_m_sdf, m
+                lambda c: network.apply(params, c).sdf, xm, out_m.sdf, grad_m_sdf, m
             )
         if w.orthogonality:
-            _, grad_m = _medial_and_grad(params, xm, activation)
+            _, grad_m = _medial_and_grad(params, xm)
             terms["orthogonality"] = orthogonality(grad_m, grad_m_sdf, normalised=w.orthogonality_normalised)
         if w.medial_inner:
             mask = batch.medial_inside & batch.medial_valid
@@ -314,12 +275,10 @@ def loss_terms(params, batch: Batch, weights: LossWeights, input_gradient: str =
     return terms
 
 
-def total_loss(params, batch: Batch, weights: LossWeights, progress, input_gradient: str = "reverse",
-               activation: str = "softplus") -> tuple[jax.Array, dict[str, jax.Array]]:
+def total_loss(params, batch: Batch, weights: LossWeights, progress) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Weighted sum of the terms, and every term (unweighted). ``progress`` (step/total, in [0, 1]) only
-    schedules the curvature weight. ``input_gradient`` and ``activation``: see loss_terms (defaults: the
-    training path)."""
-    terms = loss_terms(params, batch, weights, input_gradient, activation)
+    schedules the curvature weight."""
+    terms = loss_terms(params, batch, weights)
     total = jnp.float32(0.0)
     for name, value in terms.items():
         wt = curvature_weight(weights.curvature, progress) if name == "curvature" else getattr(weights, name)

@@ -30,12 +30,7 @@ CONFIG = "config.json"
 MAX_LAYERS = 64
 MAX_WIDTH = 1 << 16
 # The network divides by these (softplus β, the smooth max's k) or takes a logit against the cap.
-POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness", "grid_extent", "backface_extent")
-# A grid's finest level has (grid_base·2^(levels−1) + 1)^d vertices: these bounds keep a hostile config.json
-# from asking init for more memory than a machine has before the params are even compared.
-MAX_GRID_LEVELS = 6
-MAX_GRID_BASE = 256
-MAX_GRID_VALUES = 1 << 28  # 1 GiB of float32
+POSITIVE = ("softplus_beta", "exterior_cap", "medial_sharpness", "backface_extent")
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -94,6 +89,67 @@ def load_config(directory) -> dict:
     return config
 
 
+Bounds = tuple[tuple[float, ...], tuple[float, ...]]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """A model's config.json, typed: what its readers take from it. What an older dmf did not record is None.
+    The train config stays its JSON (dmf.model.training.load_train_config reads it as a TrainConfig)."""
+
+    dim: int
+    network: network.NetworkConfig | None
+    preset: str | None
+    source: str | None  # the path (resolved) of a file, or a scene's name
+    source_sha256: str | None  # a file's content hash
+    scene: str | None  # a scene's name
+    kind: str | None  # "mesh" or "silhouette"
+    normalization: Normalization | None  # the source's units to the normalised frame of the field
+    bounds: Bounds | None  # the solid's box in the normalised frame
+    seed: int | None
+    train: dict | None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """config.json's dict as read (load_config, load_model); DmfInputError if a recorded part is malformed."""
+        net = network.NetworkConfig.from_dict(d["network"]) if isinstance(d.get("network"), dict) else None
+        try:
+            norm = Normalization.from_dict(d["normalization"]) if d.get("normalization") else None
+            bounds = model_bounds(d, None)
+        except (KeyError, TypeError, ValueError) as e:
+            raise DmfInputError(f"{CONFIG}: its normalization or bounds cannot be read ({type(e).__name__}: "
+                                f"{str(e)[:100]})") from None
+        dim = d.get("dim")
+        if dim is None:
+            dim = net.dim if net is not None else (int(np.asarray(norm.center).size) if norm is not None else 3)
+        return cls(dim=int(dim), network=net, preset=d.get("preset"), source=d.get("source"),
+                   source_sha256=d.get("source_sha256"), scene=d.get("scene"), kind=d.get("kind"),
+                   normalization=norm, bounds=bounds, seed=d.get("seed"),
+                   train=d["train"] if isinstance(d.get("train"), dict) else None)
+
+    def run_record(self) -> dict | None:
+        """The run record (dmf.model.training.run_record) of the run that trained the params; None if
+        config.json records none (an older dmf wrote it)."""
+        if self.source_sha256 is not None:
+            source = {"sha256": self.source_sha256}
+        elif self.scene is not None:
+            source = {"scene": self.scene}
+        else:
+            return None
+        if self.train is None or self.seed is None:
+            return None
+        return {"source": source, "train": self.train, "seed": self.seed}
+
+
+def load_model_config(directory) -> ModelConfig:
+    """DIR/config.json as a ModelConfig (DmfInputError as load_config, or for a malformed part)."""
+    config = load_config(directory)
+    try:
+        return ModelConfig.from_dict(config)
+    except DmfInputError as e:
+        raise DmfInputError(f"{directory}: {e}") from None
+
+
 def load_model(directory):
     """(params, config_dict); raises DmfInputError naming the file if DIR is not a model directory, a file is
     corrupt, or params.npz does not hold the network config.json describes (its names, shapes, float dtypes,
@@ -145,8 +201,7 @@ def checked_params(flat: dict, net: network.NetworkConfig, path) -> dict[str, np
             raise DmfInputError(f"{path}: {name} holds NaN or inf")
         out[name] = value
     # The constants are what the network computes with; a config.json that disagrees describes another model.
-    for field in ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness") + \
-            (("grid_extent",) if net.grid_levels > 0 else ()):
+    for field in ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness"):
         stored, described = float(out[f"constants/{field}"]), float(np.float32(getattr(net, field)))
         if not math.isclose(stored, described, rel_tol=1e-6, abs_tol=0.0):
             raise DmfInputError(f"{path}: constants/{field} is {stored:g} but {CONFIG} says {described:g}")
@@ -175,6 +230,8 @@ def _network_config(config: dict, flat: dict, directory: pathlib.Path) -> networ
     if "network" not in config:
         try:
             net = network.config_from_params(unflatten_params(flat))
+        except DmfInputError as e:  # params of a removed option (feature grids)
+            raise DmfInputError(f"{directory / PARAMS}: {e}") from None
         except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
             raise DmfInputError(f"{directory / PARAMS} does not hold a network's parameters "
                                 f"({type(e).__name__}: {str(e)[:100]})") from None
@@ -197,9 +254,8 @@ def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkC
             if type(value) is not bool:
                 raise DmfInputError(f"{where}.{field.name} must be true or false, got {value!r}")
         elif field.type in ("int", int):
-            lowest = 0 if field.name in ("fourier_features", "grid_levels") else 1
-            highest = {"depth": MAX_LAYERS, "head_depth": MAX_LAYERS, "grid_levels": MAX_GRID_LEVELS,
-                       "grid_base": MAX_GRID_BASE}.get(field.name, MAX_WIDTH)
+            lowest = 0 if field.name == "fourier_features" else 1
+            highest = {"depth": MAX_LAYERS, "head_depth": MAX_LAYERS}.get(field.name, MAX_WIDTH)
             if type(value) is not int or not lowest <= value <= highest:
                 raise DmfInputError(f"{where}.{field.name} must be an integer in [{lowest}, {highest}], got {value!r}")
         elif type(value) not in (int, float) or not abs(value) <= FLOAT32_MAX:
@@ -209,9 +265,6 @@ def _checked_network(net: network.NetworkConfig, where: str) -> network.NetworkC
             raise DmfInputError(f"{where}.{field.name} must be > 0, got {value!r}")
     if net.dim not in (2, 3):
         raise DmfInputError(f"{where}.dim must be 2 or 3, got {net.dim}")
-    grid_values = sum((net.grid_base * 2**level + 1) ** net.dim for level in range(net.grid_levels)) * net.grid_features
-    if grid_values > MAX_GRID_VALUES:
-        raise DmfInputError(f"{where}: the feature grids would hold {grid_values} values (at most {MAX_GRID_VALUES})")
     return net
 
 

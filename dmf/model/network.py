@@ -37,7 +37,6 @@ trained model is usable from its params alone.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -46,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmf.errors import reject_unknown_keys
+from dmf.errors import DmfInputError, reject_unknown_keys
 
 Params = dict[str, Any]
 
@@ -64,13 +63,6 @@ class NetworkConfig:
     softplus_beta: float = 100.0
     exterior_cap: float = 3.0  # M⁺ ≤ |Φ| + cap, normalised units
     medial_sharpness: float = 200.0  # k of the smooth max(h, |Φ|)
-    # Optional dense multiresolution feature grids in front of the MLP (issue 13's encoding lever; 0: none):
-    # level l has grid_base·2^l cells per axis over [−grid_extent, grid_extent]^d and grid_features features
-    # per vertex, read by C¹ (smoothstep) interpolation so that ∇Φ stays continuous across cells.
-    grid_levels: int = 0
-    grid_base: int = 16
-    grid_features: int = 4
-    grid_extent: float = 0.75
     backface_head: bool = False  # the optional fifth head, b ≥ Φ (supervised by `dmf train --bdf`)
     backface_extent: float = 1.0  # with the head: b = Φ outside the cube [−extent, extent]^d it was trained in
 
@@ -79,9 +71,27 @@ class NetworkConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NetworkConfig:
-        """The inverse of as_dict; missing keys take their defaults, unknown keys are a DmfInputError."""
+        """The inverse of as_dict; missing keys take their defaults, unknown keys are a DmfInputError. The
+        keys of the removed feature-grid encoding are dropped where they say "no grid" (`RETIRED_GRID_KEYS`)."""
+        d = _without_retired_grid_keys(d)
         reject_unknown_keys("network config", d, [f.name for f in dataclasses.fields(cls)])
         return cls(**d)
+
+
+# The optional feature-grid encoding was removed in issue 23 (docs/levers.md). The config.json files written
+# while it existed hold these keys, with grid_levels 0 for every model without a grid: such a config loads as
+# before, and one whose model has a grid is refused.
+RETIRED_GRID_KEYS = ("grid_levels", "grid_base", "grid_features", "grid_extent")
+
+
+def _without_retired_grid_keys(d: dict[str, Any]) -> dict[str, Any]:
+    if not any(k in d for k in RETIRED_GRID_KEYS):
+        return d
+    levels = d.get("grid_levels", 0)
+    if type(levels) is not int or levels != 0:
+        raise DmfInputError(f"network config: grid_levels is {levels!r}, a model with feature grids; the "
+                            f"feature-grid encoding was removed in issue 23 (docs/levers.md), so it cannot be loaded")
+    return {k: v for k, v in d.items() if k not in RETIRED_GRID_KEYS}
 
 
 class NetworkOutput(NamedTuple):
@@ -128,10 +138,6 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
             * jax.random.normal(k_fourier, (d, config.fourier_features), jnp.float32)
         }
         in_dim = d + 2 * config.fourier_features
-    if config.grid_levels > 0:
-        k_fourier, k_grid = jax.random.split(k_fourier)
-        params["grid"] = grid_init(k_grid, config)
-        in_dim += config.grid_levels * config.grid_features
     he = lambda fi, fo: (2.0 / fi) ** 0.5
     params["backbone"] = _mlp_init(k_backbone, [in_dim] + [config.width] * config.depth, he)
     outs = {"sdf": 1, "grad": d, "medial_inner": 1, "medial_outer": 1, BACKFACE_HEAD: 1}
@@ -164,57 +170,13 @@ def init(key: jax.Array, config: NetworkConfig) -> Params:
         "fourier_amplitude": jnp.asarray(config.fourier_amplitude, jnp.float32),
         "medial_sharpness": jnp.asarray(config.medial_sharpness, jnp.float32),
     }
-    if config.grid_levels > 0:  # only with a grid, so that models without one keep their exact param set
-        params["constants"]["grid_extent"] = jnp.asarray(config.grid_extent, jnp.float32)
-    if config.backface_head:  # likewise
+    if config.backface_head:  # only with the head, so that models without one keep their exact param set
         params["constants"]["backface_extent"] = jnp.asarray(config.backface_extent, jnp.float32)
     return params
 
 
-GRID_INIT_SCALE = 1e-4  # uniform(−s, s): the grid starts as (almost) nothing, the MLP's Fourier path leads
-
-
-def grid_init(key: jax.Array, config: NetworkConfig) -> dict[str, jax.Array]:
-    """{"level_l": (R_l + 1,)·d + (F,)} with R_l = grid_base·2^l vertices' features."""
-    keys = jax.random.split(key, config.grid_levels)
-    out = {}
-    for level in range(config.grid_levels):
-        r = config.grid_base * 2**level
-        shape = (r + 1,) * config.dim + (config.grid_features,)
-        out[f"level_{level}"] = jax.random.uniform(keys[level], shape, jnp.float32, -GRID_INIT_SCALE, GRID_INIT_SCALE)
-    return out
-
-
-def _smoothstep(t: jax.Array) -> jax.Array:
-    return t * t * (3.0 - 2.0 * t)
-
-
-def grid_encode(grid: dict[str, jax.Array], x: jax.Array, extent: jax.Array) -> jax.Array:
-    """The grids' features at x (..., d): (..., levels·F), each level interpolated between its cell's 2^d
-    vertices with smoothstep weights (C¹ in x, so the losses' ∇Φ and its parameter gradient are continuous;
-    trilinear weights would make ∇Φ jump at every cell face). Points outside the extent read the boundary."""
-    d = x.shape[-1]
-    feats = []
-    for level in range(len(grid)):
-        table = grid[f"level_{level}"]
-        r = table.shape[0] - 1
-        u = (jnp.clip(x, -extent, extent) + extent) * (r / (2.0 * extent))
-        i0 = jnp.clip(jnp.floor(u), 0, r - 1)
-        w = _smoothstep(u - i0)
-        i0 = i0.astype(jnp.int32)
-        acc = 0.0
-        for corner in range(2**d):
-            bits = [(corner >> k) & 1 for k in range(d)]
-            weight = functools.reduce(jnp.multiply, [w[..., k] if b else 1.0 - w[..., k] for k, b in enumerate(bits)])
-            value = table[tuple(i0[..., k] + b for k, b in enumerate(bits))]
-            acc = acc + weight[..., None] * value
-        feats.append(acc)
-    return jnp.concatenate(feats, axis=-1)
-
-
 # The config fields that the params carry as float32 scalars in params["constants"].
-_FLOAT32_CONSTANTS = ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness", "grid_extent",
-                      "backface_extent")
+_FLOAT32_CONSTANTS = ("softplus_beta", "exterior_cap", "fourier_amplitude", "medial_sharpness", "backface_extent")
 
 
 def _float32_value(x) -> float:
@@ -230,7 +192,11 @@ def float32_constants(config: NetworkConfig) -> NetworkConfig:
 
 
 def config_from_params(params: Params) -> NetworkConfig:
-    """Recover the architecture from the param shapes (used by model loading and checks)."""
+    """Recover the architecture from the param shapes (used by model loading and checks). DmfInputError for
+    params with feature grids (an encoding removed in issue 23)."""
+    if "grid" in params:
+        raise DmfInputError("the params hold feature grids (params[\"grid\"]); the feature-grid encoding was "
+                            "removed in issue 23 (docs/levers.md), so this model cannot be loaded")
     backbone = params["backbone"]
     n = len(backbone)
     first = backbone["layer_0"]["w"]
@@ -250,7 +216,6 @@ def config_from_params(params: Params) -> NetworkConfig:
         fourier_amplitude=_float32_value(c["fourier_amplitude"]),
         medial_sharpness=_float32_value(c["medial_sharpness"]),
         **_backface_config_from_params(params),
-        **_grid_config_from_params(params, dim),
     )
 
 
@@ -260,25 +225,13 @@ def _backface_config_from_params(params: Params) -> dict[str, Any]:
     return {"backface_head": True, "backface_extent": _float32_value(params["constants"]["backface_extent"])}
 
 
-def _grid_config_from_params(params: Params, dim: int) -> dict[str, Any]:
-    grid = params.get("grid")
-    if not grid:
-        return {}
-    first = grid["level_0"]
-    return {"grid_levels": len(grid), "grid_base": int(first.shape[0]) - 1, "grid_features": int(first.shape[-1]),
-            "grid_extent": _float32_value(params["constants"]["grid_extent"])}
-
-
-def _softplus_beta(z: jax.Array, beta: jax.Array) -> jax.Array:
-    return jax.nn.softplus(beta * z) / beta
-
-
 @jax.custom_jvp
 def softplus_shared_exp(z: jax.Array, beta: jax.Array) -> jax.Array:
     """softplus(βz)/β = relu(z) + log1p(e)/β with e = exp(−β|z|), whose derivative sigmoid(βz) reuses e:
     one exp and one log1p per unit for the value and its derivative (jax.nn.softplus's derivative takes
     another exp). Equal to softplus(βz)/β to float32 rounding, first and second derivatives included (the
-    jvp rule is itself differentiable). An optional activation (issue 13 lever); not the default."""
+    jvp rule is itself differentiable). The network's one activation (issue 13: benchmarks.train_step measured
+    value 1.30x and value-and-gradient 1.08x faster than jax.nn.softplus; docs/levers.md)."""
     e = jnp.exp(-beta * jnp.abs(z))
     return jax.nn.relu(z) + jnp.log1p(e) / beta
 
@@ -294,67 +247,24 @@ def _softplus_shared_exp_jvp(primals, tangents):
     return value, slope * dz
 
 
-def relu_log1p(z: jax.Array, beta: jax.Array) -> jax.Array:
-    """relu(z) + log1p(exp(−β|z|))/β: the exact rewrite of softplus(βz)/β, differentiated by autodiff."""
-    return jax.nn.relu(z) + jnp.log1p(jnp.exp(-beta * jnp.abs(z))) / beta
-
-
-def squareplus(z: jax.Array, beta: jax.Array) -> jax.Array:
-    """(z + sqrt(z² + b))/2 with b = (2 ln2/β)²: a smooth ReLU with the value of softplus_β at 0 and no
-    transcendental but a sqrt. NOT equal to softplus (a different network); measured for its cost only."""
-    b = (2.0 * math.log(2.0) / beta) ** 2
-    return 0.5 * (z + jnp.sqrt(z * z + b))
-
-
-# The backbone and head activations that apply_with_radii(..., activation=NAME) accepts. "softplus" is the
-# default and the only function a trained model has used; the others are optional (issue 13's activation lever).
-# "softplus" is computed by softplus_shared_exp (issue 13: the same function to float32 rounding, first and
-# second derivatives included, with one exp per unit; benchmarks.train_step measured value 1.30x and
-# value-and-gradient 1.08x faster than jax.nn.softplus's logaddexp); "softplus_reference" is jax.nn.softplus.
-ACTIVATIONS: dict[str, Callable[[jax.Array, jax.Array], jax.Array]] = {
-    "softplus": softplus_shared_exp,
-    "softplus_reference": _softplus_beta,
-    "softplus_shared_exp": softplus_shared_exp,
-    "relu_log1p": relu_log1p,
-    "squareplus": squareplus,
-}
-
-
-def activation_fn(name: str) -> Callable[[jax.Array, jax.Array], jax.Array]:
-    """The activation registered as ``name`` in ACTIVATIONS (ValueError for an unknown one)."""
-    try:
-        return ACTIVATIONS[name]
-    except KeyError:
-        raise ValueError(f"unknown activation {name!r} (expected one of {', '.join(ACTIVATIONS)})") from None
-
-
 def _lead(v: jax.Array, like: jax.Array) -> jax.Array:
     """v with leading unit axes to match like's rank (rank promotion is explicit in this codebase)."""
     return v.reshape((1,) * (like.ndim - v.ndim) + v.shape)
 
 
-def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool,
-         act: Callable[[jax.Array, jax.Array], jax.Array] = softplus_shared_exp) -> jax.Array:
+def _mlp(layers: dict[str, Any], h: jax.Array, beta: jax.Array, final_linear: bool) -> jax.Array:
     n = len(layers)
     for i in range(n):
         layer = layers[f"layer_{i}"]
         h = h @ layer["w"]
         h = h + _lead(layer["b"], h)
         if not (final_linear and i == n - 1):
-            h = act(h, beta)
+            h = softplus_shared_exp(h, beta)
     return h
 
 
 def encode(params: Params, x: jax.Array) -> jax.Array:
-    """[x, Fourier features, grid features]: the backbone's input (the parts the config enables)."""
-    parts = [_fourier_encode(params, x)]
-    if params.get("grid"):
-        extent = jax.lax.stop_gradient(params["constants"]["grid_extent"])
-        parts.append(grid_encode(params["grid"], x, extent))
-    return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=-1)
-
-
-def _fourier_encode(params: Params, x: jax.Array) -> jax.Array:
+    """[x, Fourier features] (x alone without the encoding): the backbone's input."""
     fourier = params.get("fourier")
     if fourier is None:
         return x
@@ -368,30 +278,20 @@ def _fourier_encode(params: Params, x: jax.Array) -> jax.Array:
     return jnp.concatenate([x, jnp.sin(z) * scale, jnp.cos(z) * scale], axis=-1)
 
 
-def apply_with_radii(params: Params, x: jax.Array,
-                     activation: str = "softplus") -> tuple[NetworkOutput, jax.Array, jax.Array]:
+def apply_with_radii(params: Params, x: jax.Array) -> tuple[NetworkOutput, jax.Array, jax.Array]:
     """The four heads and the medial heads' raw radii (h⁻, h⁺), before the smooth max with |Φ|.
 
     Training supervises the radii: ∂M/∂h = sigmoid(k (h − |Φ|)) vanishes wherever h < |Φ|, so a loss on M
-    alone cannot lift a head radius that has fallen below |Φ| (the trap that kept M⁺ ≈ |Φ| far out).
-    ``activation`` names the hidden layers' activation in ACTIVATIONS (default "softplus", softplus(βz)/β;
-    the others are optional variants measured by benchmarks.train_step)."""
-    act = activation_fn(activation)
+    alone cannot lift a head radius that has fallen below |Φ| (the trap that kept M⁺ ≈ |Φ| far out)."""
     consts = jax.lax.stop_gradient(params["constants"])
     beta = consts["softplus_beta"]
-    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False, act=act)
-    sdf = _mlp(params["heads"]["sdf"], h, beta, final_linear=True, act=act)[..., 0]
-    return _heads_beside_sdf(params["heads"], consts, h, sdf, act, x)
-
-
-def _heads_beside_sdf(heads, consts, h, sdf, act, x):
-    """(outputs, h⁻, h⁺) from the backbone features h and the SDF head's value: the g head, the medial heads'
-    raw radii, and M± as the smooth max of each radius with |Φ|."""
-    beta = consts["softplus_beta"]
-    grad = _mlp(heads["grad"], h, beta, final_linear=True, act=act)
-    radius_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True, act=act)[..., 0])
+    h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)
+    heads = params["heads"]
+    sdf = _mlp(heads["sdf"], h, beta, final_linear=True)[..., 0]
+    grad = _mlp(heads["grad"], h, beta, final_linear=True)
+    radius_inner = jax.nn.softplus(_mlp(heads["medial_inner"], h, beta, final_linear=True)[..., 0])
     radius_outer = consts["exterior_cap"] * jax.nn.sigmoid(
-        _mlp(heads["medial_outer"], h, beta, final_linear=True, act=act)[..., 0]
+        _mlp(heads["medial_outer"], h, beta, final_linear=True)[..., 0]
     )
     abs_sdf = jnp.abs(sdf)
     k = consts["medial_sharpness"]
@@ -401,82 +301,15 @@ def _heads_beside_sdf(heads, consts, h, sdf, act, x):
 
     backface = None
     if BACKFACE_HEAD in heads:
-        backface = _backface_from_ratio(_mlp(heads[BACKFACE_HEAD], h, beta, final_linear=True, act=act)[..., 0],
+        backface = _backface_from_ratio(_mlp(heads[BACKFACE_HEAD], h, beta, final_linear=True)[..., 0],
                                         sdf, x, consts["backface_extent"])
     out = NetworkOutput(sdf, grad, at_least_abs_sdf(radius_inner), at_least_abs_sdf(radius_outer), backface)
     return out, radius_inner, radius_outer
 
 
-def _value_and_slope(activation: str, z: jax.Array, beta: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The activation and its derivative at z, sharing what they can."""
-    if activation in ("softplus", "softplus_shared_exp"):
-        e = jnp.exp(-beta * jnp.abs(z))
-        inv = 1.0 / (1.0 + e)
-        return jax.nn.relu(z) + jnp.log1p(e) / beta, jnp.where(z > 0, inv, e * inv)
-    if activation == "squareplus":
-        b = (2.0 * math.log(2.0) / beta) ** 2
-        r = jnp.sqrt(z * z + b)
-        return 0.5 * (z + r), 0.5 * (1.0 + z / r)
-    return activation_fn(activation)(z, beta), jax.nn.sigmoid(beta * z)
-
-
-def _mlp_with_jacobian(layers, h, jac, beta, final_linear: bool, activation: str):
-    """_mlp, carrying the input Jacobian jac (..., d, fan_in) forward beside h (..., fan_in) with 2-D matmuls."""
-    n = len(layers)
-    for i in range(n):
-        layer = layers[f"layer_{i}"]
-        w = layer["w"]
-        z = h @ w
-        z = z + _lead(layer["b"], z)
-        jz = (jac.reshape((-1, jac.shape[-1])) @ w).reshape(jac.shape[:-1] + (w.shape[1],))
-        if final_linear and i == n - 1:
-            h, jac = z, jz
-        else:
-            h, slope = _value_and_slope(activation, z, beta)
-            jac = jz * slope[..., None, :]
-    return h, jac
-
-
-def encode_with_jacobian(params: Params, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """encode(params, x) and its Jacobian (..., d, encoded width), in closed form (no feature grid)."""
-    if params.get("grid"):
-        raise ValueError("the analytic input gradient does not support the feature-grid encoding")
-    d = x.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), x.shape[:-1] + (d, d))
-    fourier = params.get("fourier")
-    if fourier is None:
-        return x, eye
-    B = fourier["B"]
-    amplitude = jax.lax.stop_gradient(params["constants"]["fourier_amplitude"])
-    scale = amplitude / jnp.linalg.norm(B, axis=0)
-    z = x @ B
-    scale = _lead(scale, z)
-    s, c = jnp.sin(z) * scale, jnp.cos(z) * scale
-    b = _lead(B, c[..., None, :])
-    jac = jnp.concatenate([eye, c[..., None, :] * b, -s[..., None, :] * b], axis=-1)
-    return jnp.concatenate([x, s, c], axis=-1), jac
-
-
-def apply_with_radii_and_sdf_gradient(params: Params, x: jax.Array, activation: str = "softplus"):
-    """(apply_with_radii's output, h⁻, h⁺, ∇Φ) with ∇Φ propagated forward through the layers analytically
-    (the d×width Jacobian rides beside each layer's activations as 2-D matmuls): no autodiff for the input
-    gradient, so a parameter gradient of a loss on ∇Φ is first-order reverse mode. Equal to the autodiff ∇Φ
-    to float32 rounding. Optional (issue 13's input-gradient lever); training's default is reverse mode."""
-    act = activation_fn(activation)
-    consts = jax.lax.stop_gradient(params["constants"])
-    beta = consts["softplus_beta"]
-    enc, jac = encode_with_jacobian(params, x)
-    h, jac = _mlp_with_jacobian(params["backbone"], enc, jac, beta, False, activation)
-    heads = params["heads"]
-    sdf, jac_sdf = _mlp_with_jacobian(heads["sdf"], h, jac, beta, True, activation)
-    sdf, grad_sdf = sdf[..., 0], jac_sdf[..., 0]
-    out, radius_inner, radius_outer = _heads_beside_sdf(heads, consts, h, sdf, act, x)
-    return out, radius_inner, radius_outer, grad_sdf
-
-
-def apply(params: Params, x: jax.Array, activation: str = "softplus") -> NetworkOutput:
-    """All four heads at points x of shape (..., d) (``activation``: see apply_with_radii)."""
-    return apply_with_radii(params, x, activation)[0]
+def apply(params: Params, x: jax.Array) -> NetworkOutput:
+    """All four heads at points x of shape (..., d)."""
+    return apply_with_radii(params, x)[0]
 
 
 def make_network(config: NetworkConfig) -> tuple[Callable, Callable]:
@@ -566,7 +399,7 @@ def param_count(params: Params) -> int:
 def apply_medial_outside(params: Params, x: jax.Array):
     """(Φ, g, M⁺, features) without the M⁻ head: a medial tracing step reads M⁻ only on a ray that started
     inside, so the tracer evaluates it (`medial_inner_from_features`) only when some lane needs it. The
-    operations are those of `apply` (softplus activation), so the values are the same."""
+    operations are those of `apply`, so the values are the same."""
     consts = jax.lax.stop_gradient(params["constants"])
     beta = consts["softplus_beta"]
     h = _mlp(params["backbone"], encode(params, x), beta, final_linear=False)

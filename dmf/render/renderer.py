@@ -130,11 +130,7 @@ def _render_rays_here(field: Field, params: Any, origins: jax.Array, directions:
         offset = 8.0 * tr.epsilon
         start = jax.lax.stop_gradient(res.position + res.normal * offset)
         dirs = jnp.broadcast_to(light, start.shape)
-        if tr.fast:
-            s_hit, s_iterations = trace_hits(field, params, start, dirs, tr, chunk_size=chunk_size)
-        else:
-            sres = trace_chunked(field, params, start, dirs, tr.replace(refine=False), chunk_size=chunk_size)
-            s_hit, s_iterations = sres.hit, sres.iterations
+        s_hit, s_iterations = trace_hits(field, params, start, dirs, tr, chunk_size=chunk_size)
         shadow = res.hit & s_hit
         lit = ~shadow
         shadow_iterations = jnp.where(res.hit, s_iterations, 0)

@@ -8,12 +8,11 @@ so the evaluations are the sum of the rays' iterations plus one pool's tail. One
 evaluation; a rejected relaxed/enhanced step costs its evaluation. The final Newton step and normal (one
 SDF value-and-gradient and one SDF gradient per hit; misses need none) are not counted.
 
-Cost (issue 13 item 6; ``Tracer(fast=False)`` keeps the previous path for comparison, with identical hits,
-iterations and, to float rounding, depths and normals). A medial step in the lane pool evaluates only the
-heads it reads where the field offers the split (`Field.medial_outside` / `medial_inside`, the network
-does): Φ, the gradient head and M⁺ for every lane, M⁻ only on an iteration where some active lane is inside
-on a ray that started inside. The final step orders the rays hits first and runs the gradients over
-groups of rays behind a ``lax.cond`` (see `_finish`), so misses cost nothing there.
+Cost (issue 13 item 6). A medial step in the lane pool evaluates only the heads it reads where the field
+offers the split (`Field.medial_outside` / `medial_inside`, the network does): Φ, the gradient head and M⁺
+for every lane, M⁻ only on an iteration where some active lane is inside on a ray that started inside. The
+final step orders the rays hits first and runs the gradients over groups of rays behind a ``lax.cond`` (see
+`_finish`), so misses cost nothing there.
 
 Sign convention. The first evaluation, at the origin, fixes the side s = ±1 the ray starts on; every
 tracer then steps by s·f, so a ray that starts inside traces the complement and finds its exit point,
@@ -87,9 +86,6 @@ class Tracer:
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step
     lanes: int = 4096  # > 0: march through a pool of this many lanes refilled from a ray queue; 0: vmapped loops
-    # False: the previous (issue 13 item 6) path, kept for benchmarks and equality tests: every medial step
-    # evaluates all four heads, and the final step evaluates two Φ-gradients on every ray, misses included.
-    fast: bool = True
 
     def __post_init__(self):
         if self.kind not in TRACERS:
@@ -408,7 +404,7 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
     b = int(min(lanes, n))
     init, body = tracer_parts(field, tracer)
     lane_init = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), init)
-    if tracer.kind == "medial" and tracer.fast and field.medial_outside is not None:
+    if tracer.kind == "medial" and field.medial_outside is not None:
         step = _split_medial_pool_step(field, tracer, params)
     else:
         vstep = jax.vmap(lambda o, d, s: body(params, o, d, s))
@@ -462,21 +458,6 @@ def march_queue(field: Field, params, origins: jax.Array, directions: jax.Array,
 FINISH_CHUNK = 2048  # rays per final-step evaluation: small enough that the last, part-filled one wastes little
 
 
-def _finish_all(field: Field, params, origins, directions, t, hit, iters, tr: Tracer) -> TraceResult:
-    """The previous final step (Tracer(fast=False)): two Φ-gradients on every ray, misses included."""
-    t = jnp.where(hit, t, jnp.float32(tr.t_max))
-    x0 = origins + t[:, None] * directions
-    if tr.refine:
-        f, g = field.sdf_and_grad(params, x0)
-        delta = _newton_delta(f, g, directions, tr)
-        t = jnp.where(hit, t + delta, t)
-        position = origins + t[:, None] * directions
-    else:
-        position = x0
-    normal = jnp.where(hit[:, None], field.normal(params, position), 0.0)
-    return TraceResult(jnp.where(hit, t, jnp.inf), hit, position, normal, iters)
-
-
 def _newton_delta(f, g, directions, tr: Tracer):
     slope = jax.lax.stop_gradient(jnp.sum(g * directions, axis=-1))
     slope = jnp.where(jnp.abs(slope) > 1e-6, slope, jnp.where(slope < 0, -1e-6, 1e-6))
@@ -493,9 +474,8 @@ def _finish(field: Field, params, origins, directions, t, hit, iters, tr: Tracer
     behind a lax.cond on whether it holds a hit: the two Φ-gradients (value-and-gradient at the stopping
     point, gradient at the refined point) are paid per hit plus one part-filled group, not per ray.
     Static shapes throughout, and differentiable (the gathers, lax.map and lax.cond all have reverse
-    mode). The values are those of `_finish_all`: the same points reach the same field functions."""
-    if not tr.fast:
-        return _finish_all(field, params, origins, directions, t, hit, iters, tr)
+    mode). The values are those of a Newton step and normal on every hit (tests/test_tracers.py checks them
+    against one)."""
     n = t.shape[0]
     chunk = int(min(chunk, n))
     groups = -(-n // chunk)
@@ -560,7 +540,7 @@ def trace_chunked(field: Field, params, origins, directions, tracer: "Tracer | s
     tr = as_tracer(tracer, **tracer_options)
     n = origins.shape[0]
     chunk = int(min(chunk_size, n))
-    if tr.lanes > 0 and tr.fast:
+    if tr.lanes > 0:
         # The lane pool takes any number of rays; then one ordering of all of them, hits first, so that the
         # final step's groups (at most chunk rays each, memory bounded) hold only hits.
         o_stop, d_stop, p_stop = jax.lax.stop_gradient((origins, directions, params))
@@ -568,16 +548,9 @@ def trace_chunked(field: Field, params, origins, directions, tracer: "Tracer | s
         return _finish(field, params, origins, directions, t, hit, iters, tr, chunk=min(chunk, FINISH_CHUNK))
     n_chunks = -(-n // chunk)
     total = n_chunks * chunk
-    o_all, d_all = _pad_rows(origins, total), _pad_rows(directions, total)
-    o = o_all.reshape(n_chunks, chunk, 3)
-    d = d_all.reshape(n_chunks, chunk, 3)
-    if tr.lanes > 0:
-        o_stop, d_stop, p_stop = jax.lax.stop_gradient((o_all, d_all, params))
-        t, hit, iters = march_queue(field, p_stop, o_stop, d_stop, tr, tr.lanes)
-        loop = (t.reshape(n_chunks, chunk), hit.reshape(n_chunks, chunk), iters.reshape(n_chunks, chunk))
-        out = jax.lax.map(lambda a: _finish(field, params, a[0], a[1], a[2], a[3], a[4], tr), (o, d) + loop)
-    else:
-        out = jax.lax.map(lambda od: trace(field, params, od[0], od[1], tr), (o, d))
+    o = _pad_rows(origins, total).reshape(n_chunks, chunk, 3)
+    d = _pad_rows(directions, total).reshape(n_chunks, chunk, 3)
+    out = jax.lax.map(lambda od: trace(field, params, od[0], od[1], tr), (o, d))
     return jax.tree_util.tree_map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
 
 

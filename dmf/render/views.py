@@ -2,6 +2,7 @@
 
 - `framed_views`: orbit cameras around a shape's bounds, at the distance that frames them;
 - `bounding_sphere_start`: rays moved forward to where they enter a bounding sphere;
+- `rays_toward_bounds`: random rays from a sphere around a shape's bounds towards its box, the tracer probes' rays;
 - `render_rays_np`: `dmf.render.render_rays`, jitted once, numpy in and out;
 - `images_of`: its per-ray outputs as (H, W) images, as `dmf.render.render` gives them.
 
@@ -41,6 +42,24 @@ def bounding_sphere_start(origins: np.ndarray, directions: np.ndarray, centre, r
     return origins + t0[:, None] * directions, entered, t0
 
 
+def rays_toward_bounds(bounds, n: int, seed: int, start: float = 1.6, spread: float = 0.6, reach: float = 3.5):
+    """(origins, unit directions, t_max), float32: n rays from a sphere of `start` × the bounds' bounding radius
+    towards uniform points of the central `spread` fraction of the box, and t_max = `reach` × that radius.
+
+    Aimed at the box rather than along camera rays, so that every ray meets the shape's neighbourhood and the
+    iteration counts are about the shape (tests/test_medial_backface_tracer.py, benchmarks.tracer_steps)."""
+    lo, hi = (np.asarray(b, np.float64) for b in bounds)
+    centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    origins = centre + start * radius * u
+    targets = centre + spread * (hi - lo) / 2 * rng.uniform(-1, 1, (n, 3))
+    d = targets - origins
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return jnp.asarray(origins, jnp.float32), jnp.asarray(d, jnp.float32), reach * radius
+
+
 # Field and tracer are static pytrees: one compile per (field, tracer, shadows, ray count), shared by all callers.
 _render_rays_jit = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
 
@@ -65,4 +84,5 @@ def images_of(out: dict[str, np.ndarray], camera) -> dict[str, np.ndarray]:
     return {k: v for k, v in images._asdict().items() if v is not None}
 
 
-__all__ = ["framed_views", "bounding_sphere_start", "render_rays_np", "numpy_outputs", "images_of"]
+__all__ = ["framed_views", "bounding_sphere_start", "rays_toward_bounds", "render_rays_np", "numpy_outputs",
+           "images_of"]

@@ -19,6 +19,7 @@ import sys
 
 import numpy as np
 
+from dmf.cli.options import RES_MAX, RES_MIN, check_resolution
 from dmf.errors import DmfInputError
 
 # What `dmf ao` writes into --out DIR: the two views, the figure, the metrics.
@@ -40,7 +41,7 @@ def register(sub) -> None:
                    help="MODEL_DIR to render, or 'calibrate MODEL_DIR' to fit and store the constants")
     p.add_argument("--mesh", required=True, help="the exact mesh (the training mesh for calibrate)")
     p.add_argument("--out", default=None, help="output directory (render)")
-    p.add_argument("--res", type=int, default=160, help="image width and height (default 160)")
+    p.add_argument("--res", type=int, default=160, help=f"image width and height, {RES_MIN} to {RES_MAX} (default 160)")
     p.add_argument("--view", type=float, nargs=2, default=[30.0, 20.0], metavar=("AZ", "EL"),
                    help="first orbit view in degrees (default 30 20); the second is 40° further in azimuth")
     p.add_argument("--samples", type=int, default=256, help="reference rays per point (default 256)")
@@ -68,8 +69,7 @@ def run(args) -> int:
 def _check(args):
     if args.samples < 1:
         raise DmfInputError(f"--samples must be positive, got {args.samples}")
-    if not 8 <= args.res <= 2048:
-        raise DmfInputError(f"--res must be between 8 and 2048, got {args.res}")
+    check_resolution("--res", args.res)
 
 
 def run_calibrate(args, model_dir) -> int:

@@ -12,12 +12,12 @@
 from __future__ import annotations
 
 import pathlib
-import sys
 import time
 
 import numpy as np
 
 from dmf.atomic import atomic_path, save_json
+from dmf.cli.options import check_resolution
 from dmf.errors import DmfInputError
 
 MAJOR, MINOR = 1.0, 0.35
@@ -90,10 +90,8 @@ def check_args(args) -> pathlib.Path:
     given = [n for n in (args.steps, args.lbfgs_steps) if n is not None]
     if any(n < 0 for n in given) or (len(given) == 2 and sum(given) < 1):
         raise DmfInputError("--steps and --lbfgs-steps must be >= 0, and not both 0")
-    if not 16 <= args.render_res <= 4096:
-        raise DmfInputError(f"--render-res must be within 16..4096, got {args.render_res}")
-    if not 8 <= args.res <= 2048:
-        raise DmfInputError(f"--res must be within 8..2048, got {args.res}")
+    check_resolution("--render-res", args.render_res)
+    check_resolution("--res", args.res)
     return check_output_dir(args.out, "--out")
 
 
@@ -131,7 +129,7 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, exact_slice: d
     images, stats = {}, {}
     for tracer in ("sphere", "medial"):
         exr = out / f"render_{tracer}.exr"
-        render_model(model, tracer, args.render_res, exr, out / f"render_{tracer}.json", out / f"render_{tracer}.png")
+        render_view(model, tracer, args.render_res, exr, out / f"render_{tracer}.json", out / f"render_{tracer}.png")
         # Read back by channel name, as any user of the EXR would.
         images[tracer], _ = read_exr(exr)
         stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
@@ -220,36 +218,21 @@ def quick_steps(steps: int | None, lbfgs_steps: int | None) -> tuple[int, int]:
 
 
 def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, lbfgs_steps: int, seed: int = 0) -> None:
-    """What `dmf train MESH --preset quick --steps S --lbfgs-steps L --out MODEL --no-resume` does."""
-    import dataclasses
+    """What `dmf train MESH --preset quick --steps S --lbfgs-steps L --out MODEL --overwrite --no-ao-calibration`
+    does (its library function): the demo's model is always trained afresh."""
+    from dmf.model.training import RunOptions, train_model_directory
 
-    from dmf.geometry import load_geometry
-    from dmf.model import network, training
-
-    geometry = load_geometry(mesh_path)
-    config = dataclasses.replace(training.preset("quick", geometry.dim), steps=steps, lbfgs_steps=lbfgs_steps)
-    model.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    print(f"dmf train: building sample pools for {mesh_path}", file=sys.stderr)
-    pools = training.build_pools(geometry, config, seed)
-    budget = None if config.time_budget_s is None else config.time_budget_s - (time.perf_counter() - t0)
-    result = training.train(geometry, config, seed=seed, checkpoint_path=model / "checkpoint.npz", resume=False,
-                            show_progress=True, pools=pools, log=[], time_budget_s=budget)
-    config_dict = training.model_config(result.params, config, preset="quick", source=mesh_path, geometry=geometry,
-                                        seed=seed)
-    metrics = {"steps": config.steps + config.lbfgs_steps, "steps_done": result.steps_done,
-               "param_count": network.param_count(result.params), "wall_s": round(time.perf_counter() - t0, 3),
-               "pool_s": round(result.pool_seconds, 3), "final": result.log[-1] if result.log else {}}
-    training.save_trained_model(model, result.params, config_dict, result.log, metrics)
-    print(f"dmf train: wrote {model}", file=sys.stderr)
+    train_model_directory(mesh_path, model, RunOptions(preset="quick", seed=seed, steps=steps, lbfgs_steps=lbfgs_steps,
+                                                       overwrite=True))
 
 
-def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, stats_path: pathlib.Path,
-                 preview: pathlib.Path) -> None:
-    """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P` does."""
-    from dmf import source_options as defaults
-    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
-    from dmf.render.exr import write_preview_png, write_render_exr
+def render_view(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, stats_path: pathlib.Path,
+                preview: pathlib.Path) -> dict:
+    """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P`
+    does (its library function), with the demo's medial settings; the render's stats."""
+    from dmf.apps.render_files import RenderFiles, render_to_files
+    from dmf.apps.sources import framed_orbit, load_field_source
+    from dmf.cli import options as defaults
     from dmf.render.tracers import Tracer
 
     source = load_field_source(model=str(model))
@@ -257,16 +240,7 @@ def render_model(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, st
     # The same ε, cap, t_max and rays for both kinds; understep and medial_check act on medial tracing only.
     tracer = Tracer(kind, epsilon=defaults.EPSILON, t_max=float(t_max), max_iterations=defaults.MAX_ITERATIONS,
                     understep=MEDIAL_UNDERSTEP, medial_check=MEDIAL_CHECK, medial_scale=MEDIAL_SCALE)
-    rendered = render_source(source, camera, tracer, defaults.CHUNK, desc=f"render {res}x{res} {kind}")
-    metadata = render_metadata(source, camera, tracer, shadows=False)
-    write_render_exr(exr, rendered.images, metadata)
-    write_preview_png(preview, rendered.images.rgb, rendered.images.alpha)
-    save_json(stats_path, {"stats": rendered.stats, **metadata})
-    st = rendered.stats
-    h = st["iterations_hit"]["mean"]
-    print(f"dmf: {exr}: {res}x{res} {kind}, hit {st['hit_fraction']:.3f}, iterations {st['iterations_all']['mean']:.2f} "
-          f"(hit {h if h is None else round(h, 2)}), compile {st['compile_s']:.2f} s, run {st['run_s']:.2f} s",
-          file=sys.stderr)
+    return render_to_files(source, camera, tracer, RenderFiles(exr, preview, stats_path), defaults.CHUNK)
 
 
 def compare_tracers(sphere: dict, medial: dict) -> dict:

@@ -6,14 +6,20 @@ import sys
 
 from dmf.errors import DmfInputError
 
+POINTS = 20000  # dmf.model.evaluate.evaluate(n_points)
+SEED = 1  # dmf.model.evaluate.evaluate(seed)
+CHAMFER_RESOLUTION = {3: 128, 2: 512}  # dmf.model.evaluate.CHAMFER_RESOLUTION
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluate a trained model directory against the exact geometry",
                               description=__doc__)
     p.add_argument("model_dir")
-    p.add_argument("--points", type=int, default=20000, help="near-surface and uniform points (each)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--resolution", type=int, default=None, help="marching-cubes grid (default 128; 512 in 2D)")
+    p.add_argument("--points", type=int, default=POINTS,
+                   help=f"near-surface and uniform points (each; default {POINTS})")
+    p.add_argument("--seed", type=int, default=SEED)
+    p.add_argument("--resolution", type=int, default=None,
+                   help=f"marching-cubes grid (default {CHAMFER_RESOLUTION[3]}; {CHAMFER_RESOLUTION[2]} in 2D)")
     p.add_argument("--source", default=None, help="override the source recorded in config.json")
     p.set_defaults(func=run)
 
@@ -33,13 +39,14 @@ def run(args) -> int:
     params, config = model_io.load_model(args.model_dir)
     # After load_model, so that a missing model directory is reported as that; before the evaluation.
     out = atomic.check_output_file(pathlib.Path(args.model_dir) / "eval.json", "MODEL_DIR")
-    source = args.source or config.get("source")
+    recorded = model_io.ModelConfig.from_dict(config)
+    source = args.source or recorded.source
     if not source:
         raise DmfInputError(f"{args.model_dir}: config.json records no source; pass --source")
     geometry = load_geometry(source)
     metrics = evaluate.evaluate(params, geometry, n_points=args.points, seed=args.seed, resolution=args.resolution)
     metrics["source"] = str(source)
-    metrics["preset"] = config.get("preset")
+    metrics["preset"] = recorded.preset
     atomic.save_json(out, metrics)
     summary = {k: metrics[k] for k in ("sdf_mae_near", "medial_mae_inner", "medial_median_outer",
                                        "maximality_violation", "chamfer")}

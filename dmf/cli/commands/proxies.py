@@ -19,6 +19,10 @@ import numpy as np
 
 from dmf.errors import DmfInputError
 
+SEPARATION_EPSILON = 0.3  # dmf.apps.proxies.SEPARATION_EPSILON
+SEPARATIONS = ("points", "centers")  # dmf.apps.proxies.SEPARATIONS
+SEPARATION = "points"  # dmf.apps.proxies.SEPARATION
+
 
 def register(sub) -> None:
     p = sub.add_parser("proxies", help="sphere collision proxies of a trained medial field (furthest sphere sampling)",
@@ -34,8 +38,8 @@ def register(sub) -> None:
                    help="shrink spheres to lie inside the exact (needs --mesh) or learned Φ (default: exact "
                         "with --mesh, else learned)")
     p.add_argument("--epsilon", type=float, default=None,
-                   help="ε of eq. 12 in normalised units (default 0.3, proxies.SEPARATION_EPSILON)")
-    p.add_argument("--separation", choices=("points", "centers"), default="points",
+                   help=f"ε of eq. 12 in normalised units (default {SEPARATION_EPSILON:g})")
+    p.add_argument("--separation", choices=SEPARATIONS, default=SEPARATION,
                    help="eq. 12's distance: between the sample points (default; best on meshes) or the sphere "
                         "centres (better where all spheres share one radius, e.g. a capsule)")
     p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
@@ -50,7 +54,7 @@ def run(args) -> int:
     from dmf.apps import proxies
     from dmf.atomic import check_output_file, save_json
     from dmf.geometry import load_geometry
-    from dmf.model.model_io import load_model, load_normalization
+    from dmf.model.model_io import ModelConfig, load_model, load_normalization
 
     check_output_file(args.out, "--out", (".json",))
     if args.spheres < 1:
@@ -67,7 +71,7 @@ def run(args) -> int:
 
     params, config = load_model(args.model)
     norm = load_normalization(config)
-    dim = int(config.get("dim", config.get("network", {}).get("dim", 3)))
+    dim = ModelConfig.from_dict(config).dim
     shape = None
     if args.mesh:
         # Checked on the name, before loading: a silhouette for a 3D model (or a mesh for a 2D one) is a mix-up.

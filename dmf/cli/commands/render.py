@@ -9,19 +9,19 @@ and a progress bar shows the work; compile and run times are measured separately
 from __future__ import annotations
 
 import math
-import sys
-
-import numpy as np
 
 from dmf import distributed
+from dmf.cli import distributed_options
+from dmf.cli.options import (BDF_TRACERS, MEDIAL_TRACERS, RES_MAX, RES_MIN, add_source_arguments,
+                              check_resolution, check_tracer_arguments)
 from dmf.errors import DmfInputError
-from dmf.source_options import BDF_TRACERS, MEDIAL_TRACERS, add_source_arguments, check_tracer_arguments
 
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="render a model, scene or mesh grid with one tracer into an EXR")
     add_source_arguments(p)
-    p.add_argument("--res", type=int, nargs="+", default=[512], metavar=("W", "H"), help="resolution (default 512²)")
+    p.add_argument("--res", type=int, nargs="+", default=[512], metavar=("W", "H"),
+                   help=f"image width [and height], each {RES_MIN} to {RES_MAX} (default 512²)")
     p.add_argument("--view", type=float, nargs="+", default=None, metavar="DEG",
                    help="orbit view: AZIMUTH ELEVATION [DISTANCE] in degrees (distance in field units; "
                         "default 30 20 and a distance that frames the bounds)")
@@ -30,20 +30,20 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output .exr")
     p.add_argument("--stats", default=None, help="write iteration statistics and timings to this .json")
     p.add_argument("--preview", default=None, help="also write a tone-mapped preview to this .png")
-    distributed.add_arguments(p)
+    distributed_options.add_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     # The library (JAX) is imported here, not at the top, so that `dmf --help` and argument errors stay instant.
-    from dmf.apps.sources import framed_orbit, load_field_source, render_metadata, render_source
-    from dmf.atomic import atomic_outputs, check_output_file, save_json
-    from dmf.render.exr import render_channels, write_exr, write_preview_png
+    from dmf.apps.render_files import RenderFiles, render_to_files
+    from dmf.apps.sources import framed_orbit, load_field_source
+    from dmf.atomic import check_output_file
     from dmf.render import ray_mesh
     from dmf.render.tracers import Tracer
 
-    processes = distributed.initialize(args)
-    distributed.agree_on_arguments(args, processes)
+    processes = distributed_options.initialize(args)
+    distributed_options.agree_on_arguments(args, processes)
 
     def prepare():
         # Every output is checked before the render, so that an unwritable one fails at once, and never after the
@@ -53,8 +53,9 @@ def run(args) -> int:
             check_output_file(args.stats, "--stats", (".json",))
         if args.preview:
             check_output_file(args.preview, "--preview", (".png",))
-        if len(args.res) not in (1, 2) or min(args.res) < 1 or max(args.res) > 16384:
-            raise DmfInputError("--res takes W [H], each between 1 and 16384")
+        if len(args.res) not in (1, 2):
+            raise DmfInputError(f"--res takes W [H], got {len(args.res)} numbers")
+        check_resolution("--res", args.res)
         width = args.res[0]
         height = args.res[1] if len(args.res) == 2 else width
         view = args.view if args.view is not None else [30.0, 20.0]
@@ -74,35 +75,12 @@ def run(args) -> int:
                                      width, height)
         tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
                         max_iterations=int(args.max_iterations), understep=float(args.understep))
-        return source, camera, tracer, width, height
+        return source, camera, tracer
 
     # Several processes share one image: each traces its devices' blocks of rays, all of them get the image,
     # and process 0 alone writes it. A user error on any process stops every one (one line each).
-    source, camera, tracer, width, height = distributed.checked_together(prepare, processes)
-    rendered = render_source(source, camera, tracer, args.chunk, args.shadows, mfao=args.ao == "mfao",
-                             desc=f"render {width}x{height} {args.tracer}",
-                             mesh=ray_mesh() if args.all_devices or processes.many else None)
-    if processes.index != 0:
-        return 0
-    stats = rendered.stats
-    metadata = render_metadata(source, camera, tracer, args.shadows)
-    channels = render_channels(rendered.images, rendered.ao)
-    rgb, hit = rendered.images.rgb, rendered.images.hit
-    # Only the EXR's channels (and the preview's rgb and hit) are kept past this point: at 4096² the other
-    # whole-image arrays are some 400 MiB that would otherwise sit beside the writer's interleaved copy.
-    del rendered
-    # The EXR, preview and stats replace their files together: if the preview or the stats cannot be written
-    # (a full disk), no new EXR is left without them, and every old file is still there.
-    outputs = [args.out] + [p for p in (args.preview, args.stats) if p]
-    with atomic_outputs(outputs) as temps:
-        write_exr(temps[0], channels, metadata)
-        del channels
-        if args.preview:
-            write_preview_png(temps[1], rgb, hit.astype(np.float32))
-        if args.stats:
-            save_json(temps[-1], {"stats": stats, **metadata})
-    h = stats["iterations_hit"]["mean"]
-    print(f"dmf: {args.out}: {width}x{height} {args.tracer}, hit {stats['hit_fraction']:.3f}, "
-          f"iterations {stats['iterations_all']['mean']:.2f} (hit {h if h is None else round(h, 2)}), "
-          f"compile {stats['compile_s']:.2f} s, run {stats['run_s']:.2f} s", file=sys.stderr)
+    source, camera, tracer = distributed.checked_together(prepare, processes)
+    render_to_files(source, camera, tracer, RenderFiles(args.out, args.preview, args.stats), args.chunk, args.shadows,
+                    mfao=args.ao == "mfao", mesh=ray_mesh() if args.all_devices or processes.many else None,
+                    write=processes.index == 0)
     return 0

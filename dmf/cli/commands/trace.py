@@ -13,8 +13,8 @@ import sys
 
 import numpy as np
 
+from dmf.cli.options import BDF_TRACERS, MEDIAL_TRACERS, add_source_arguments, check_tracer_arguments
 from dmf.errors import DmfInputError
-from dmf.source_options import BDF_TRACERS, MEDIAL_TRACERS, add_source_arguments, check_tracer_arguments
 
 
 def register(sub) -> None:

@@ -2,29 +2,21 @@
 
 Models live under a cache folder as ``<sha256(source file)[:12]>-<preset>-<sha256(train config)[:8]>``, so a
 rerun (or another experiment or benchmark on the same file and preset) loads the model instead of training
-it again.
+it again. A model is trained as `dmf train` trains it (run_dir.train_model_directory), into that folder.
 """
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import pathlib
 import sys
-import time
 from typing import Any, NamedTuple
 
 from dmf.errors import DmfInputError
-from dmf.model import model_io, network
-from dmf.model.training.checkpoints import file_sha256, run_record
-from dmf.model.training.config import TrainConfig, preset as preset_config
-from dmf.model.training.loop import train
-from dmf.model.training.model_dir import METRICS, load_train_config, model_config, save_trained_model
-from dmf.model.training.pools import build_pools
-
-
-def config_hash(config_dict: dict) -> str:
-    return hashlib.sha256(json.dumps(config_dict, sort_keys=True, default=str).encode()).hexdigest()
+from dmf.model import model_io
+from dmf.model.training.checkpoints import config_hash, file_sha256
+from dmf.model.training.config import TrainConfig
+from dmf.model.training.model_dir import METRICS, load_train_config
+from dmf.model.training.run_dir import RunOptions, train_config, train_model_directory
 
 
 class TrainedModel(NamedTuple):
@@ -47,9 +39,8 @@ def _say(msg: str) -> None:
 def trained_model(geometry, source, preset: str, models, seed: int = 0,
                   overrides: dict | None = None, show_progress: bool = True) -> TrainedModel:
     """The model of `source` (a mesh or PNG file) for the preset (+ overrides), trained once and cached."""
-    config = preset_config(preset, geometry.dim)
-    if overrides:
-        config = dataclasses.replace(config, **overrides)
+    options = RunOptions(preset=preset, seed=seed, overrides=dict(overrides or {}), show_progress=show_progress)
+    config = train_config(options, [geometry])
     directory = pathlib.Path(models) / model_key(source, preset, config, seed)
     if model_io.is_model_directory(directory):
         params, config_dict = model_io.load_model(directory)
@@ -64,16 +55,6 @@ def trained_model(geometry, source, preset: str, models, seed: int = 0,
         _say(f"using the cached model {directory}")
         return TrainedModel(params, config_dict, directory, True, seconds, config)
     _say(f"training {preset} preset on {source} -> {directory}")
-    directory.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    pools = build_pools(geometry, config, seed)
-    result = train(geometry, config, seed=seed, checkpoint_path=directory / "checkpoint.npz",
-                   show_progress=show_progress, pools=pools, run=run_record(source, config, seed))
-    config_dict = model_config(result.params, config, preset=preset, source=source, geometry=geometry,
-                               seed=seed, source_sha256=file_sha256(source))
-    wall = time.perf_counter() - t0
-    metrics = {"steps": config.steps + config.lbfgs_steps, "param_count": network.param_count(result.params),
-               "wall_s": round(wall, 3), "pool_s": round(result.pool_seconds, 3),
-               "final": result.log[-1] if result.log else {}}
-    save_trained_model(directory, result.params, config_dict, result.log, metrics)
-    return TrainedModel(result.params, config_dict, directory, False, wall, config)
+    outcome = train_model_directory(source, directory, options, geometry=geometry)
+    return TrainedModel(outcome.results[0].params, model_io.load_config(directory), directory, False, outcome.seconds,
+                        config)

@@ -21,6 +21,7 @@ import numpy as np
 from dmf import atomic, inputs
 from dmf.errors import DmfInputError
 from dmf.model.model_io import flatten_params, unflatten_params
+from dmf.model.network import RETIRED_GRID_KEYS
 from dmf.model.training.config import TrainConfig
 
 CHECKPOINT = "checkpoint.npz"
@@ -35,6 +36,11 @@ def file_sha256(path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def config_hash(config_dict: dict) -> str:
+    """A hash of a JSON-able dict that its key order does not change: the names of cached models and pools."""
+    return hashlib.sha256(json.dumps(config_dict, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def source_identity(source) -> dict:
@@ -76,6 +82,10 @@ def run_differences(recorded: dict | None, wanted: dict) -> list[str]:
     if recorded.get("source") != wanted["source"]:
         out.append(f"source ({_short_source(recorded.get('source') or {})}, this run {_short_source(wanted['source'])})")
     a, b = _flat(recorded.get("train") or {}), _flat(wanted["train"])
+    # A run recorded before issue 23 names the removed feature-grid keys; where they say "no grid" it is the
+    # same run as one recorded after (a gridded one still differs, in grid_levels).
+    if a.get("network.grid_levels", 0) == 0:
+        a = {k: v for k, v in a.items() if k.removeprefix("network.") not in RETIRED_GRID_KEYS}
     keys = sorted(k for k in set(a) | set(b) if a.get(k, ...) != b.get(k, ...))
     if keys:
         shown = "; ".join(f"{k} {a.get(k, 'unset')}, this run {b.get(k, 'unset')}" for k in keys[:4])

@@ -62,72 +62,71 @@ class TrainConfig:
         return cls(**d)
 
 
+# The named presets: each is the network's and the loss weights' values, then the TrainConfig fields that
+# differ from its defaults; `preset` adds the source's dimension, the only thing that varies with it.
+PRESET_VALUES: dict[str, dict[str, Any]] = {
+    # A tiny net (3934 params in 3D), 200 ArmijoSGD steps then 400 LBFGS iterations: a recognisable shape in
+    # about 70 s of CPU time (`dmf demo`, a first look; tests train shortened runs of it).
+    "quick": dict(
+        network=dict(fourier_features=8, fourier_sigma=2.0, fourier_amplitude=1.0, width=32, depth=2, head_width=16,
+                     head_depth=1),
+        weights=dict(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0, inscription=50.0, curvature=0.0),
+        # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
+        # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
+        solver="armijo", learning_rate=1e-2,
+        # 200 SGD steps then 400 LBFGS iterations (what `dmf demo` ran before issue 12): a recognisable
+        # shape in about a minute. With the volume sampling of before (σ 0.01, 0.05) the torus scene
+        # sphere-traced as a wall of spurious surface and bunny_20k with floaters by its ears; adding
+        # σ 0.2 removed both. Half the pool uniform did too, but the demo's medial tracer then tunnelled
+        # (depth agreement 0.958 against 0.999 with a fifth); 1000 SGD steps halved the torus's SDF error
+        # but tunnelled more (0.82). BUILD_NOTES, issue 12.
+        steps=200, lbfgs_steps=400,
+        surface_batch=256, volume_batch=256, medial_batch=128,
+        pool_surface=4096, pool_volume=4096, pool_medial=1024,
+        noise_sigmas=(0.01, 0.05, 0.2), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=50,
+    ),
+    # The CPU quality preset: exact-geometry supervision (volume SDF from the exact SDF, M from the exact
+    # medial field), pools precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50
+    # iterations: per iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k
+    # (BUILD_NOTES). M⁺ is supervised in log space with its targets clipped at 1, and the SDF batches are half
+    # the medial one: of the variants measured on bunny_20k in 240 s (BUILD_NOTES), this gave the lowest SDF
+    # and exterior errors. The wall-time budget (300 s: issue 13's budget; 560 s before) keeps the command
+    # near 5 minutes; lbfgs_steps is only a ceiling. Each line search starts from a unit step ("max"): at 500
+    # iterations on bunny_20k it was better on all four errors than "increase" and ran fewer evaluations per
+    # iteration (BUILD_NOTES, issue 13).
+    "default": dict(
+        network=dict(fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0, width=128, depth=4, head_width=64,
+                     head_depth=1),
+        weights=dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0, eikonal=1.0, gradient_head=1.0,
+                     surface_regulariser=0.0, curvature=0.0, maximality=100.0, inscription=0.0, orthogonality=0.0,
+                     medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+        steps=0, lbfgs_steps=8000, lbfgs_batch_scale=2, lbfgs_rotate=50,
+        surface_batch=1024, volume_batch=1024, medial_batch=2048,
+        pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
+        noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
+        lbfgs_linesearch_init="max",
+        checkpoint_every=100, time_budget_s=300.0,
+    ),
+    # The release's architecture and loss weights (self-supervised medial terms, no M supervision).
+    "paper": dict(
+        network=dict(),
+        weights=dict(),
+        steps=2000, solver="armijo", learning_rate=1e-2, momentum=0.9,
+        surface_batch=8192, volume_batch=8192, medial_batch=8192, curvature_batch=2048,
+        pool_surface=1_000_000, pool_volume=1, pool_medial=1,
+        noise_sigmas=(0.5,), uniform_fraction=0.0, checkpoint_every=250,
+    ),
+}
+PRESETS = tuple(PRESET_VALUES)
+
+
 def preset(name: str, dim: int = 3) -> TrainConfig:
-    """The named preset for a d-dimensional source.
-
-    quick: a tiny net (3934 params in 3D), 200 ArmijoSGD steps then 400 LBFGS iterations: a recognisable
-      shape in about 70 s of CPU time (`dmf demo`, a first look; tests train shortened runs of it).
-    default: the CPU quality preset — exact volume-SDF supervision and direct M supervision from the exact
-      medial field, pools precomputed once, LBFGS within a 300 s wall budget (issue 13; 560 s before).
-    paper: the release's architecture and loss weights (self-supervised medial terms, no M supervision).
-    """
-    if name == "quick":
-        return TrainConfig(
-            network=NetworkConfig(dim=dim, fourier_features=8, fourier_sigma=2.0, fourier_amplitude=1.0,
-                                  width=32, depth=2, head_width=16, head_depth=1),
-            weights=LossWeights(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0,
-                                inscription=50.0, curvature=0.0),
-            # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
-            # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
-            solver="armijo", learning_rate=1e-2,
-            # 200 SGD steps then 400 LBFGS iterations (what `dmf demo` ran before issue 12): a recognisable
-            # shape in about a minute. With the volume sampling of before (σ 0.01, 0.05) the torus scene
-            # sphere-traced as a wall of spurious surface and bunny_20k with floaters by its ears; adding
-            # σ 0.2 removed both. Half the pool uniform did too, but the demo's medial tracer then tunnelled
-            # (depth agreement 0.958 against 0.999 with a fifth); 1000 SGD steps halved the torus's SDF error
-            # but tunnelled more (0.82). BUILD_NOTES, issue 12.
-            steps=200, lbfgs_steps=400,
-            surface_batch=256, volume_batch=256, medial_batch=128,
-            pool_surface=4096, pool_volume=4096, pool_medial=1024,
-            noise_sigmas=(0.01, 0.05, 0.2), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=50,
-        )
-    if name == "default":
-        # Exact-geometry supervision (volume SDF from the exact SDF, M from the exact medial field), pools
-        # precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50 iterations: per
-        # iteration and per second it beat ArmijoSGD by ~3x in volume-SDF error on bunny_20k (BUILD_NOTES).
-        # M⁺ is supervised in log space with its targets clipped at 1, and the SDF batches are half the
-        # medial one: of the variants measured on bunny_20k in 240 s (BUILD_NOTES), this gave the lowest
-        # SDF and exterior errors. The wall-time budget (300 s: issue 13's budget; 560 s before) keeps the command
-        # near 5 minutes; lbfgs_steps is only a ceiling. Each line search starts from a unit step ("max"):
-        # at 500 iterations on bunny_20k it was better on all four errors than "increase" and ran fewer
-        # evaluations per iteration (BUILD_NOTES, issue 13).
-        return TrainConfig(
-            network=NetworkConfig(dim=dim, fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0,
-                                  width=128, depth=4, head_width=64, head_depth=1),
-            weights=LossWeights(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0,
-                                eikonal=1.0, gradient_head=1.0, surface_regulariser=0.0, curvature=0.0,
-                                maximality=100.0, inscription=0.0, orthogonality=0.0,
-                                medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
-            steps=0, lbfgs_steps=8000, lbfgs_batch_scale=2, lbfgs_rotate=50,
-            surface_batch=1024, volume_batch=1024, medial_batch=2048,
-            pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
-            noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
-            lbfgs_linesearch_init="max",
-            checkpoint_every=100, time_budget_s=300.0,
-        )
-    if name == "paper":
-        return TrainConfig(
-            network=NetworkConfig(dim=dim),
-            weights=LossWeights(),
-            steps=2000, solver="armijo", learning_rate=1e-2, momentum=0.9,
-            surface_batch=8192, volume_batch=8192, medial_batch=8192, curvature_batch=2048,
-            pool_surface=1_000_000, pool_volume=1, pool_medial=1,
-            noise_sigmas=(0.5,), uniform_fraction=0.0, checkpoint_every=250,
-        )
-    raise DmfInputError(f"unknown preset {name!r} (expected quick, default or paper)")
-
-
-PRESETS = ("quick", "default", "paper")
+    """The named preset (PRESET_VALUES) for a d-dimensional source."""
+    if name not in PRESET_VALUES:
+        raise DmfInputError(f"unknown preset {name!r} (expected quick, default or paper)")
+    values = dict(PRESET_VALUES[name])
+    return TrainConfig(network=NetworkConfig(dim=dim, **values.pop("network")),
+                       weights=LossWeights(**values.pop("weights")), **values)
 
 
 # The backface head's loss weight under `dmf train --bdf` (the quick preset supervises M⁺ with 10).

@@ -67,23 +67,15 @@ def save_trained_model(directory, params, config_dict: dict, log: list[dict], me
 
 def load_train_config(directory) -> TrainConfig:
     """The TrainConfig a model directory was trained with (DmfInputError if it records none or an unknown key)."""
-    config_dict = model_io.load_config(directory)
-    if "train" not in config_dict:
+    train = model_io.load_model_config(directory).train
+    if train is None:
         raise DmfInputError(f"{directory}: config.json records no train config")
-    return TrainConfig.from_dict(config_dict["train"])
+    return TrainConfig.from_dict(train)
 
 
 def model_run(config_dict: dict) -> dict | None:
     """The run record of a model's config.json (None if it records none: an older dmf wrote it)."""
-    if "source_sha256" in config_dict:
-        source = {"sha256": config_dict["source_sha256"]}
-    elif "scene" in config_dict:
-        source = {"scene": config_dict["scene"]}
-    else:
-        return None
-    if not isinstance(config_dict.get("train"), dict) or "seed" not in config_dict:
-        return None
-    return {"source": source, "train": config_dict["train"], "seed": config_dict["seed"]}
+    return model_io.ModelConfig.from_dict(config_dict).run_record()
 
 
 class ExistingRun(NamedTuple):
@@ -100,7 +92,8 @@ def existing_run(directory, run: dict) -> ExistingRun:
     checkpoint = d / CHECKPOINT
     if model_io.is_model_directory(d):
         step = checkpoint_info(checkpoint)[0] if checkpoint.is_file() else 0
-        return ExistingRun("a finished model", step, tuple(run_differences(model_run(model_io.load_config(d)), run)))
+        return ExistingRun("a finished model", step,
+                           tuple(run_differences(model_io.load_model_config(d).run_record(), run)))
     if checkpoint.is_file():
         step, recorded = checkpoint_info(checkpoint)
         return ExistingRun("a checkpoint", step, tuple(run_differences(recorded, run)))

@@ -33,6 +33,10 @@ class Pools(NamedTuple):
     volume_bdf: np.ndarray | jax.Array  # (P_v,) exact backface distance (inf: no backface); zeros when unused
 
 
+# The arrays of a Pools, in order: the names under which a pool cache file (shapes.build_pools_parallel) holds them.
+POOL_ARRAYS: tuple[str, ...] = Pools._fields
+
+
 def _noisy(surface: np.ndarray, n: int, sigmas, rng) -> np.ndarray:
     base = surface[rng.integers(0, surface.shape[0], n)]
     sig = np.asarray(sigmas, np.float64)[np.arange(n) % len(sigmas)]

@@ -31,10 +31,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from dmf import atomic, inputs
 from dmf.errors import DmfInputError
 from dmf.model import network
-from dmf.model.training.checkpoints import checkpoint_info, checkpoint_phase, load_checkpoint, save_checkpoint
+from dmf.model.training.checkpoints import (checkpoint_info, checkpoint_phase, config_hash, load_checkpoint,
+                                            save_checkpoint)
 from dmf.model.training.config import TrainConfig
 from dmf.model.training.loop import LOG, TrainResult, LoopProgram, run_loop, write_log
-from dmf.model.training.pools import Pools, build_pools
+from dmf.model.training.pools import POOL_ARRAYS, Pools, build_pools
 from dmf.model.training import steps
 from dmf.model.training.solvers import split_constants, state_loss_and_terms
 
@@ -80,8 +81,6 @@ def _stacked(trees: Sequence, pad_to: int):
 
 
 def _pool_cache_path(cache_dir: pathlib.Path, source_id: dict, config: TrainConfig, seed: int) -> pathlib.Path:
-    from dmf.model.training.cache import config_hash  # deferred: cache imports the loop, as this module does
-
     return cache_dir / f"{config_hash({'source': source_id, 'train': config.as_dict(), 'seed': seed})[:16]}.npz"
 
 
@@ -91,9 +90,9 @@ def _load_cached_pools(path: pathlib.Path) -> Pools | None:
         return None
     try:
         data, _, checked = inputs.verified_arrays(atomic.load_npz(path), path)
-        if not checked or set(data) != set(Pools._fields):
+        if not checked or set(data) != set(POOL_ARRAYS):
             return None
-        return Pools(*(data[f] for f in Pools._fields))
+        return Pools(*(data[f] for f in POOL_ARRAYS))
     except (DmfInputError, OSError, ValueError, EOFError, KeyError):
         return None
 

@@ -1,8 +1,11 @@
-"""The command-line options that pick a field source and a tracer (`dmf render`, `dmf trace`), and their defaults.
+"""The options that several commands share: a field source and a tracer (`dmf render`, `dmf trace`), and the
+one range of `--res`.
 
 Nothing here imports JAX: the options are registered whenever the parser is built, also for `dmf --help`,
 which must stay instant. Choices that the library defines (tracer kinds, scene names, presets) are
-therefore `LibraryNames`, read from their module when argparse first checks or lists them.
+therefore `LibraryNames`, read from their module when argparse first checks or lists them; the library's
+numeric defaults are copied, each beside the name it copies, and tests/test_cli_constants.py holds every
+copy equal to its original.
 """
 from __future__ import annotations
 
@@ -11,18 +14,32 @@ import math
 
 from dmf.errors import DmfInputError
 
-DEFAULT_GRID = 64
-GRID_RANGE = (4, 512)
-# The BDF correction of a source's grid uses the plain whole-cell rule (k = 1): the grid is rebuilt on every
-# `dmf render --mesh`, and k³ sub-cells cost k³ times the face search. `dmf.fields.grids` defaults to 2 for the
-# stored grids of the experiments; each value is what its users have always had.
-GRID_SUBDIVISIONS = 1
-# The tracer options' defaults (the papers' fixed ε and iteration cap, the release's medial understep).
-EPSILON = 1e-4
-MAX_ITERATIONS = 100
-UNDERSTEP = 0.95
+DEFAULT_GRID = 64  # dmf.apps.sources.DEFAULT_GRID
+GRID_SUBDIVISIONS = 1  # dmf.apps.sources.GRID_SUBDIVISIONS
+EPSILON = 1e-4  # dmf.render.tracers.Tracer.epsilon
+MAX_ITERATIONS = 100  # dmf.render.tracers.Tracer.max_iterations
+UNDERSTEP = 0.95  # dmf.render.tracers.Tracer.understep
+# The tracers refuse an understep above 1 (a step longer than the field's safe distance): checked here too,
+# so that the error names the flag and arrives before anything is loaded.
+UNDERSTEP_MAX = 1.0
 CHUNK = 65536
 INT32_MAX = 2**31 - 1
+
+# Pixels per side of an image (`dmf render`, `dmf ao`, `dmf demo`) and grid samples per axis (`dmf mesh`):
+# with fewer than 8 across the shape, neither shows anything of it. At 16384² a render's whole-image arrays
+# (about 150 bytes a pixel: 2.7 GiB peak at 4096², BUILD_NOTES "Memory bounds, measured") reach some
+# 40 GiB, the most a large host holds.
+RES_MIN, RES_MAX = 8, 16384
+# Grid samples per axis of `dmf mesh`: marching cubes evaluates N³ points, and the mesh it gives, about N²
+# triangles, is held and merged whole, so its ceiling is lower than an image's.
+MESH_RES_MAX = 2048
+
+
+def check_resolution(flag: str, values, maximum: int = RES_MAX) -> None:
+    """Every value of `flag` (one int or several) within RES_MIN..maximum, else one line (exit 2)."""
+    for value in values if isinstance(values, (list, tuple)) else (values,):
+        if not RES_MIN <= value <= maximum:
+            raise DmfInputError(f"{flag} must be between {RES_MIN} and {maximum}, got {value}")
 
 
 class LibraryNames:
@@ -48,6 +65,8 @@ class LibraryNames:
 TRACER_NAMES = LibraryNames("dmf.render.tracers", "TRACERS")
 SCENE_NAMES = LibraryNames("dmf.geometry.scenes", "SCENE_NAMES")
 PRESET_NAMES = LibraryNames("dmf.model.training", "PRESETS")
+MEDIAL_TRACERS = ("medial", "medial_backface")  # the tracers that read M
+BDF_TRACERS = ("backface", "medial_backface")  # the tracers that read b
 
 
 def add_source_arguments(p) -> None:
@@ -69,7 +88,7 @@ def add_source_arguments(p) -> None:
                    help=f"iteration cap (default {MAX_ITERATIONS})")
     p.add_argument("--epsilon", type=float, default=EPSILON, help=f"hit threshold in field units (default {EPSILON:g})")
     p.add_argument("--understep", type=float, default=UNDERSTEP,
-                   help=f"medial tracer step factor (default {UNDERSTEP})")
+                   help=f"medial tracer step factor in (0, {UNDERSTEP_MAX:g}] (default {UNDERSTEP})")
     p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
     p.add_argument("--all-devices", action="store_true",
                    help="split each chunk's rays over all devices (GPUs, or host devices with XLA_FLAGS="
@@ -88,19 +107,11 @@ def check_tracer_arguments(args) -> None:
     # inf would make every pixel a hit at its first step; nan no pixel.
     if not (math.isfinite(args.epsilon) and args.epsilon > 0):
         raise DmfInputError(f"--epsilon must be finite and positive, got {args.epsilon}")
-    if not (math.isfinite(args.understep) and args.understep > 0):
-        raise DmfInputError(f"--understep must be finite and positive, got {args.understep}")
+    if not 0 < args.understep <= UNDERSTEP_MAX:  # nan fails too
+        raise DmfInputError(f"--understep must be in (0, {UNDERSTEP_MAX:g}], got {args.understep}")
     if not 1 <= args.chunk <= INT32_MAX:
         raise DmfInputError(f"--chunk must be between 1 and {INT32_MAX}, got {args.chunk}")
     # A mesh is traced as SDF/BDF grids, which have no medial field: say so before the grids are built.
     if getattr(args, "mesh", None) is not None and args.tracer in MEDIAL_TRACERS:
         raise DmfInputError(f"--tracer {args.tracer} needs a medial field, and a --mesh is traced as SDF/BDF grids "
                             f"without one; train a model (`dmf train MESH`) and pass --model")
-
-
-MEDIAL_TRACERS = ("medial", "medial_backface")  # the tracers that read M
-BDF_TRACERS = ("backface", "medial_backface")  # the tracers that read b
-
-
-__all__ = ["DEFAULT_GRID", "GRID_RANGE", "GRID_SUBDIVISIONS", "EPSILON", "MAX_ITERATIONS", "UNDERSTEP", "CHUNK", "INT32_MAX", "LibraryNames", "TRACER_NAMES", "MEDIAL_TRACERS", "BDF_TRACERS", "SCENE_NAMES",
-           "PRESET_NAMES", "add_source_arguments", "check_tracer_arguments"]
