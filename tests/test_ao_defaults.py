@@ -105,6 +105,7 @@ def test_train_writes_calibrated_constants_and_trace_mfao_varies(torus_mesh, tor
     assert np.mean(hit_ao >= 1.0) < 0.9
 
 
+@pytest.mark.slow
 def test_failing_calibration_leaves_a_valid_model_on_the_defaults(torus_mesh, torus_stands_in, tmp_path, monkeypatch,
                                                                   capsys):
     out = tmp_path / "model"
@@ -125,6 +126,7 @@ def test_failing_calibration_leaves_a_valid_model_on_the_defaults(torus_mesh, to
     assert ao.load_constants(out) == (ao.DEFAULT_CONSTANTS, "default")
 
 
+@pytest.mark.slow
 def test_no_ao_calibration_flag(torus_mesh, tmp_path, capsys):
     out = tmp_path / "model"
     capsys.readouterr()

@@ -4,6 +4,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 import trimesh
 
 from dmf.apps import ao_views
@@ -30,6 +31,7 @@ def _stub_model(tmp_path):
     return tmp_path / "model"
 
 
+@pytest.mark.slow
 def test_ao_command_writes_images_metrics_and_calibration(tmp_path, monkeypatch, capsys):
     """The command's plumbing on a torus: the analytic field stands in for the trained network."""
     torus = scenes.torus(0.35, 0.12)

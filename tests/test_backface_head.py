@@ -64,10 +64,8 @@ def test_backface_tracing_on_the_trained_network_stops_on_its_zero_set(torus_wit
     assert np.max(np.abs(phi)) < 1e-2
 
 
-def test_the_backface_tracer_on_a_model_without_the_head_is_one_line(tmp_path, capsys):
-    model = tmp_path / "plain"
-    assert main(["train", "sphere", "--preset", "quick", "--steps", "2", "--lbfgs-steps", "0", "--out", str(model),
-                 "--quiet", "--no-ao-calibration"]) == 0
+def test_the_backface_tracer_on_a_model_without_the_head_is_one_line(tiny_model, tmp_path, capsys):
+    model, _ = tiny_model  # trained without --bdf
     capsys.readouterr()
     assert main(["render", "--model", str(model), "--tracer", "backface", "--res", "8", "--out",
                  str(tmp_path / "x.exr")]) == 2

@@ -42,9 +42,11 @@ def workdir(tmp_path_factory):
     return root
 
 
-# Snippets that split work over several devices are the slow tier's (they compile the sharded program).
+# Snippets that split work over several devices or differentiate a render are the slow tier's (they compile
+# the sharded program or the render's gradient; tests/test_render.py checks both in the fast tier).
 @pytest.mark.parametrize("line,code", [
-    pytest.param(line, code, id=f"README.md:{line}", marks=pytest.mark.slow if "set_mesh" in code else ())
+    pytest.param(line, code, id=f"README.md:{line}",
+                 marks=pytest.mark.slow if "set_mesh" in code or "jax.grad" in code else ())
     for line, code in python_blocks()])
 def test_readme_snippet_runs(line, code, workdir, tmp_path):
     script = tmp_path / f"readme_line_{line}.py"

@@ -45,6 +45,7 @@ def test_a_level_never_crossed_is_an_error():
         extract_surface(_sphere, (-0.5,) * 3, (0.5,) * 3, 9, level=5.0)
 
 
+@pytest.mark.slow
 def test_mesh_command_writes_the_zero_set_in_mesh_units(tmp_path):
     params = network.init(jax.random.PRNGKey(0), training.preset("quick").network)
     norm = Normalization(center=np.array([0.5, -1.0, 2.0]), scale=3.0)

@@ -444,8 +444,9 @@ def test_network_medial_split_equals_apply(random_tiny_network):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("tracer", [pytest.param(Tracer("sphere"), id="sphere"), pytest.param(Tracer("medial"), id="medial"),
-                                    pytest.param(Tracer("medial", medial_check=1.0), id="medial_check", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("medial"), Tracer("medial", medial_check=1.0)],
+                         ids=["sphere", "medial", "medial_check"])
 def test_fast_path_equals_the_reference_on_a_random_network(tracer, random_tiny_network):
     """Rays from random points in a box (about half start inside, so the lane pool evaluates M⁻ on some
     steps and not on others), through the lane pool and the chunked final step (groups of 128 rays, the

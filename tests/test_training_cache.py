@@ -11,6 +11,7 @@ from dmf.geometry import load_geometry
 from dmf.model import model_io, training
 
 
+@pytest.mark.slow
 def test_trained_once_then_loaded(tmp_path):
     source = icosphere_ply(tmp_path)
     geometry = load_geometry(source)
