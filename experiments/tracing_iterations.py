@@ -24,6 +24,13 @@ Target: medial/sphere ratio ≤ 0.6 with depth_agreement ≥ 0.99 and tunnelling
 the network is measured beside the others (iterations, ratio to ST, depth agreement, tunnelling), and so is
 the combined medial/backface step (`Tracer("medial_backface")`).
 --preset: the training preset (default: default; quick mode: quick).
+--sphere-rays N (default 20000; quick 256; 0: off): a second ray set, N rays from a sphere of 1.5 × the
+box's half-diagonal towards uniform points of the box (`dmf.render.views.rays_from_sphere`, --seed), so that
+the comparison is not about eight camera views. For both ray sets, medial tracing (and with the back-check)
+against sphere tracing of the same network (`dmf.render.metrics.tracing_metrics`): lost (ST's hits the
+tracer misses: the tracer's own error), misses against the exact mesh for ST and for the tracer (the
+network's error, and the network's plus the tracer's), same depth (ST's hits the tracer hits within
+1e-3 × the shape's size) and the iterations ratio.
 """
 from __future__ import annotations
 
@@ -38,9 +45,9 @@ from dmf.geometry import MeshGeometry
 from dmf.model import training
 from dmf.render.camera import camera_rays
 from dmf.render.exr import write_preview_png, write_render_exr
-from dmf.render.metrics import view_metrics
+from dmf.render.metrics import same_depth_tolerance, tracing_metrics, view_metrics
 from dmf.render.tracers import Tracer
-from dmf.render.views import bounding_sphere_start, framed_views, images_of, render_rays_np
+from dmf.render.views import bounding_sphere_start, framed_views, images_of, rays_from_sphere, render_rays_np
 from experiments import common
 
 NAME = "tracing_iterations"
@@ -53,20 +60,28 @@ PAPER = {"armadillo": ((7.1, 6.5, 8.2), (4.7, 4.3, 5.1)), "bunny": ((7.4, 6.7, 8
          "mecha": ((6.9, 6.3, 7.8), (4.8, 4.4, 5.2)), "rocker-arm": ((6.0, 5.6, 6.5), (3.7, 3.5, 4.0))}
 EPSILON = 1e-4
 MAX_ITERATIONS = 100
+# The tracers whose own error is separated from the network's, against sphere tracing on both ray sets.
+SEPARATED = ("medial", "medial_checked")
+# The second ray set's sphere, over the box's half-diagonal: every origin outside the bounding sphere (1.05).
+SPHERE_RAYS_RADIUS = 1.5
 
 
 def settings(args) -> dict:
     cfg = {"preset": "quick", "views": 8, "resolution": 24} if args.quick else \
         {"preset": "default", "views": 8, "resolution": 160}
+    cfg["sphere_rays"] = 256 if args.quick else 20000
     cfg["understep"] = 0.95
     cfg["medial_check"] = 1.0
     cfg["bdf"] = bool(args.bdf)
     for key, value in (("views", args.views), ("resolution", args.res), ("understep", args.understep),
-                       ("medial_check", args.medial_check), ("preset", args.preset)):
+                       ("medial_check", args.medial_check), ("preset", args.preset),
+                       ("sphere_rays", args.sphere_rays)):
         if value is not None:
             cfg[key] = value
     if cfg["views"] < 8 or cfg["resolution"] < 8 or not 0 < cfg["understep"] <= 1 or cfg["medial_check"] < 0:
         raise common.DmfInputError("--views must be >= 8, --res >= 8, --understep in (0, 1] and --medial-check >= 0")
+    if cfg["sphere_rays"] < 0:
+        raise common.DmfInputError(f"--sphere-rays must be >= 0, got {cfg['sphere_rays']}")
     return cfg
 
 
@@ -98,6 +113,29 @@ def _overrides(geometry, args, cfg) -> dict | None:
     return {**(overrides or {}), "network": config.network, "weights": config.weights}
 
 
+def pooled(traces: list[dict]) -> dict:
+    """The per-ray hit, depth and iterations of several views as one ray set."""
+    return {k: np.concatenate([t[k] for t in traces]) for k in ("hit", "depth", "iterations")}
+
+
+def separated_metrics(traces: dict, exact_hit: np.ndarray, entered: np.ndarray, tolerance: float) -> dict:
+    """`tracing_metrics` of each SEPARATED tracer traced against sphere tracing, over the rays that entered the
+    bounding sphere."""
+    return {k: tracing_metrics(traces["sphere"], traces[k], tolerance, exact_hit=exact_hit, active=entered)
+            for k in SEPARATED if k in traces}
+
+
+def sphere_ray_metrics(geometry, field, params, tracers: dict, cfg: dict, seed: int, centre, radius: float) -> dict:
+    """The SEPARATED tracers on cfg["sphere_rays"] rays from every direction, started where they enter the
+    bounding sphere as the camera rays are."""
+    o, d = rays_from_sphere((geometry.lo, geometry.hi), cfg["sphere_rays"], seed, SPHERE_RAYS_RADIUS)
+    start, entered, _ = bounding_sphere_start(o, d, centre, radius)
+    traces = {k: render_rays_np(field, params, start, d, tracers[k]) for k in ("sphere", *SEPARATED) if k in tracers}
+    _, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
+    return separated_metrics(traces, np.asarray(exact_hit, bool) & entered, entered,
+                             same_depth_tolerance((geometry.lo, geometry.hi)))
+
+
 def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
@@ -115,6 +153,8 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     for kind in extra:
         tracers[kind] = tracers["sphere"].replace(kind=kind)
     views, first_images = [], {}
+    camera_traces = {k: [] for k in ("sphere", *SEPARATED) if k in tracers}
+    camera_exact, camera_entered = [], []
     t_render = 0.0
     for i, cam in enumerate(common.progress(cameras, f"{spec.name} views")):
         o, d = (np.asarray(a, np.float64) for a in camera_rays(cam))
@@ -139,6 +179,10 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
                                   images["alpha"])
         t_exact, exact_hit, _ = geometry.exact.ray_first_hit(start, d)
         exact_hit = np.asarray(exact_hit, bool) & entered
+        for kind, kept in camera_traces.items():
+            kept.append(outs[kind])
+        camera_exact.append(exact_hit)
+        camera_entered.append(entered)
         views.append(view_metrics(outs["sphere"], outs["medial"], exact_hit, entered, max_iterations=MAX_ITERATIONS))
         if "medial_checked" in outs:
             views[-1]["checked"] = view_metrics(outs["sphere"], outs["medial_checked"], exact_hit, entered,
@@ -152,6 +196,15 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
         return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
 
     sphere, medial = summary("sphere_mean"), summary("medial_mean")
+    tolerance = same_depth_tolerance((lo, hi))
+    separated = {"camera_views": separated_metrics({k: pooled(v) for k, v in camera_traces.items()},
+                                                   np.concatenate(camera_exact), np.concatenate(camera_entered),
+                                                   tolerance)}
+    if cfg["sphere_rays"]:
+        t0 = time.perf_counter()
+        separated["sphere_rays"] = sphere_ray_metrics(geometry, field, model.params, tracers, cfg, args.seed, centre,
+                                                      radius)
+        t_render += time.perf_counter() - t0
     row = {"sphere": sphere, "medial": medial,
            "ratio": medial["mean"] / sphere["mean"] if sphere["mean"] > 0 else None,
            "depth_agreement": float(np.mean([w["depth_agreement"] for w in views])),
@@ -165,6 +218,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
            "baselines": {kind: checked_summary(views, kind) for kind in BASELINES},
            "backface": checked_summary(views, "backface"),
            "medial_backface": checked_summary(views, "medial_backface"),
+           "separated": separated,
            "views": views, "mesh": str(spec.path), "note": spec.note, "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "render_s": round(t_render, 2)}
     return row, first_images
@@ -222,10 +276,35 @@ def markdown(results: dict, cfg: dict) -> str:
                                      f"{100 * results['scenes'][n]['tunnelling']:.3f}%",
                                      f"{100 * results['scenes'][n]['sphere_tunnelling']:.3f}%"] + cells(c) + cells(mb)
                                     for n, c, mb in learned]))
+    text += separated_markdown(results, cfg)
     return (text + f"\nMean (min–max) over {cfg['views']} orbit views of the mean iterations per pixel at "
             f"{cfg['resolution']}², {cfg['preset']} preset, ε = {EPSILON}, cap {MAX_ITERATIONS}, medial understep {cfg['understep']}, "
             "rays from the bounding sphere. Target: ratio ≤ 0.6, depth agreement ≥ 0.99, tunnelling ≤ 0.1%. "
             "mecha is mechanical1 (a stand-in; not comparable to the paper's mecha).\n")
+
+
+def separated_markdown(results: dict, cfg: dict) -> str:
+    """One table per scene (headed by its name, so that the tables above keep one row per scene) of lost, exact
+    misses, same depth and ratio on both ray sets."""
+    names = {"medial": "medial", "medial_checked": "medial + check"}
+    sets = {"camera_views": f"{cfg['views']} views, {cfg['resolution']}²",
+            "sphere_rays": f"{cfg['sphere_rays']} sphere rays"}
+    share = lambda v: "–" if v is None else f"{100 * v:.3f}%"
+    text = ("\nThe tracer's error apart from the network's (`dmf.render.metrics.tracing_metrics`): lost = ST's hits "
+            "the tracer misses (the tracer's own error); exact misses = exact ray casting's hits (libigl) that ST, or "
+            "the tracer, misses (the network's error; the network's plus the tracer's); same depth = ST's hits that "
+            "the tracer hits within 1e-3 × the shape's size; ratio = iterations per ray over ST's. All shares of "
+            "ST's hits, or of the exact hits. Views: the orbit views above, pooled (rays that enter the bounding "
+            f"sphere); sphere rays: from a sphere of {SPHERE_RAYS_RADIUS} × the box's half-diagonal towards "
+            "uniform points of the box.\n")
+    for name, r in results["scenes"].items():
+        rows = [[sets[ray_set], names[kind], share(m["lost"]), share(m["reference_exact_misses"]),
+                 share(m["exact_misses"]), share(m["same_depth"]), common.fmt(m["ratio_per_ray"])]
+                for ray_set, metrics in r.get("separated", {}).items() for kind, m in metrics.items()]
+        if rows:
+            text += f"\n{name}:\n\n" + common.md_table(["rays", "tracer", "lost", "ST exact misses",
+                                                          "tracer exact misses", "same depth", "ratio"], rows)
+    return text
 
 
 def plot(results: dict, first: dict, out) -> None:
@@ -279,6 +358,11 @@ def run(args) -> int:
         common.say(f"{NAME}: {spec.name}: sphere {row['sphere']['mean']:.2f}, medial {row['medial']['mean']:.2f}, "
                    f"ratio {row['ratio']:.3f}, depth agreement {row['depth_agreement']:.4f}, "
                    f"tunnelling {100 * row['tunnelling']:.3f}%")
+        for ray_set, metrics in row["separated"].items():
+            m = metrics["medial"]
+            common.say(f"{NAME}: {spec.name}: {ray_set}: medial lost {common.fmt(m['lost'], 5)}, "
+                       f"same depth {common.fmt(m['same_depth'], 5)}, exact misses ST "
+                       f"{common.fmt(m['reference_exact_misses'], 5)} / medial {common.fmt(m['exact_misses'], 5)}")
         # Written after every scene, so a long default run leaves its finished rows if it is stopped.
         results["complete"] = spec == specs[-1]
         plot(results, first, args.out)
@@ -298,6 +382,8 @@ def parser():
     p.add_argument("--res", type=int, default=None, help="image width and height (default 160; quick 24)")
     p.add_argument("--medial-check", type=float, default=None,
                    help="also trace medial with this back-check factor (default 1.0; 0: off), reported beside it")
+    p.add_argument("--sphere-rays", type=int, default=None, metavar="N",
+                   help="rays from a sphere around the shape, a second ray set (default 20000; quick 256; 0: off)")
     p.add_argument("--understep", type=float, default=None,
                    help="medial step factor (default 0.95, the release's; sphere tracing takes full steps)")
     return p

@@ -90,8 +90,18 @@ def smoke_ao(tiny_model, tmp_path):
     assert any((tmp_path / "ao").glob("*.exr"))
 
 
+def smoke_compare(tiny_model, tmp_path):
+    model, mesh = tiny_model
+    out = tmp_path / "c.json"
+    assert main(["compare", "--model", str(model), "--rays-from-sphere", "256", "--tracer", "medial", "--mesh",
+                 str(mesh), "--out", str(out)]) == 0
+    metrics = json.loads(out.read_text())["metrics"]
+    assert metrics["rays"] == 256 and metrics["exact_hits"] > 0 and 0 <= metrics["exact_misses"] <= 1
+
+
 SMOKE = {"train": smoke_train, "eval": smoke_eval, "fields": smoke_fields, "render": smoke_render,
-         "trace": smoke_trace, "mesh": smoke_mesh, "proxies": smoke_proxies, "ao": smoke_ao}
+         "trace": smoke_trace, "mesh": smoke_mesh, "proxies": smoke_proxies, "ao": smoke_ao,
+         "compare": smoke_compare}
 # Commands whose smoke run lives in their own test file (a whole-pipeline command with its own fixtures).
 ELSEWHERE = {"demo": "tests/test_demo.py::test_demo_writes_metrics_tracing_and_figure"}
 

@@ -70,11 +70,19 @@ def check_demo_run(out, capsys):
     for name in ("sphere", "medial"):
         assert 0 < tracers[name]["mean_iterations_all"] <= 100  # the cap, demo's and `dmf render`'s
     assert 0 <= tracers["depth_agreement"] <= 1
+    # lost and same depth are shares of sphere tracing's hits (None without one); the lost rays are misses and
+    # the same-depth ones hits, so the two never sum past 1.
+    if tracers["sphere"]["hit_fraction"] > 0:
+        assert 0 <= tracers["lost"] <= 1 and 0 <= tracers["same_depth"] <= 1
+        assert tracers["lost"] + tracers["same_depth"] <= 1 + 1e-12
+    else:
+        assert tracers["lost"] is None and tracers["same_depth"] is None
+    assert tracers["same_depth_tolerance"] == pytest.approx(1e-3 * 2 * (demo.MAJOR + demo.MINOR), rel=1e-3)
     # 2 rows of 3 panels at the figure's fixed size and dpi.
     w, h = demo.FIGURE_INCHES
     assert png_size(out / "demo.png") == (round(w * demo.FIGURE_DPI), round(h * demo.FIGURE_DPI)) == (1350, 800)
     printed = capsys.readouterr().out
-    for label in ("medial / sphere", "depth agreement", *demo.LABELS.values()):
+    for label in ("medial / sphere", "depth agreement", "lost", "same depth", *demo.LABELS.values()):
         assert label in printed, label
 
 

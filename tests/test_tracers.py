@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from dmf.fields import Field, field_from_functions, field_from_scene
 from dmf.geometry import scenes
-from dmf.render.tracers import TRACERS, Tracer, medial_step, trace
+from dmf.render.tracers import TRACERS, Tracer, medial_step, trace, tracer_parts
 from tracing_testing import EXACT, exact_sdf64, exact_sphere, exact_spheres, random_rays, reference_trace, unambiguous
 
 CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS
@@ -528,3 +528,16 @@ def test_auto_relaxed_keeps_sphere_tracings_hits_in_fewer_steps(key):
     assert bool(st.hit[0]) and bool(ar.hit[0])
     assert abs(float(ar.t[0]) - 1.0 / np.sin(0.1)) < 1e-3
     assert int(ar.iterations[0]) < 0.6 * int(st.iterations[0])
+
+
+def test_a_tracer_name_without_a_state_machine_is_an_error():
+    """A name that passes Tracer's check but has no branch in tracer_parts must not fall through to another
+    tracer's state machine (a recipe check found a new name silently running the relaxed tracer, and the
+    exact-intersection tests passed)."""
+    field = field_from_scene(scenes.get_scene("torus"))
+    unknown = Tracer("sphere")
+    object.__setattr__(unknown, "kind", "not_a_tracer")  # as a name added to TRACERS alone would be
+    with pytest.raises(NotImplementedError, match="not_a_tracer"):
+        tracer_parts(field, unknown)
+    for kind in TRACERS:
+        tracer_parts(field_from_scene(scenes.get_scene("spheres")), Tracer(kind))  # every listed name has one

@@ -30,7 +30,9 @@ Tracers (docs/algorithms.md §2–3):
                Under a locally planar surface f(t + z) = r + m·z, ω·r is the longest step whose two
                spheres still touch, so the reject rule is relaxed's: z > r + |r′| stays and steps ω = 1 next.
 - ``medial``   DMF algorithm 2: step to the exit of the medial sphere (centre x + (M − |Φ|)·sign(Φ)·ĝ,
-               radius M), at least |Φ|, times ``understep`` (0.95, as the release); back by Φ once across.
+               radius M), at least |Φ|, times ``understep`` (0.95, as the release); back by Φ once across,
+               inside the bracket of the last points known on either side, halving it where a step would
+               pass its middle (docs/derivations.md D16: no change with an exact M).
                ``medial_check`` > 0 (ours, off by default): a step is kept only if the landing point's own
                medial sphere looking back along −d, scaled by medial_check, plus the start's |Φ| covers it;
                otherwise the ray goes back and retries ``medial_retry`` (0.5) of the step, at least |Φ|
@@ -61,7 +63,8 @@ import jax
 import jax.numpy as jnp
 
 from dmf.errors import DmfInputError
-from dmf.fields import Field, unit
+from dmf.fields import Field
+from dmf.render.steps import medial_step
 
 TRACERS = ("sphere", "relaxed", "enhanced", "auto_relaxed", "medial", "backface", "medial_backface")
 # auto_relaxed's parameter is not a step factor but the weight β of its running slope estimate (the
@@ -233,44 +236,30 @@ def _auto_relaxed_body(field: Field, tr: Tracer):
     return init, body
 
 
-def medial_step(phi, g, m, d, cap, scale=1.0):
-    """Distance to the exit of the medial sphere along unit d, from a point with Φ = phi, direction g
-    (∥ ∇Φ) and medial radius m; at least |Φ|. Finite, never NaN (M < |Φ|, M = ∞, g = 0 included).
-
-    With k = M − |Φ| ≥ 0, σ = sign(Φ) and ĝ unit, a = x − c = −kσĝ, so β = −a·d = kσ(ĝ·d) and the
-    discriminant β² − ‖a‖² + M² = β² + |Φ|(2k + |Φ|) ≥ 0; for β < 0 the exit β + δ is evaluated as
-    q/(δ − β) to avoid cancellation when the sphere is huge. `scale` < 1 shrinks the excess k (a more
-    cautious sphere that still contains the distance ball)."""
-    abs_phi = jnp.abs(phi)
-    g_unit = unit(g)
-    has_dir = jnp.sum(g_unit * g_unit, axis=-1) > 0.5
-    m = jnp.nan_to_num(m, nan=0.0, posinf=cap + abs_phi, neginf=0.0)
-    k = jnp.where(has_dir, scale * jnp.clip(m - abs_phi, 0.0, cap), 0.0)
-    sigma = jnp.where(phi < 0, -1.0, 1.0)
-    beta = k * sigma * jnp.sum(g_unit * d, axis=-1)
-    q = abs_phi * (2.0 * k + abs_phi)
-    disc = beta * beta + q
-    ok = disc >= 0  # a NaN or negative discriminant falls back to |Φ| (the plain sphere step)
-    delta = jnp.sqrt(jnp.where(ok, disc, 0.0))
-    exit_far = jnp.where(beta >= 0, beta + delta, q / jnp.maximum(delta - beta, 1e-30))
-    exit_far = jnp.where(ok & jnp.isfinite(exit_far), exit_far, abs_phi)
-    return jnp.maximum(exit_far, abs_phi)
-
-
 def _medial_constants(tr: Tracer):
     return (10.0 * tr.t_max if tr.medial_cap is None else float(tr.medial_cap)), 4.0 * tr.t_max
 
 
 def _medial_update(tr: Tracer, d, state, phi, g, m):
-    """One medial step from the field's (Φ, g, M) at the ray's current point."""
+    """One medial step from the field's (Φ, g, M) at the ray's current point.
+
+    The bracket (docs/derivations.md D16). t_out is the farthest point known on the side the ray started on
+    (s·Φ > 0) and t_in the nearest known on the other side (∞ until a step lands there); once it is finite,
+    [t_out, t_in] holds a sign change of Φ and the ray stays strictly inside it: a step that would pass the
+    bracket's midpoint lands on the midpoint. Before any crossing, and always with an exact M (a step never
+    crosses), the steps are the plain medial ones; once across, a learned M that overshot cannot make the ray
+    swing across the surface until its cap or step back past t_out. Every bracketed evaluation either halves
+    the bracket or moves by the field's own step; a bracket narrower than the hit threshold is a hit. It cannot
+    see a step that passes a whole thin part and lands on the starting side again: no sign change."""
     cap, big = _medial_constants(tr)
     # t_prev, r_prev: where the last step started and its |Φ| there.
-    t, i, hit, s, t_prev, r_prev = state
+    t, i, hit, s, t_prev, r_prev, t_out, t_in = state
     phi = _finite(phi, big)
     s = _side(i, phi, s)
-    hit = jnp.abs(phi) < tr.epsilon + tr.cone * t
+    threshold = tr.epsilon + tr.cone * t
+    own_side = s * phi > 0
     forward = medial_step(phi, g, m, d, cap, tr.medial_scale)
-    step = jnp.where(s * phi > 0, forward, s * phi) * tr.understep
+    step = jnp.where(own_side, forward, s * phi) * tr.understep
     # The last step trusted one learned sphere. Its landing point's own medial sphere, looking back
     # along -d, with the start's distance ball must cover that step too, or it may have skipped a thin
     # part the first sphere wrongly contained: then go back and retry a shorter step. Both
@@ -278,12 +267,20 @@ def _medial_update(tr: Tracer, d, state, phi, g, m):
     if tr.medial_check > 0:
         backward = medial_step(phi, g, m, -d, cap, tr.medial_scale)
         taken = t - t_prev
-        reject = (i > 0) & ~hit & (s * phi > 0) & (taken > r_prev + tr.medial_check * backward)
+        reject = (i > 0) & (jnp.abs(phi) >= threshold) & own_side & (taken > r_prev + tr.medial_check * backward)
         retry = t_prev + jnp.maximum(r_prev * tr.understep, tr.medial_retry * taken)
     else:
         reject, retry = jnp.bool_(False), t
-    t_new = jnp.where(hit, t, jnp.where(reject, retry, t + step))
-    return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)))
+    # A rejected landing is on the starting side but may lie beyond a skipped thin part: not a bracket end.
+    t_out = jnp.where(own_side & ~reject, t, t_out)
+    t_in = jnp.where(own_side, t_in, jnp.minimum(t_in, t))
+    hit = (jnp.abs(phi) < threshold) | (t_in - t_out < threshold)
+    middle = 0.5 * (t_out + t_in)  # ∞ until bracketed, which no step passes
+    landing = t + step
+    landing = jnp.where(own_side, jnp.minimum(landing, middle), jnp.maximum(landing, middle))
+    t_new = jnp.where(hit, t, jnp.where(reject, retry, landing))
+    return (t_new, i + 1, hit, s, jnp.where(reject, t_prev, t), jnp.where(reject, r_prev, jnp.abs(phi)),
+            t_out, t_in)
 
 
 def _medial_body(field: Field, tr: Tracer):
@@ -291,7 +288,7 @@ def _medial_body(field: Field, tr: Tracer):
         phi, g, m = field.medial(params, o + state[0] * d)
         return _medial_update(tr, d, state, phi, g, m)
 
-    return _zeros(2), body
+    return (*_zeros(3), jnp.float32(jnp.inf)), body
 
 
 def _medial_backface_update(tr: Tracer, d, state, phi, g, m, b):
@@ -384,7 +381,11 @@ def tracer_parts(field: Field, tracer: Tracer):
         return _medial_backface_body(field, tr)
     if tr.kind == "auto_relaxed":
         return _auto_relaxed_body(field, tr)
-    return _relaxed_body(field, tr, enhanced=tr.kind == "enhanced")
+    if tr.kind in ("relaxed", "enhanced"):
+        return _relaxed_body(field, tr, enhanced=tr.kind == "enhanced")
+    # A name in TRACERS without a branch here must not fall through to another tracer's state machine, which
+    # the exact-intersection tests would pass without noticing.
+    raise NotImplementedError(f"tracer {tr.kind!r} is in TRACERS but has no state machine in tracer_parts")
 
 
 def march(field: Field, params, origin: jax.Array, direction: jax.Array, tracer: Tracer):

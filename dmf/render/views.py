@@ -3,6 +3,7 @@
 - `framed_views`: orbit cameras around a shape's bounds, at the distance that frames them;
 - `bounding_sphere_start`: rays moved forward to where they enter a bounding sphere;
 - `rays_toward_bounds`: random rays from a sphere around a shape's bounds towards its box, the tracer probes' rays;
+- `rays_from_sphere`: rays from uniform points of a sphere around a shape's box to uniform points of the box;
 - `render_rays_np`: `dmf.render.render_rays`, jitted once, numpy in and out;
 - `images_of`: its per-ray outputs as (H, W) images, as `dmf.render.render` gives them.
 
@@ -60,6 +61,22 @@ def rays_toward_bounds(bounds, n: int, seed: int, start: float = 1.6, spread: fl
     return jnp.asarray(origins, jnp.float32), jnp.asarray(d, jnp.float32), reach * radius
 
 
+def rays_from_sphere(bounds, n: int, seed: int, radius_factor: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """(origins, unit directions), float64 (n, 3): origins uniform on the sphere of `radius_factor` × the box's
+    half-diagonal about its centre, each aimed at its own uniform point of the whole box.
+
+    Rays from every direction, so that a comparison of tracers is not about a few camera views; with a factor
+    above 1 every origin is outside the box and every ray crosses it."""
+    lo, hi = (np.asarray(b, np.float64) for b in bounds)
+    centre, half_diagonal = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))  # an isotropic normal, normalised: uniform on the sphere
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    origins = centre + radius_factor * half_diagonal * u
+    d = lo + (hi - lo) * rng.uniform(size=(n, 3)) - origins
+    return origins, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 # Field and tracer are static pytrees: one compile per (field, tracer, shadows, ray count), shared by all callers.
 _render_rays_jit = jax.jit(render_rays, static_argnames=("shadows", "chunk_size"))
 
@@ -84,5 +101,5 @@ def images_of(out: dict[str, np.ndarray], camera) -> dict[str, np.ndarray]:
     return {k: v for k, v in images._asdict().items() if v is not None}
 
 
-__all__ = ["framed_views", "bounding_sphere_start", "rays_toward_bounds", "render_rays_np", "numpy_outputs",
-           "images_of"]
+__all__ = ["framed_views", "bounding_sphere_start", "rays_toward_bounds", "rays_from_sphere", "render_rays_np",
+           "numpy_outputs", "images_of"]

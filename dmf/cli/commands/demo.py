@@ -133,7 +133,7 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, exact_slice: d
         # Read back by channel name, as any user of the EXR would.
         images[tracer], _ = read_exr(exr)
         stats[tracer] = json.loads((out / f"render_{tracer}.json").read_text())
-    comparison = compare_tracers(images["sphere"], images["medial"])
+    comparison = compare_tracers(images["sphere"], images["medial"], mesh.bounds)
     learned = learned_slice(model, exact_slice)
     _plot_demo(out / "demo.png", images["sphere"], images["medial"], comparison, exact_slice, learned)
     summary = {"ground_truth": ground_truth, "train_seconds": t_train, "quality": quality, "tracers": comparison,
@@ -145,7 +145,7 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, exact_slice: d
     for line in side_by_side(tracing_lines(comparison), quality_lines(quality)):
         print(line)
     print("  (hit pixels: each tracer's own; depth agreement: both miss, or both hit within 1e-3 of the farthest "
-          "depth)")
+          "depth; lost: sphere's hits medial misses; same depth: within 1e-3 of the torus's size)")
     print(f"  wrote {out}/render_sphere.exr, render_medial.exr, demo.png, summary.json "
           f"({summary['total_seconds']:.0f} s in all)")
 
@@ -156,7 +156,12 @@ def tracing_lines(comparison: dict) -> list[str]:
             f"sphere   {s['mean_iterations_hit']:8.2f}              {s['mean_iterations_all']:8.2f}",
             f"medial   {m['mean_iterations_hit']:8.2f}              {m['mean_iterations_all']:8.2f}",
             f"medial / sphere {comparison['ratio_hit']:.2f} (target <= 0.7)",
-            f"depth agreement {comparison['depth_agreement']:.4f} (target >= 0.99)"]
+            f"depth agreement {comparison['depth_agreement']:.4f} (target >= 0.99)",
+            f"lost {_percent(comparison['lost'])}, same depth {_percent(comparison['same_depth'])} of sphere's hits"]
+
+
+def _percent(share) -> str:
+    return "–" if share is None else f"{100 * share:.2f}%"
 
 
 def quality_lines(quality: dict) -> list[str]:
@@ -243,12 +248,14 @@ def render_view(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, sta
     return render_to_files(source, camera, tracer, RenderFiles(exr, preview, stats_path), defaults.CHUNK)
 
 
-def compare_tracers(sphere: dict, medial: dict) -> dict:
-    """Iterations of both tracers and their depth agreement, from EXR channels looked up by name.
+def compare_tracers(sphere: dict, medial: dict, bounds) -> dict:
+    """Iterations of both tracers, their depth agreement, and lost and same depth (`dmf.render.metrics`: the
+    sphere tracer's hits that medial tracing misses, and hits within 1e-3 of the shape's size, the largest
+    extent of `bounds`), from EXR channels looked up by name.
 
     The depth tolerance is 1e-3 of the farthest sphere-traced depth (at least 1e-3): the EXRs' Z is in mesh
     units, so an absolute tolerance would depend on the mesh's size."""
-    from dmf.render.metrics import depth_agreement
+    from dmf.render.metrics import depth_agreement, lost_share, same_depth_share, same_depth_tolerance
 
     out = {}
     for name, img in (("sphere", sphere), ("medial", medial)):
@@ -259,6 +266,9 @@ def compare_tracers(sphere: dict, medial: dict) -> dict:
     hs, hm = sphere["trace.hit"] > 0.5, medial["trace.hit"] > 0.5
     tolerance = 1e-3 * max(1.0, float(np.max(sphere["Z"][hs], initial=1.0)))
     out["depth_agreement"] = depth_agreement(hs, sphere["Z"], hm, medial["Z"], tolerance)
+    out["same_depth_tolerance"] = same_depth_tolerance(bounds)
+    out["lost"] = lost_share(hs, hm)
+    out["same_depth"] = same_depth_share(hs, sphere["Z"], hm, medial["Z"], out["same_depth_tolerance"])
     out["ratio_hit"] = out["medial"]["mean_iterations_hit"] / out["sphere"]["mean_iterations_hit"]
     return out
 

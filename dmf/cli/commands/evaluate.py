@@ -51,4 +51,9 @@ def run(args) -> int:
     summary = {k: metrics[k] for k in ("sdf_mae_near", "medial_mae_inner", "medial_median_outer",
                                        "maximality_violation", "chamfer")}
     print(" ".join(f"{k}={v:.4g}" for k, v in summary.items()), file=sys.stderr)
+    # The medial tracer's safety is a tail, not a median (dmf.model.evaluate's docstring): its own line.
+    safety = {k: metrics[k] for k in ("unsafe_outside", "unsafe_inside")}
+    safety.update({f"medial_overestimate_{q}_{side}": metrics[f"medial_overestimate_{q}_{side}"]
+                   for side in ("outside", "inside") for q in ("p95", "p99", "max")})
+    print(" ".join(f"{k}={v:.4g}" for k, v in safety.items()), file=sys.stderr)
     return 0
