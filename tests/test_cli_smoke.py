@@ -36,7 +36,7 @@ def smoke_train(tiny_model, tmp_path):
 
 def smoke_eval(tiny_model, tmp_path):
     model, _ = _model_copy(tiny_model, tmp_path)
-    assert main(["eval", str(model), "--points", "200", "--resolution", "16"]) == 0
+    assert main(["eval", str(model), "--points", "400", "--resolution", "16"]) == 0  # test_field_safety's sizes: one compile
     report = json.loads((model / "eval.json").read_text())
     assert 0 < report["sdf_mae_near"] < 1
 
@@ -91,12 +91,12 @@ def smoke_ao(tiny_model, tmp_path):
 
 
 def smoke_compare(tiny_model, tmp_path):
-    model, mesh = tiny_model
     out = tmp_path / "c.json"
-    assert main(["compare", "--model", str(model), "--rays-from-sphere", "256", "--tracer", "medial", "--mesh",
-                 str(mesh), "--out", str(out)]) == 0
+    # On an exact scene the medial tracer is safe (D3): it loses none of sphere tracing's hits, at its depth.
+    assert main(["compare", "--scene", "torus", "--rays-from-sphere", "256", "--tracer", "medial", "--out",
+                 str(out)]) == 0
     metrics = json.loads(out.read_text())["metrics"]
-    assert metrics["rays"] == 256 and metrics["exact_hits"] > 0 and 0 <= metrics["exact_misses"] <= 1
+    assert metrics["rays"] == 256 and metrics["lost"] == 0 and metrics["same_depth"] >= 0.99
 
 
 SMOKE = {"train": smoke_train, "eval": smoke_eval, "fields": smoke_fields, "render": smoke_render,
