@@ -59,6 +59,7 @@ def _sphere_with(bdf):
     return scene, field_from_functions("sphere-weak-b", scene.sdf, bdf=bdf, medial=scene.medial)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weak", ["half", "nan"])
 def test_a_b_below_the_medial_step_gives_the_medial_tracer(weak):
     # b = Φ/2 is a valid (weak) bound that never beats the medial step (≥ |Φ|); a NaN b is no bound at all.
@@ -130,6 +131,7 @@ def test_the_combined_tracer_needs_both_fields():
         trace(no_bdf, None, o, d, "medial_backface")
 
 
+@pytest.mark.slow
 def test_a_wrong_interior_medial_field_still_finds_every_hit():
     # M⁻ = ∞ on the sphere (the truth is R): every step back after an overshoot leaves the solid, past the entry.
     # The next forward steps and the bracket (a step never reaches a point already known to be on the other

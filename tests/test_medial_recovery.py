@@ -143,7 +143,9 @@ def _unrecoverable(name, field, o, d, entry, exit_, tr, samples=3000):
     return np.isfinite(entry) & np.any(past, axis=1)
 
 
-@pytest.mark.parametrize("name", SCENE_NAMES)
+# The fast tier keeps the concave torus and the sphere lattice (gaps between parts); the slow tier all four.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in ("torus", "spheres") else pytest.mark.slow)
+                                  for n in SCENE_NAMES])
 def test_every_crossing_is_found_on_the_exact_scenes_and_no_step_changes(name):
     scene = scenes.get_scene(name)
     field = field_from_scene(scene)
@@ -235,6 +237,7 @@ def test_a_ray_that_swings_across_a_learned_surface_until_its_cap_now_hits():
     assert int(new.iterations[0]) <= 2 + int(np.ceil(np.log2(10.0 / EPSILON)))
 
 
+@pytest.mark.slow
 def test_the_lane_pool_equals_the_per_ray_loops_on_bracketed_rays(key):
     """On the torus with M⁺ ×3 many rays bracket; inside starts take the split step's M⁻ branch."""
     field = _scaled_field("torus", 3.0)

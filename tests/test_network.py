@@ -15,7 +15,7 @@ SMALL = NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_ampl
                       head_width=8, head_depth=1, softplus_beta=4.0, exterior_cap=2.0)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", [pytest.param(2, marks=pytest.mark.slow), 3])  # 2D: the slow tier (silhouettes)
 def test_apply_shapes_and_leading_axes(key, dim):
     cfg = dataclasses.replace(SMALL, dim=dim)
     params = network.init(key, cfg)

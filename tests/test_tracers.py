@@ -53,6 +53,7 @@ def test_inside_origin_finds_exit_point():
         np.testing.assert_allclose(np.asarray(res.normal), np.eye(3), atol=1e-3)
 
 
+@pytest.mark.slow  # a speed property; the backface tracer's hits are checked by the exact-intersection test
 def test_backface_takes_fewer_iterations_than_sphere_on_spheres(key):
     from dmf.render import render
     from dmf.render.camera import orbit
@@ -502,6 +503,7 @@ def test_fast_path_equals_the_reference_on_a_scene(kind, key):
         _assert_same_trace(trace_chunked(field, None, o, d, tr, chunk_size=256), ref)
 
 
+@pytest.mark.slow  # a speed property; its hits are checked by the exact-intersection test
 def test_auto_relaxed_keeps_sphere_tracings_hits_in_fewer_steps(key):
     """Auto-relaxed tracing (Bán & Valasek 2023) on the analytic scenes: every ray that sphere tracing hits,
     it hits at the same depth, and it misses no more; along a ray grazing a plane, where sphere tracing
