@@ -28,7 +28,7 @@ from dmf.geometry import scenes
 from dmf.render.steps import medial_step
 from dmf.render.tracers import Tracer, trace
 from dmf.render.views import rays_toward_bounds
-from tracing_testing import random_rays
+from tracing_testing import assert_lane_pool_equals_loops, random_rays
 
 SCENE_NAMES = ("sphere", "capsule", "torus", "spheres")
 EPSILON = 1e-4
@@ -242,15 +242,7 @@ def test_the_lane_pool_equals_the_per_ray_loops_on_bracketed_rays(key):
     """On the torus with M⁺ ×3 many rays bracket; inside starts take the split step's M⁻ branch."""
     field = _scaled_field("torus", 3.0)
     o, d = random_rays(key, 1500, scenes.get_scene("torus").bounds, inside_fraction=0.1)
-    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
-    tr = Tracer("medial", epsilon=1e-5, t_max=10.0, max_iterations=300)
-    pooled = trace(field, None, o, d, tr.replace(lanes=600))
-    looped = trace(field, None, o, d, tr.replace(lanes=0))
-    np.testing.assert_array_equal(np.asarray(pooled.hit), np.asarray(looped.hit))
-    np.testing.assert_array_equal(np.asarray(pooled.iterations), np.asarray(looped.iterations))
-    h = np.asarray(looped.hit)
-    assert 0.2 < h.mean() < 0.9
-    np.testing.assert_allclose(np.asarray(pooled.t)[h], np.asarray(looped.t)[h], atol=1e-5)
+    assert_lane_pool_equals_loops(field, o, d, Tracer("medial"))
 
 
 def test_bracketed_tracing_is_jit_able_and_differentiable():

@@ -10,7 +10,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from dmf.fields import Field, field_from_functions, field_from_scene
 from dmf.geometry import scenes
 from dmf.render.tracers import TRACERS, Tracer, medial_step, trace, tracer_parts
-from tracing_testing import EXACT, exact_sdf64, exact_sphere, exact_spheres, random_rays, reference_trace, unambiguous
+from tracing_testing import (EXACT, assert_lane_pool_equals_loops, exact_sdf64, exact_sphere, exact_spheres, random_rays,
+                             reference_trace, unambiguous)
 
 CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS
          if not (s == "box" and t in ("medial", "medial_backface"))]  # the box has no medial field
@@ -174,17 +175,8 @@ def test_lane_pool_matches_per_ray_loops(tracer, key):
     """The lane pool (refills from the ray queue, then shrinks 600 → 75 lanes) against one vmapped while loop
     per ray: the same per-ray state machine, so the same hits, depths and iteration counts."""
     scene = scenes.get_scene("torus")
-    field = field_from_scene(scene)
     o, d = random_rays(key, 1500, scene.bounds, inside_fraction=0.1)
-    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
-    tr = tracer.replace(epsilon=1e-5, t_max=10.0, max_iterations=300)
-    pooled = trace(field, None, o, d, tr.replace(lanes=600))
-    looped = trace(field, None, o, d, tr.replace(lanes=0))
-    np.testing.assert_array_equal(np.asarray(pooled.hit), np.asarray(looped.hit))
-    np.testing.assert_array_equal(np.asarray(pooled.iterations), np.asarray(looped.iterations))
-    h = np.asarray(looped.hit)
-    assert 0.2 < h.mean() < 0.9
-    np.testing.assert_allclose(np.asarray(pooled.t)[h], np.asarray(looped.t)[h], atol=1e-5)
+    assert_lane_pool_equals_loops(field_from_scene(scene), o, d, tracer)
 
 
 # ---- NaN safety --------------------------------------------------------------------------------------

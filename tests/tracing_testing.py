@@ -134,3 +134,19 @@ def reference_trace(field, params, o, d, tr):
     position = o + t[:, None] * d
     normal = jnp.where(hit[:, None], field.normal(params, position), 0.0)
     return TraceResult(jnp.where(hit, t, jnp.inf), hit, position, normal, iters)
+
+
+def assert_lane_pool_equals_loops(field, o, d, tracer):
+    """The lane pool (600 lanes, refilled from the ray queue, then shrinking) against one vmapped while loop per
+    ray: the same per-ray state machine, so the same hits and iteration counts, and depths to 1e-5."""
+    from dmf.render.tracers import trace
+
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    tr = tracer.replace(epsilon=1e-5, t_max=10.0, max_iterations=300)
+    pooled = trace(field, None, o, d, tr.replace(lanes=600))
+    looped = trace(field, None, o, d, tr.replace(lanes=0))
+    np.testing.assert_array_equal(np.asarray(pooled.hit), np.asarray(looped.hit))
+    np.testing.assert_array_equal(np.asarray(pooled.iterations), np.asarray(looped.iterations))
+    h = np.asarray(looped.hit)
+    assert 0.2 < h.mean() < 0.9
+    np.testing.assert_allclose(np.asarray(pooled.t)[h], np.asarray(looped.t)[h], atol=1e-5)
