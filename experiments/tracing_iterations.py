@@ -42,7 +42,7 @@ import numpy as np
 
 from dmf.fields import field_from_network
 from dmf.geometry import MeshGeometry
-from dmf.model import training
+from dmf.model import model_io, training
 from dmf.render.camera import camera_rays
 from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.metrics import same_depth_tolerance, tracing_metrics, view_metrics
@@ -140,12 +140,14 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     geometry = MeshGeometry(spec.path)
     model = common.trained_model(geometry, spec.path, cfg["preset"], args.models, args.seed,
                                  overrides=_overrides(geometry, args, cfg), show_progress=not args.quiet)
-    field = field_from_network(model.params)
+    field = field_from_network(model.params, model_io.sample_box(model_io.ModelConfig.from_dict(model.config)))
     lo, hi = geometry.lo, geometry.hi
     centre = (lo + hi) / 2
     radius = 1.05 * float(np.linalg.norm(hi - lo)) / 2
     cameras, _, _ = framed_views((lo, hi), cfg["views"], cfg["resolution"])
-    tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=cfg["understep"])
+    # "medial" is the release's rule (no back-check); "medial_checked" is the library's default.
+    tracers = {k: Tracer(k, epsilon=EPSILON, t_max=2 * radius, max_iterations=MAX_ITERATIONS, understep=cfg["understep"],
+                         medial_check=0.0)
                for k in ("sphere", "medial")}
     if cfg["medial_check"] > 0:
         tracers["medial_checked"] = tracers["medial"].replace(medial_check=cfg["medial_check"])

@@ -59,7 +59,16 @@ def check_demo_run(out, capsys):
         assert quality["met"][key] == (value <= demo.TARGETS[key])
     assert 0 <= quality["metrics"]["maximality_violation"] <= 1
     tracers = summary["tracers"]
-    assert "ratio_hit" in tracers and summary["tracer_settings"]["medial_understep"] == demo.MEDIAL_UNDERSTEP
+    # The demo renders with `dmf render`'s defaults: the library's medial settings, the CLI's ε and cap.
+    from dmf.cli import options
+    from dmf.render.tracers import Tracer
+
+    library = Tracer("medial")
+    settings = summary["tracer_settings"]
+    assert "ratio_hit" in tracers and settings["understep"] == options.UNDERSTEP
+    assert settings["epsilon"] == pytest.approx(options.EPSILON) and settings["max_iterations"] == options.MAX_ITERATIONS
+    for key in ("medial_check", "medial_scale", "medial_retry", "medial_cap", "cone"):
+        assert settings[key] == getattr(library, key), key
     # An untrained or 5-step model may be hit nowhere: then the ratio of the per-hit-pixel means is null (strict JSON), else
     # the quotient of the two means.
     if tracers["sphere"]["hit_fraction"] > 0 and tracers["medial"]["hit_fraction"] > 0:

@@ -67,7 +67,7 @@ def test_a_b_below_the_medial_step_gives_the_medial_tracer(weak):
     scene, field = _sphere_with((lambda x: 0.5 * scene.sdf(x)) if weak == "half"
                                 else (lambda x: jnp.full(x.shape[:-1], jnp.nan)))
     o, d, t_max = _rays(scene, n=1000, seed=1)
-    tracer = Tracer("medial", t_max=t_max, max_iterations=200)
+    tracer = Tracer("medial", t_max=t_max, max_iterations=200, medial_check=0.0)  # the combined step has no check
     med = trace(field, None, o, d, tracer)
     both = trace(field, None, o, d, tracer.replace(kind="medial_backface"))
     assert int(jnp.sum(med.hit)) > 200
@@ -92,7 +92,7 @@ def test_rays_that_start_inside_are_traced_as_by_the_medial_tracer():
         x = jnp.where(st.hit[:, None], x, o)
         inside = np.asarray(scene.sdf(x)) < 0
         assert inside.sum() > 300 and not inside_start.any()
-        tracer = Tracer("medial", t_max=t_max, max_iterations=200)
+        tracer = Tracer("medial", t_max=t_max, max_iterations=200, medial_check=0.0)  # the combined step has no check
         xi, di = x[inside], d[inside]
         med = trace(field, None, xi, di, tracer)
         both = trace(field, None, xi, di, tracer.replace(kind="medial_backface"))

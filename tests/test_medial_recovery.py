@@ -162,14 +162,20 @@ def test_every_crossing_is_found_on_the_exact_scenes_and_no_step_changes(name):
     # The float64 exact first entry agrees too.
     entry, _ = _first_interval(name, o, d, t_max)
     assert np.all(np.abs(np.asarray(medial.t, np.float64)[crossing] - entry[crossing]) <= 3 * EPSILON / cosine[crossing])
-    # D16: with an exact M no step lands across, so the bracket never forms and every step is the old rule's.
-    old_hit, old_iterations = _old_medial_trace(field, o, d, tr)
-    np.testing.assert_array_equal(np.asarray(medial.hit), np.asarray(old_hit))
-    np.testing.assert_array_equal(np.asarray(medial.iterations), np.asarray(old_iterations))
+    # D16: with an exact M no step lands across, so the bracket never forms and every step is the old rule's
+    # (the bracket alone: the back-check, on by default, may reject a step and retry a shorter one).
+    bracket_only = tr.replace(kind="medial", medial_check=0.0)
+    unchecked = _trace(field, None, o, d, bracket_only)
+    old_hit, old_iterations = _old_medial_trace(field, o, d, bracket_only)
+    np.testing.assert_array_equal(np.asarray(unchecked.hit), np.asarray(old_hit))
+    np.testing.assert_array_equal(np.asarray(unchecked.iterations), np.asarray(old_iterations))
+    np.testing.assert_array_equal(np.asarray(medial.hit), np.asarray(unchecked.hit))
 
 
 def _lost_counts(name, factors, **tracer_options):
-    """{factor: (lost by the old rule, lost by the bracket, unrecoverable)} as boolean masks over the rays."""
+    """{factor: (lost by the old rule, lost by the bracket, unrecoverable)} as boolean masks over the rays; the
+    bracket alone (no back-check) unless `tracer_options` say otherwise."""
+    tracer_options = {"medial_check": 0.0, **tracer_options}
     scene = scenes.get_scene(name)
     exact = field_from_scene(scene)
     o, d, t_max = rays_toward_bounds(scene.bounds, 1500, seed=3)
@@ -259,5 +265,12 @@ def test_bracketed_tracing_is_jit_able_and_differentiable():
     hit = np.asarray(hit)
     assert hit.sum() > 10
     along = np.sum(np.asarray(grad) * np.asarray(d), axis=1)
-    np.testing.assert_allclose(along[hit], -1.0, atol=1e-3)
+    # The Newton step is clipped to 4ε so that a grazing hit cannot be thrown far, and a clipped step carries no
+    # derivative: the property holds where the step from the loop's stopping point stays inside the clip.
+    stop = trace(field, None, o, d, tr.replace(refine=False))
+    f, g = field.sdf_and_grad(None, o + jnp.where(stop.hit, stop.t, 0.0)[:, None] * d)
+    newton = np.abs(np.asarray(f)) / np.maximum(np.abs(np.sum(np.asarray(g) * np.asarray(d), axis=1)), 1e-6)
+    unclipped = hit & (newton < 3.9 * EPSILON)
+    assert unclipped.sum() >= 0.9 * hit.sum()
+    np.testing.assert_allclose(along[unclipped], -1.0, atol=1e-3)
     assert np.all(np.isfinite(np.asarray(grad)))

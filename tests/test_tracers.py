@@ -114,7 +114,7 @@ def test_medial_check_stops_an_overshooting_sphere_from_tunnelling():
     kw = dict(epsilon=1e-4, t_max=12.0, max_iterations=400)
     sphere = trace(field, None, o, d, Tracer("sphere", **kw))
     assert bool(sphere.hit[0]) and abs(float(sphere.t[0]) - 2.99) < 1e-3  # the wall's front face
-    trusting = trace(field, None, o, d, Tracer("medial", **kw))
+    trusting = trace(field, None, o, d, Tracer("medial", medial_check=0.0, **kw))
     assert not bool(trusting.hit[0])  # tunnelled through the wall
     for retry in (0.0, 0.5):  # a rejected step falls back to the plain step, or is retried at half its length
         checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, medial_retry=retry, **kw))
@@ -128,7 +128,7 @@ def test_medial_check_changes_nothing_where_the_medial_field_is_exact(key):
     o, d = random_rays(key, 256, scene.bounds)
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
     kw = dict(epsilon=1e-5, t_max=10.0, max_iterations=3000)
-    plain = trace(field, None, o, d, Tracer("medial", **kw))
+    plain = trace(field, None, o, d, Tracer("medial", medial_check=0.0, **kw))
     checked = trace(field, None, o, d, Tracer("medial", medial_check=1.0, medial_retry=0.5, **kw))
     np.testing.assert_array_equal(np.asarray(checked.hit), np.asarray(plain.hit))
     h = np.asarray(plain.hit)
@@ -168,9 +168,10 @@ def test_backface_step_back_that_leaves_by_rounding_is_a_hit():
 # The fast tier checks the lane pool on the sphere and medial tracers (the two state machines every other
 # one is a variant of); the slow tier on all of them.
 @pytest.mark.parametrize("tracer", [
-    pytest.param(t, marks=() if t.kind in ("sphere", "medial") and not t.medial_check else pytest.mark.slow, id=t.kind)
+    pytest.param(t, marks=() if t.kind in ("sphere", "medial") and t.medial_check else pytest.mark.slow,
+                 id=t.kind + ("" if t.medial_check else "_unchecked"))
     for t in (Tracer("sphere"), Tracer("relaxed"), Tracer("enhanced"), Tracer("auto_relaxed"), Tracer("backface"),
-              Tracer("medial"), Tracer("medial", medial_check=1.0))])
+              Tracer("medial", medial_check=0.0), Tracer("medial"))])
 def test_lane_pool_matches_per_ray_loops(tracer, key):
     """The lane pool (refills from the ray queue, then shrinks 600 → 75 lanes) against one vmapped while loop
     per ray: the same per-ray state machine, so the same hits, depths and iteration counts."""
@@ -437,9 +438,40 @@ def test_network_medial_split_equals_apply(random_tiny_network):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
+def test_network_fields_step_along_the_autodiff_gradient(random_tiny_network):
+    """The medial sphere's direction of a trained network is ∇Φ by autodiff, not the gradient head (the head is
+    smoothed across the jumps of ∇Φ and tilted spheres into surfaces; docs/levers.md L6): on every path the
+    tracers read (one point, a batch, the lane pool's outside split, and the combined tracer's field)."""
+    from dmf.fields.field import NETWORK_BACKFACE_FIELD, NETWORK_FIELD
+    from dmf.model import network
+
+    params = random_tiny_network
+    x = jax.random.uniform(jax.random.PRNGKey(1), (300, 3), minval=-1.0, maxval=1.0)
+    grad = jax.vmap(jax.grad(lambda p: network.apply(params, p).sdf))(x)
+    out = network.apply(params, x)
+    head_gap = float(jnp.max(jnp.abs(out.grad - grad)))
+    assert head_gap > 1e-2  # the untrained head differs, so the check below can tell the two apart
+    phi, g, m = NETWORK_FIELD.medial(params, x)
+    phi_1, g_1, m_1 = NETWORK_FIELD.medial(params, x[7])
+    phi_o, g_o, m_o, _ = NETWORK_FIELD.medial_outside(params, x)
+    for value in (g, g_o):
+        np.testing.assert_allclose(np.asarray(value), np.asarray(grad), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(g_1), np.asarray(grad[7]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(phi), np.asarray(out.sdf), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(m), np.asarray(network.signed_medial(out)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(float(m_1), float(m[7]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m_o), np.asarray(out.medial_outer), rtol=1e-6, atol=1e-7)
+    bdf_params = network.init(jax.random.PRNGKey(2), network.NetworkConfig(
+        fourier_features=4, width=16, depth=1, head_width=8, head_depth=1, backface_head=True))
+    _, g_b, _, b = NETWORK_BACKFACE_FIELD.medial_and_bdf(bdf_params, x)
+    grad_b = jax.vmap(jax.grad(lambda p: network.apply(bdf_params, p).sdf))(x)
+    np.testing.assert_allclose(np.asarray(g_b), np.asarray(grad_b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(network.apply(bdf_params, x).backface), rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("medial"), Tracer("medial", medial_check=1.0)],
-                         ids=["sphere", "medial", "medial_check"])
+@pytest.mark.parametrize("tracer", [Tracer("sphere"), Tracer("medial", medial_check=0.0), Tracer("medial")],
+                         ids=["sphere", "medial_unchecked", "medial_check"])
 def test_fast_path_equals_the_reference_on_a_random_network(tracer, random_tiny_network):
     """Rays from random points in a box (about half start inside, so the lane pool evaluates M⁻ on some
     steps and not on others), through the lane pool and the chunked final step (groups of 128 rays, the

@@ -25,7 +25,7 @@ from dmf.fields import Field, field_from_network, field_from_scene, grids
 from dmf.fields.grids import field_from_grid
 from dmf.geometry import MeshGeometry, scenes
 from dmf.geometry.mesh import Normalization
-from dmf.model.model_io import ModelConfig, load_model
+from dmf.model.model_io import ModelConfig, load_model, sample_box
 from dmf.render import Images, default_light, images_from_rays, iteration_stats, trace_in_chunks
 from dmf.render.camera import Camera, camera_rays, framing_distance, orbit
 
@@ -87,7 +87,7 @@ def load_field_source(model=None, scene: str | None = None, mesh=None, grid: int
         params, config = load_model(model)
         recorded = ModelConfig.from_dict(config)
         normalization = Normalization.identity() if recorded.normalization is None else recorded.normalization
-        return FieldSource(field_from_network(params), params, normalization,
+        return FieldSource(field_from_network(params, sample_box(recorded)), params, normalization,
                            MODEL_BOUNDS if recorded.bounds is None else recorded.bounds,
                            {"kind": "model", "path": str(model)})
     return mesh_grid_source(mesh, DEFAULT_GRID if grid is None else int(grid), need_bdf, raw_bdf, subdivisions,

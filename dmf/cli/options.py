@@ -22,6 +22,7 @@ UNDERSTEP = 0.95  # dmf.render.tracers.Tracer.understep
 # The tracers refuse an understep above 1 (a step longer than the field's safe distance): checked here too,
 # so that the error names the flag and arrives before anything is loaded.
 UNDERSTEP_MAX = 1.0
+MEDIAL_CHECK = 1.0  # dmf.render.tracers.Tracer.medial_check
 CHUNK = 65536
 INT32_MAX = 2**31 - 1
 
@@ -89,6 +90,7 @@ def add_source_arguments(p) -> None:
     p.add_argument("--epsilon", type=float, default=EPSILON, help=f"hit threshold in field units (default {EPSILON:g})")
     p.add_argument("--understep", type=float, default=UNDERSTEP,
                    help=f"medial tracer step factor in (0, {UNDERSTEP_MAX:g}] (default {UNDERSTEP})")
+    add_medial_check_argument(p)
     p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
     p.add_argument("--all-devices", action="store_true",
                    help="split each chunk's rays over all devices (GPUs, or host devices with XLA_FLAGS="
@@ -96,6 +98,12 @@ def add_source_arguments(p) -> None:
     p.add_argument("--ao", choices=("none", "mfao"), default="none",
                    help="add an 'ao' channel/array: medial-field AO (MODEL_DIR/ao.json constants if present, "
                         "else the defaults fitted across the shared meshes)")
+
+
+def add_medial_check_argument(p) -> None:
+    p.add_argument("--medial-check", type=float, default=MEDIAL_CHECK, metavar="C",
+                   help=f"medial tracer: keep a step only if the landing point's backward medial sphere x C plus "
+                        f"the start's distance covers it (0: off; default {MEDIAL_CHECK:g})")
 
 
 def check_tracer_arguments(args) -> None:
@@ -109,6 +117,8 @@ def check_tracer_arguments(args) -> None:
         raise DmfInputError(f"--epsilon must be finite and positive, got {args.epsilon}")
     if not 0 < args.understep <= UNDERSTEP_MAX:  # nan fails too
         raise DmfInputError(f"--understep must be in (0, {UNDERSTEP_MAX:g}], got {args.understep}")
+    if not (math.isfinite(args.medial_check) and args.medial_check >= 0):
+        raise DmfInputError(f"--medial-check must be finite and >= 0, got {args.medial_check}")
     if not 1 <= args.chunk <= INT32_MAX:
         raise DmfInputError(f"--chunk must be between 1 and {INT32_MAX}, got {args.chunk}")
     # A mesh is traced as SDF/BDF grids, which have no medial field: say so before the grids are built.

@@ -28,6 +28,7 @@ from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dmf.errors import DmfInputError
 from dmf.model import network
@@ -114,23 +115,55 @@ def _network_sdf(params, x):
     return network.apply(params, x).sdf
 
 
+def _with_autodiff_gradient(fn):
+    """fn(params, x) -> (Φ, aux) as (params, x) -> (Φ, ∇Φ, aux): the gradient by one reverse pass through Φ
+    alone, which works on a point or a batch of points (each Φ depends only on its own point).
+
+    The medial sphere's centre lies along ∇Φ, and a direction error α tilts a sphere of excess k into the
+    surface by about k(1 − cos α). The gradient head is smoothed across the jumps of ∇Φ near the medial axis:
+    on the held-out spot_2k default model, the first crossing step of every lost ray had the head at a median
+    48° from the exact spoke and the autodiff ∇Φ at 7° (docs/levers.md L6), so the tracer reads ∇Φ."""
+    def with_gradient(params, x):
+        phi, vjp, aux = jax.vjp(lambda p: fn(params, p), x, has_aux=True)
+        (grad,) = vjp(jnp.ones_like(phi))
+        return phi, grad, aux
+
+    return with_gradient
+
+
+@_with_autodiff_gradient
 def _network_medial(params, x):
     out = network.apply(params, x)
-    # One network evaluation gives Φ, the gradient head and both medial heads: the medial step costs one
-    # iteration, like a sphere-tracing step.
-    return out.sdf, out.grad, network.signed_medial(out)
+    return out.sdf, network.signed_medial(out)
+
+
+@_with_autodiff_gradient
+def _network_outside_parts(params, x):
+    sdf, _, medial_outer, features = network.apply_medial_outside(params, x)
+    return sdf, (medial_outer, features)
+
+
+def _network_medial_outside(params, x):
+    phi, grad, (medial_outer, features) = _network_outside_parts(params, x)
+    return phi, grad, medial_outer, features
 
 
 NETWORK_FIELD = Field(name="network", sdf=_network_sdf, medial=_network_medial,
-                      # The lane pool's medial step: Φ, g and M⁺ first, M⁻ only when some lane needs it
+                      # The lane pool's medial step: Φ, ∇Φ and M⁺ first, M⁻ only when some lane needs it
                       # (camera rays start outside, so it never does): 3 of the 4 heads per step.
-                      medial_outside=network.apply_medial_outside, medial_inside=network.medial_inner_from_features)
+                      medial_outside=_network_medial_outside, medial_inside=network.medial_inner_from_features)
+
+
+@_with_autodiff_gradient
+def _network_sdf_medial_backface(params, x):
+    out = network.apply(params, x)
+    return out.sdf, (network.signed_medial(out), out.backface)
 
 
 def _network_medial_backface(params, x):
-    out = network.apply(params, x)
-    # One evaluation gives all five heads: a combined step costs one iteration.
-    return out.sdf, out.grad, network.signed_medial(out), out.backface
+    # One evaluation gives Φ, ∇Φ, M and b: a combined step costs one iteration.
+    phi, grad, (m, b) = _network_sdf_medial_backface(params, x)
+    return phi, grad, m, b
 
 
 # A network trained with `dmf train --bdf` also has the backface head, for the backface and combined tracers.
@@ -138,10 +171,45 @@ NETWORK_BACKFACE_FIELD = dataclasses.replace(NETWORK_FIELD, name="network+backfa
                                              medial_backface=_network_medial_backface)
 
 
-def field_from_network(params=None) -> Field:
+def field_from_network(params=None, sample_box=None) -> Field:
     """A trained `dmf.model.network` model; params are the network params. Coordinates are normalised (the
     largest extent of the shape is 1, centred at the median vertex). Given the params of a network with a
-    backface head, the field has a ``bdf`` too."""
-    if params is not None and network.has_backface_head(params):
-        return NETWORK_BACKFACE_FIELD
-    return NETWORK_FIELD
+    backface head, the field has a ``bdf`` too.
+
+    `sample_box` (lo, hi): the box the training samples were drawn from (`dmf.model.model_io.sample_box` reads
+    it from a model's config.json). Outside it the field's M is |Φ|, the distance ball, so medial steps there
+    are sphere steps: the network was never shown a point out there, and its Φ, ∇Φ and M are extrapolations.
+    On the held-out spot_2k default model every first crossing step of a lost ray started outside this box
+    (docs/levers.md L6)."""
+    base = NETWORK_BACKFACE_FIELD if params is not None and network.has_backface_head(params) else NETWORK_FIELD
+    if sample_box is None:
+        return base
+    lo, hi = (tuple(float(v) for v in np.asarray(b, np.float64).reshape(-1)) for b in sample_box)
+    return _inside_sample_box(base, lo, hi)
+
+
+@functools.lru_cache(maxsize=None)
+def _inside_sample_box(base: Field, lo: tuple, hi: tuple) -> Field:
+    """`base` with M = |Φ| outside [lo, hi] (cached: equal boxes give an equal Field, so jit does not retrace)."""
+    def known(x, phi, m):
+        inside = jnp.all((x >= jnp.asarray(lo, x.dtype)) & (x <= jnp.asarray(hi, x.dtype)), axis=-1)
+        return jnp.where(inside, m, jnp.abs(phi))
+
+    def medial(params, x):
+        phi, g, m = base.medial(params, x)
+        return phi, g, known(x, phi, m)
+
+    def medial_outside(params, x):
+        phi, g, m, features = base.medial_outside(params, x)
+        return phi, g, known(x, phi, m), features
+
+    # medial_inside needs no box: it is read only at points inside the solid, which lie inside the box.
+    extra = {}
+    if base.medial_backface is not None:
+        def medial_backface(params, x):
+            phi, g, m, b = base.medial_backface(params, x)
+            return phi, g, known(x, phi, m), b
+
+        extra["medial_backface"] = medial_backface
+    return dataclasses.replace(base, name=f"{base.name}[{lo}..{hi}]", medial=medial, medial_outside=medial_outside,
+                               **extra)

@@ -297,6 +297,17 @@ def model_bounds(config_dict: dict, default):
     return tuple(float(v) for v in b["lo"]), tuple(float(v) for v in b["hi"])
 
 
+def sample_box(recorded: ModelConfig):
+    """(lo, hi) of the box the model's training samples were drawn from, in the normalised frame: the recorded
+    solid's box padded by the train config's box_pad (`dmf.fields.field_from_network`'s sample_box); None for a
+    model that recorded no bounds or no train config."""
+    if recorded.bounds is None or recorded.train is None:
+        return None
+    pad = float(recorded.train.get("box_pad", 0.1))
+    lo, hi = (np.asarray(b, np.float64) for b in recorded.bounds)
+    return lo - pad, hi + pad
+
+
 def load_normalization(config_dict: dict) -> Normalization:
     return Normalization.from_dict(config_dict["normalization"])
 

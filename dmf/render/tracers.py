@@ -84,7 +84,7 @@ class Tracer:
     understep: float = 0.95  # medial: every step is multiplied by this (the release's 0.95)
     medial_cap: float | None = None  # medial: M − |Φ| is capped (M may be ∞); None: 10·t_max
     medial_scale: float = 1.0  # medial: the sphere's excess M − |Φ| is multiplied by this
-    medial_check: float = 0.0  # medial: > 0 keeps a step only if the landing's backward sphere × this + |Φ| covers it
+    medial_check: float = 1.0  # medial: > 0 keeps a step only if the landing's backward sphere × this + |Φ| covers it
     medial_retry: float = 0.5  # medial_check: a rejected step is retried at this fraction of its length (at least |Φ|)
     cone: float = 0.0  # hit when |f| < ε + cone·t (a pixel footprint growing along the ray); 0: fixed ε
     refine: bool = True  # the final differentiable Newton step

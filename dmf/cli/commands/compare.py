@@ -12,13 +12,13 @@ from a sphere of 1.5 × the half-diagonal of the shape's box towards uniform poi
 """
 from __future__ import annotations
 
-import math
 import sys
 
 import numpy as np
 
 from dmf.cli.options import (CHUNK, EPSILON, INT32_MAX, MAX_ITERATIONS, MEDIAL_TRACERS, SCENE_NAMES, TRACER_NAMES,
-                             UNDERSTEP, BDF_TRACERS, check_tracer_arguments)
+                             UNDERSTEP, BDF_TRACERS, add_medial_check_argument,
+                             check_tracer_arguments)
 from dmf.errors import DmfInputError
 
 # The sphere's radius over the box's half-diagonal: every origin outside the box, every ray through it.
@@ -49,8 +49,7 @@ def register(sub) -> None:
     p.add_argument("--epsilon", type=float, default=EPSILON,
                    help=f"hit threshold in field units, both tracers (default {EPSILON:g})")
     p.add_argument("--understep", type=float, default=UNDERSTEP, help=f"medial step factor (default {UNDERSTEP})")
-    p.add_argument("--medial-check", type=float, default=0.0,  # dmf.render.tracers.Tracer.medial_check
-                   help="medial back-check factor (dmf.render.tracers.Tracer.medial_check; default 0: off)")
+    add_medial_check_argument(p)
     p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
     p.set_defaults(func=run)
 
@@ -65,8 +64,6 @@ def check_args(args) -> None:
         if name not in TRACER_NAMES:
             raise DmfInputError(f"{flag}: unknown tracer {name!r}; choose one of {', '.join(TRACER_NAMES)}")
     check_tracer_arguments(args)
-    if not (math.isfinite(args.medial_check) and args.medial_check >= 0):
-        raise DmfInputError(f"--medial-check must be finite and >= 0, got {args.medial_check}")
     if args.rays_from_sphere is not None and not 1 <= args.rays_from_sphere <= INT32_MAX:
         raise DmfInputError(f"--rays-from-sphere must be between 1 and {INT32_MAX}, got {args.rays_from_sphere}")
     if not 0 <= args.seed < 2**32:

@@ -11,6 +11,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import time
 
@@ -39,15 +40,6 @@ TARGETS = {"sdf_mae_near": 2e-3, "medial_mae_inner": 2e-2, "medial_median_outer"
            "maximality_violation": 0.02}
 LABELS = {"sdf_mae_near": "SDF MAE near surface", "medial_mae_inner": "M MAE inside",
           "medial_median_outer": "M median error outside", "maximality_violation": "maximality violations"}
-# The medial tracer's settings; both tracers share ε, the iteration cap, t_max and the camera's rays. Measured
-# on the demo's quick torus (160², load 8, BUILD_NOTES "The demo"): the release's understep 0.95 alone gave
-# medial/sphere 1.09 with depth agreement 0.976 (the crude M⁺ overshoots, and 0.95 shortens every step that
-# the sphere tracer takes whole); understep 1 gave 0.94 / 0.986; with the back-check (medial_check 1) and the
-# sphere's excess M − |Φ| halved (medial_scale 0.5), 0.95 / 0.998; without the back-check 0.943 / 0.9945, the
-# lowest ratio of the ten settings tried, kept out for the margin in depth agreement.
-MEDIAL_UNDERSTEP = 1.0
-MEDIAL_CHECK = 1.0
-MEDIAL_SCALE = 0.5
 # demo.png: 2 rows of 3 panels, 1350 x 800 pixels (the test checks the size).
 FIGURE_INCHES, FIGURE_DPI = (13.5, 8.0), 100
 
@@ -137,8 +129,8 @@ def train_and_render(args, out: pathlib.Path, ground_truth: dict, exact_slice: d
     learned = learned_slice(model, exact_slice)
     _plot_demo(out / "demo.png", images["sphere"], images["medial"], comparison, exact_slice, learned)
     summary = {"ground_truth": ground_truth, "train_seconds": t_train, "quality": quality, "tracers": comparison,
-               "tracer_settings": {"medial_understep": MEDIAL_UNDERSTEP, "medial_check": MEDIAL_CHECK,
-                                   "medial_scale": MEDIAL_SCALE},
+               "tracer_settings": {k: v for k, v in dataclasses.asdict(render_tracer(1.0)).items()
+                                   if k not in ("kind", "t_max")},
                "render_stats": stats, "total_seconds": time.perf_counter() - t_start}
     save_json(out / "summary.json", summary)
     print()
@@ -234,18 +226,25 @@ def train_quick_model(mesh_path: pathlib.Path, model: pathlib.Path, steps: int, 
 def render_view(model: pathlib.Path, kind: str, res: int, exr: pathlib.Path, stats_path: pathlib.Path,
                 preview: pathlib.Path) -> dict:
     """What `dmf render --model MODEL --tracer KIND --res RES --view 30 35 1.7 --out EXR --stats S --preview P`
-    does (its library function), with the demo's medial settings; the render's stats."""
+    does (its library function); the render's stats."""
     from dmf.apps.render_files import RenderFiles, render_to_files
     from dmf.apps.sources import framed_orbit, load_field_source
     from dmf.cli import options as defaults
-    from dmf.render.tracers import Tracer
 
     source = load_field_source(model=str(model))
     camera, t_max = framed_orbit(source, *VIEW, width=res, height=res)
-    # The same ε, cap, t_max and rays for both kinds; understep and medial_check act on medial tracing only.
-    tracer = Tracer(kind, epsilon=defaults.EPSILON, t_max=float(t_max), max_iterations=defaults.MAX_ITERATIONS,
-                    understep=MEDIAL_UNDERSTEP, medial_check=MEDIAL_CHECK, medial_scale=MEDIAL_SCALE)
+    tracer = render_tracer(float(t_max)).replace(kind=kind)
     return render_to_files(source, camera, tracer, RenderFiles(exr, preview, stats_path), defaults.CHUNK)
+
+
+def render_tracer(t_max: float):
+    """`dmf render`'s tracer: its defaults (every medial setting the library's), for both kinds, so that the
+    two share ε, the iteration cap, t_max and the rays."""
+    from dmf.cli import options as defaults
+    from dmf.render.tracers import Tracer
+
+    return Tracer("sphere", epsilon=defaults.EPSILON, t_max=t_max, max_iterations=defaults.MAX_ITERATIONS,
+                  understep=defaults.UNDERSTEP)
 
 
 def compare_tracers(sphere: dict, medial: dict, bounds) -> dict:

@@ -74,7 +74,8 @@ def run(args) -> int:
         camera, t_max = framed_orbit(source, view[0], view[1], view[2] if len(view) == 3 else None, args.fov,
                                      width, height)
         tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
-                        max_iterations=int(args.max_iterations), understep=float(args.understep))
+                        max_iterations=int(args.max_iterations), understep=float(args.understep),
+                        medial_check=float(args.medial_check))
         return source, camera, tracer
 
     # Several processes share one image: each traces its devices' blocks of rays, all of them get the image,

@@ -55,7 +55,8 @@ def run(args) -> int:
         centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
         t_max = float(np.max(np.linalg.norm(o - centre, axis=1))) + 2 * radius
     tracer = Tracer(args.tracer, epsilon=float(args.epsilon), t_max=float(t_max),
-                    max_iterations=int(args.max_iterations), understep=float(args.understep))
+                    max_iterations=int(args.max_iterations), understep=float(args.understep),
+                    medial_check=float(args.medial_check))
     out, timings = trace_in_chunks(source.field, source.params, tracer, o, directions, args.chunk,
                                    desc=f"trace {args.tracer}", mesh=ray_mesh() if args.all_devices else None)
     hit = out.hit

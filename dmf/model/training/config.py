@@ -65,25 +65,24 @@ class TrainConfig:
 # The named presets: each is the network's and the loss weights' values, then the TrainConfig fields that
 # differ from its defaults; `preset` adds the source's dimension, the only thing that varies with it.
 PRESET_VALUES: dict[str, dict[str, Any]] = {
-    # A tiny net (3934 params in 3D), 200 ArmijoSGD steps then 400 LBFGS iterations: a recognisable shape in
-    # about 70 s of CPU time (`dmf demo`, a first look; tests train shortened runs of it).
+    # The default preset's recipe at a fifth of its size (19,194 params in 3D): exact supervision of Φ and M,
+    # then 600 jaxopt.LBFGS iterations on fixed batches that rotate every 50, and no SGD. `dmf demo` trains it
+    # on its torus: about a minute of CPU, and there it met the four field targets with medial tracing at
+    # 0.66 of sphere tracing's iterations, depth agreement 0.9998 and nothing lost (BUILD_NOTES, issue 24).
+    # The ArmijoSGD preset of before (3934 params, 200 steps then 400 LBFGS on self-supervised M terms) met
+    # one of the four there (M⁺ median error 0.33) and its medial tracer lost 27 % of the rays from a sphere.
+    # A fixed iteration count rather than a wall budget: the demo's model is the same on any machine.
     "quick": dict(
-        network=dict(fourier_features=8, fourier_sigma=2.0, fourier_amplitude=1.0, width=32, depth=2, head_width=16,
+        network=dict(fourier_features=16, fourier_sigma=2.0, fourier_amplitude=1.0, width=64, depth=3, head_width=32,
                      head_depth=1),
-        weights=dict(volume_sdf=1000.0, medial_inner=100.0, medial_outer=10.0, inscription=50.0, curvature=0.0),
-        # ArmijoSGD: PolyakSGD compiles in a third of the time but diverged on a sphere (seed 3, loss 55 → 276
-        # in 200 steps, near-surface SDF error 0.24), ArmijoSGD reached 0.027 there.
-        solver="armijo", learning_rate=1e-2,
-        # 200 SGD steps then 400 LBFGS iterations (what `dmf demo` ran before issue 12): a recognisable
-        # shape in about a minute. With the volume sampling of before (σ 0.01, 0.05) the torus scene
-        # sphere-traced as a wall of spurious surface and bunny_20k with floaters by its ears; adding
-        # σ 0.2 removed both. Half the pool uniform did too, but the demo's medial tracer then tunnelled
-        # (depth agreement 0.958 against 0.999 with a fifth); 1000 SGD steps halved the torus's SDF error
-        # but tunnelled more (0.82). BUILD_NOTES, issue 12.
-        steps=200, lbfgs_steps=400,
-        surface_batch=256, volume_batch=256, medial_batch=128,
-        pool_surface=4096, pool_volume=4096, pool_medial=1024,
-        noise_sigmas=(0.01, 0.05, 0.2), uniform_fraction=0.2, outer_target_clip=1.0, checkpoint_every=50,
+        weights=dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0, eikonal=1.0, gradient_head=1.0,
+                     surface_regulariser=0.0, curvature=0.0, maximality=100.0, inscription=0.0, orthogonality=0.0,
+                     medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+        steps=0, lbfgs_steps=600, lbfgs_batch_scale=2, lbfgs_rotate=50,
+        surface_batch=512, volume_batch=512, medial_batch=1024,
+        pool_surface=16384, pool_volume=16384, pool_medial=4096,
+        noise_sigmas=(0.005, 0.02, 0.08), uniform_fraction=0.2, outer_target_clip=1.0,
+        lbfgs_linesearch_init="max", checkpoint_every=50,
     ),
     # The CPU quality preset: exact-geometry supervision (volume SDF from the exact SDF, M from the exact
     # medial field), pools precomputed once, and jaxopt.LBFGS on fixed batches that rotate every 50
