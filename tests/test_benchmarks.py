@@ -18,7 +18,7 @@ import trimesh
 from conftest import shared_mesh
 from training_testing import icosphere_ply
 
-from benchmarks import bdf_speed, exact_fields, memory_bounds, scaling, tracer_steps, tracer_throughput, train_quality
+from benchmarks import bdf_speed, exact_fields, lost_rays, medial_trust, memory_bounds, scaling, tracer_steps, tracer_throughput, train_quality
 from dmf.model import model_io, network
 from dmf.model.training import preset
 from experiments import bdf_table, common, mfao, physics_proxies
@@ -40,7 +40,7 @@ def sphere_mesh(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
+def untrained_model(tmp_path_factory):
     """An untrained quick-preset network saved as a model: the benchmarks that only evaluate a model measure
     the cost of evaluating it, which does not depend on training."""
     directory = tmp_path_factory.mktemp("model") / "m"
@@ -115,9 +115,9 @@ def test_exact_fields(tmp_path, sphere_mesh):
 
 
 @pytest.mark.slow
-def test_memory_bounds(tmp_path, tiny_model):
+def test_memory_bounds(tmp_path, untrained_model):
     out = tmp_path / "memory.json"
-    assert memory_bounds.main(["--model", str(tiny_model), "--points", "2000", "--res", "16", "--work",
+    assert memory_bounds.main(["--model", str(untrained_model), "--points", "2000", "--res", "16", "--work",
                                str(tmp_path / "work"), "--out", str(out)]) == 0
     runs = _json(out)["runs"]
     assert [r["name"] for r in runs] == ["baseline: fields, 1000 points", "fields, 2,000 points", "render sphere, 16²"]
@@ -137,9 +137,9 @@ def test_scaling(tmp_path):
 
 
 @pytest.mark.slow
-def test_tracer_throughput_network_and_compare(tmp_path, tiny_model):
+def test_tracer_throughput_network_and_compare(tmp_path, untrained_model):
     out = tmp_path / "throughput.json"
-    tracer_throughput.main(["--model", str(tiny_model), "--res", "16", "--repeats", "1", "--lanes", "256",
+    tracer_throughput.main(["--model", str(untrained_model), "--res", "16", "--repeats", "1", "--lanes", "256",
                             "--chunk", "256", "--grids", "--compare", "1", "--baseline-rays", "256",
                             "--out", str(out)])
     res = _json(out)
@@ -243,3 +243,43 @@ def test_bdf_table_frame_time(tmp_path, models):
     text = (out / "results.md").read_text()
     assert "BDF as % of ST" in text and "| scene | cap | ST | BDF | ST (shadows) | BDF |" in text
     assert np.isclose(e["BDF"]["time_percent"], 100 * e["BDF"]["seconds"] / e["ST"]["seconds"])
+
+
+@pytest.mark.slow
+def test_lost_rays(tmp_path, tiny_model):
+    """On the run's tiny model with the medial tracer's back-check off (a 30-step model loses rays), every
+    replayed lost ray's first crossing step is described: its cosines are cosines, its M and step are lengths."""
+    model, mesh = tiny_model
+    out = tmp_path / "lost.json"
+    assert lost_rays.main(["--model", str(model), "--mesh", str(mesh), "--rays", "2000", "--limit", "20",
+                           "--out", str(out)]) == 0
+    result = _json(out)
+    assert 0 <= result["lost"] <= result["sphere_hits"] <= result["rays"] == 2000
+    assert len(result["steps"]) <= min(20, result["lost"])
+    for row in result["steps"]:
+        assert -1.0001 <= row["head_cos"] <= 1.0001 and -1.0001 <= row["autodiff_cos"] <= 1.0001
+        assert row["step"] > 0 and row["m"] >= 0 and row["phi"] > 0 and row["outside_box"] in (0.0, 1.0)
+
+
+@pytest.mark.slow
+def test_medial_trust(tmp_path, tiny_model):
+    """The library's setting reproduces `dmf compare`'s tracer (the same rays, field and defaults), and every
+    setting's metrics are shares and a positive ratio."""
+    from dmf.cli import main as dmf_main
+
+    model, mesh = tiny_model
+    out, compare = tmp_path / "trust.json", tmp_path / "compare.json"
+    settings = ["autodiff/box", "head/none/medial_check=0", "autodiff/gradient=0.1"]
+    assert medial_trust.main(["--model", str(model), "--mesh", str(mesh), "--rays", "1000", "--settings", *settings,
+                              "--out", str(out)]) == 0
+    rows = _json(out)["rows"]
+    assert [r["setting"] for r in rows] == settings
+    for r in rows:
+        assert all(0 <= r[k] <= 1 for k in ("lost", "same_depth", "exact_misses")) and r["ratio_per_hit"] > 0
+    assert dmf_main(["compare", "--model", str(model), "--rays-from-sphere", "1000", "--tracer", "medial",
+                     "--mesh", str(mesh), "--out", str(compare)]) == 0
+    library = _json(compare)["metrics"]
+    for key in ("lost", "same_depth", "exact_misses", "ratio_per_hit", "hits"):
+        assert rows[0][key] == pytest.approx(library[key]), key
+    with pytest.raises(SystemExit):
+        medial_trust.main(["--model", str(model), "--mesh", str(mesh), "--settings", "sideways/box"])

@@ -192,7 +192,9 @@ def field_from_network(params=None, sample_box=None) -> Field:
 def _inside_sample_box(base: Field, lo: tuple, hi: tuple) -> Field:
     """`base` with M = |Φ| outside [lo, hi] (cached: equal boxes give an equal Field, so jit does not retrace)."""
     def known(x, phi, m):
-        inside = jnp.all((x >= jnp.asarray(lo, x.dtype)) & (x <= jnp.asarray(hi, x.dtype)), axis=-1)
+        shape = (1,) * (x.ndim - 1) + (len(lo),)  # explicit broadcasting (tests run with rank promotion "raise")
+        low, high = jnp.asarray(lo, x.dtype).reshape(shape), jnp.asarray(hi, x.dtype).reshape(shape)
+        inside = jnp.all((x >= low) & (x <= high), axis=-1)
         return jnp.where(inside, m, jnp.abs(phi))
 
     def medial(params, x):

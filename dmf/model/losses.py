@@ -115,13 +115,8 @@ def backface_supervision(b_pred: jax.Array, b_target: jax.Array, sdf_target: jax
     return jnp.sum(sq) / jnp.maximum(jnp.sum(outside.astype(sq.dtype)), 1.0)
 
 
-def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, relative_scale: float | None,
-                       overshoot: float = 1.0, margin: float = 0.0) -> jax.Array:
+def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, relative_scale: float | None) -> jax.Array:
     """Masked squared error against the exact medial field.
-
-    An error above the target weighs ``overshoot`` times one below it (an expectile loss with
-    τ = overshoot/(1 + overshoot)): a sphere larger than the exact one can hold a surface the medial tracer
-    then steps through, one smaller only costs a step. ``margin`` m trains against (1 − m)·target.
 
     With ``relative_scale`` s the error is taken in log space, log(pred + s) − log(target + s): exterior
     targets span [0, cap] (the unbounded spokes sit at the cap), and an absolute error lets the few huge
@@ -129,13 +124,12 @@ def medial_supervision(m_pred: jax.Array, m_target: jax.Array, mask: jax.Array, 
     the ratio: dividing the error by (target + s) instead is minimised by shrinking every prediction
     (overshooting a small target costs (pred/s)², undershooting a large one at most 1), which is what
     kept M⁺ ≈ 0.1 everywhere on bunny_20k."""
-    m_target = (1.0 - margin) * m_target
     if relative_scale is not None:
         err = jnp.log(m_pred + relative_scale) - jnp.log(m_target + relative_scale)
     else:
         err = m_pred - m_target
-    w = mask.astype(err.dtype) * jnp.where(err > 0, overshoot, 1.0)
-    return jnp.sum(w * err**2) / jnp.maximum(jnp.sum(mask.astype(err.dtype)), 1.0)
+    w = mask.astype(err.dtype)
+    return jnp.sum(w * err**2) / jnp.maximum(jnp.sum(w), 1.0)
 
 
 # ---- the total ---------------------------------------------------------------------------------------
@@ -157,8 +151,6 @@ class LossWeights:
     backface: float = 0.0  # supervision of the optional backface head by the exact BDF (`dmf train --bdf`)
     orthogonality_normalised: bool = True
     outer_relative_scale: float = 0.3  # s of the log-space exterior error log((M + s)/(M* + s))
-    medial_overshoot: float = 1.0  # the supervised M terms weigh an overestimate this many times an underestimate
-    medial_margin: float = 0.0  # the supervised M terms train against (1 − this) of the exact M
 
     def as_dict(self):
         return dataclasses.asdict(self)
@@ -273,13 +265,12 @@ def loss_terms(params, batch: Batch, weights: LossWeights) -> dict[str, jax.Arra
             terms["orthogonality"] = orthogonality(grad_m, grad_m_sdf, normalised=w.orthogonality_normalised)
         if w.medial_inner:
             mask = batch.medial_inside & batch.medial_valid
-            terms["medial_inner"] = medial_supervision(radius_inner, batch.medial_target, mask, None,
-                                                       w.medial_overshoot, w.medial_margin)
+            terms["medial_inner"] = medial_supervision(radius_inner, batch.medial_target, mask, None)
         if w.medial_outer:
             # Unbounded spokes carry the cap as target; the relative error keeps them from dominating.
             mask = jnp.logical_not(batch.medial_inside)
             terms["medial_outer"] = medial_supervision(
-                radius_outer, batch.medial_target, mask, w.outer_relative_scale, w.medial_overshoot, w.medial_margin
+                radius_outer, batch.medial_target, mask, w.outer_relative_scale
             )
     return terms
 
