@@ -41,7 +41,8 @@ class Processes(NamedTuple):
 
     @property
     def label(self) -> str:
-        return f"process {self.index + 1}/{self.count}" if self.many else ""
+        # 0-based, as --process-id and the group checkpoint's name group-checkpoint-I-of-N.npz are.
+        return f"process {self.index} of {self.count}" if self.many else ""
 
 
 ONE_PROCESS = Processes(0, 1)

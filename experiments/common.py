@@ -42,9 +42,9 @@ SHAPES2D = SHARED / "shapes2d"
 # Built-in stand-ins (trimesh.creation) for quick mode when ../shared is absent.
 BUILTIN_MESHES = ("torus", "capsule", "icosphere")
 
-# Quick mode trains the quick preset as it was before issue 12 (100 ArmijoSGD steps, no LBFGS, the old volume
-# sampling): the preset now runs 1000 SGD + 400 LBFGS steps for a recognisable shape, which would make every
-# quick mode slower and change its numbers. Given explicitly, so that both stay what they were.
+# Quick mode (CI's check that every experiment runs end to end) trains the quick preset's network and losses
+# for 100 ArmijoSGD steps with no LBFGS and the volume sampling of before issue 12, instead of the preset's
+# 600 LBFGS iterations: seconds, not a minute, per shape. Its numbers say nothing of the preset.
 QUICK_OVERRIDES = {"steps": 100, "lbfgs_steps": 0, "noise_sigmas": (0.01, 0.05), "uniform_fraction": 0.2}
 
 

@@ -110,6 +110,13 @@ def test_the_preset_help_gives_each_presets_size_and_steps():
             assert f"{config.time_budget_s:g} s" in block, name
 
 
+def test_the_train_help_names_the_trainable_scenes():
+    from dmf.cli.commands.train import PRESETS_HELP
+    from dmf.geometry.scenes import TRAINABLE_SCENE_NAMES
+
+    assert f"scenes that can be trained: {' '.join(TRAINABLE_SCENE_NAMES)} (" in PRESETS_HELP
+
+
 def test_the_release_constants_in_dmf_ao_help_are_the_librarys():
     from dmf.apps.ambient_occlusion import RELEASE_CONSTANTS as r
     from dmf.cli.commands import ao

@@ -336,3 +336,37 @@ def test_the_lock_and_the_sigterm_handler_are_put_back(tmp_path):
     (tmp_path / LOCK).write_text("")  # a lock whose owner died before writing its pid is not guessed at
     with pytest.raises(DmfInputError, match="names no pid"), out_lock(tmp_path):
         pass
+
+
+def test_a_groups_processes_compare_every_training_argument():
+    """Two processes of one group given different training flags must refuse together (issue 25: --bdf was
+    left out of the comparison, and a group trained with and without the backface head). Every `dmf train`
+    argument outside the per-process ones changes what the processes compare."""
+    from dmf.cli import build_parser
+    from dmf.cli.commands import train
+
+    parser = build_parser()
+    base = parser.parse_args(["train", "a.ply", "b.ply", "--out", "g"])
+    reference = train._group_arguments(base, ["a.ply", "b.ply"])
+    changed = {"out": "h", "preset": "quick", "steps": 3, "lbfgs_steps": 4, "seed": 5, "checkpoint_every": 6,
+               "overwrite": True, "time_budget": 7.0, "data_parallel": True, "bdf": 10.0, "ao_calibration": False,
+               "coordinator": "localhost:1234", "num_processes": 2}
+    dests = {a.dest for a in parser._subparsers._group_actions[0].choices["train"]._actions} - {"help"}
+    assert dests - set(train.PER_PROCESS_ARGUMENTS) == set(changed)  # a new flag must be added here
+    for key, value in changed.items():
+        args = type(base)(**{**vars(base), key: value})
+        assert train._group_arguments(args, ["a.ply", "b.ply"]) != reference, key
+    same = type(base)(**{**vars(base), "process_id": 1, "quiet": True})
+    assert train._group_arguments(same, ["a.ply", "b.ply"]) == reference
+
+
+def test_a_scene_without_a_closed_form_medial_field_is_refused_before_any_work(tmp_path, capsys):
+    """`dmf train box`: one line naming the trainable scenes, exit 2, before the pools and with nothing written."""
+    from dmf.geometry.scenes import TRAINABLE_SCENE_NAMES
+
+    out = tmp_path / "m"
+    assert cli_main(["train", "box", "--out", str(out), *TINY]) == 2
+    err = capsys.readouterr().err
+    line = [x for x in err.splitlines() if x.strip()]
+    assert len(line) == 1 and "no closed-form medial field" in line[0] and "pools" not in err
+    assert all(name in line[0] for name in TRAINABLE_SCENE_NAMES) and not out.exists()

@@ -89,6 +89,29 @@ def test_fields_model_dir_in_mesh_units(tmp_path):
     assert np.all(out["medial"] >= np.abs(out["sdf"]) * (1 - 1e-5))
 
 
+def test_fields_of_a_model_with_the_backface_head_give_its_b(tmp_path):
+    """`dmf fields` on a `dmf train --bdf` model writes the learned b too, in mesh units (issue 25)."""
+    import dataclasses
+
+    import jax
+
+    from dmf.geometry.mesh import Normalization
+    from dmf.model import network
+    from dmf.model.model_io import save_model
+    from dmf.model.training import preset
+
+    config = dataclasses.replace(preset("quick").network, backface_head=True)
+    params = network.init(jax.random.PRNGKey(1), config)
+    norm = Normalization(center=np.array([1.0, 2.0, -3.0]), scale=0.5)
+    save_model(tmp_path / "m", params, {"normalization": norm.as_dict(), "preset": "quick"})
+    p = np.random.default_rng(3).uniform(-2, 2, (40, 3)) + norm.center
+    np.save(tmp_path / "p.npy", p)
+    assert main(["fields", str(tmp_path / "m"), "--points", str(tmp_path / "p.npy"), "--out", str(tmp_path / "f.npz")]) == 0
+    out = load_npz(tmp_path / "f.npz")
+    b = np.asarray(network.apply(params, norm.to_normalized(p).astype(np.float32)).backface, np.float64)
+    np.testing.assert_allclose(out["bdf"], b / norm.scale, rtol=1e-4, atol=1e-5)
+
+
 def test_fields_out_a_directory_is_one_line(tmp_path, capsys):
     np.save(tmp_path / "p.npy", np.zeros((2, 3)))
     assert main(["fields", "torus", "--points", str(tmp_path / "p.npy"), "--out", str(tmp_path)]) == 2

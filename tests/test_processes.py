@@ -64,6 +64,13 @@ def test_owned_shapes_are_dealt_in_turn():
 
 
 @pytest.mark.slow
+def test_a_process_is_named_by_its_process_id():
+    """Messages name a process as --process-id does (0-based) and as its checkpoint group-checkpoint-I-of-N is."""
+    assert distributed.Processes(0, 2).label == "process 0 of 2"
+    assert distributed.Processes(1, 2).label == "process 1 of 2"
+    assert distributed.Processes(0, 1).label == ""
+
+
 def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     out = tmp_path / "group"
     procs = _launch(_train_args(out), _free_port())

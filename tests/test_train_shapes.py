@@ -146,12 +146,17 @@ def test_train_command_with_several_meshes(tmp_path, capsys):
     trimesh.creation.box((0.3, 0.5, 0.4)).export(tmp_path / "sub" / "box.ply")
     (tmp_path / "broken.ply").write_text("ply\nnot a mesh")
     out = tmp_path / "group"
+    # A broken file, a scene that cannot be trained (no closed-form M) and a file given twice (spelled two ways)
+    # are each skipped with one line; the group then exits 3, not 0, after a summary line (issue 25).
     argv = ["train", str(tmp_path / "ball.ply"), str(tmp_path / "broken.ply"), str(tmp_path / "box.ply"),
-            str(tmp_path / "sub" / "box.ply"), "--out", str(out), "--preset", "quick", "--steps", "10",
-            "--lbfgs-steps", "0", "--quiet", "--no-ao-calibration"]
-    assert main(argv) == 0
+            str(tmp_path / "sub" / "box.ply"), "gears", str(tmp_path / "sub" / ".." / "ball.ply"), "--out", str(out),
+            "--preset", "quick", "--steps", "10", "--lbfgs-steps", "0", "--quiet", "--no-ao-calibration"]
+    assert main(argv) == 3
     err = capsys.readouterr().err
-    assert "skipping" in err and "broken.ply" in err
+    skips = [line for line in err.splitlines() if "skipping" in line]
+    assert len(skips) == 3 and "broken.ply" in skips[0] and "gears" in skips[1] and "closed-form" in skips[1]
+    assert "the same source as source 1" in skips[2]
+    assert "3 of 6 sources trained, 3 skipped" in err.splitlines()[-1]
     assert sorted(p.name for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")) == ["ball", "box", "box-2"]
     for name, mesh in (("ball", "ball.ply"), ("box", "box.ply"), ("box-2", "sub/box.ply")):
         params, config = model_io.load_model(out / name)
@@ -159,7 +164,9 @@ def test_train_command_with_several_meshes(tmp_path, capsys):
         assert json.loads((out / name / training.METRICS).read_text())["group"]["shapes"] == 3
         assert (out / name / training.LOG).is_file()
     # The rerun finds the finished models; a bad --list and no --out are one-line errors.
-    assert main(argv) == 0 and "nothing to do" in capsys.readouterr().err
+    assert main(argv) == 3 and "nothing to do" in capsys.readouterr().err
+    assert main(argv[:1] + argv[1:2] + argv[3:5] + argv[7:]) == 0
+    assert "all 3 sources trained" in capsys.readouterr().err.splitlines()[-1]
     assert main(["train", str(tmp_path / "ball.ply"), str(tmp_path / "box.ply")]) == 2
     assert main(["train", "--list", str(tmp_path / "nope.txt"), "--out", str(tmp_path / "x")]) == 2
     assert main(argv + ["--data-parallel"]) == 2

@@ -94,7 +94,7 @@ def add_source_arguments(p) -> None:
     p.add_argument("--chunk", type=int, default=CHUNK, help=f"rays per jitted chunk (default {CHUNK})")
     p.add_argument("--all-devices", action="store_true",
                    help="split each chunk's rays over all devices (GPUs, or host devices with XLA_FLAGS="
-                        "--xla_force_host_platform_device_count=N); the same pixels as one device")
+                        "--xla_force_host_platform_device_count=N); equal to one device's to float rounding")
     p.add_argument("--ao", choices=("none", "mfao"), default="none",
                    help="add an 'ao' channel/array: medial-field AO (MODEL_DIR/ao.json constants if present, "
                         "else the defaults fitted across the shared meshes)")

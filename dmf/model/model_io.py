@@ -316,7 +316,8 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384, mesh=None) 
     """The trained field at points in *mesh* coordinates, in mesh units (for `dmf fields MODEL_DIR`).
 
     Keys: sdf, grad (autodiff ∇Φ, unit-free), grad_head (the g head), medial (M), medial_inner,
-    medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates).
+    medial_outer (M⁻, M⁺, capped outside by construction), medial_center (proj_M, mesh coordinates), and for a
+    network with the backface head (`dmf train --bdf`) bdf, the learned backface distance.
     With ``mesh`` (a jax.sharding.Mesh of this process's devices), each chunk's points are split over its
     devices (the chunk rounded up to a multiple of them), the params replicated."""
     from dmf.chunking import iter_chunked
@@ -335,8 +336,11 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384, mesh=None) 
         out = network.apply(params, p)
         phi, grad = network.sdf_and_gradient(params, p)
         m = network.signed_medial(out)
-        return {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
-                "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
+        values = {"sdf": phi, "grad": grad, "grad_head": out.grad, "medial": m, "medial_inner": out.medial_inner,
+                  "medial_outer": out.medial_outer, "medial_center": network.medial_center_from(p, phi, grad, m)}
+        if out.backface is not None:
+            values["bdf"] = out.backface
+        return values
 
     if mesh is not None and mesh.size > 1:
         from jax.sharding import PartitionSpec
@@ -349,7 +353,7 @@ def fields_at(params, config_dict: dict, points, chunk: int = 16384, mesh=None) 
     else:
         fn = jax.jit(lambda p: fields(params, p))
 
-    lengths = ("sdf", "medial", "medial_inner", "medial_outer")
+    lengths = ("sdf", "medial", "medial_inner", "medial_outer", "bdf")
     to_mesh = {k: norm.length_to_mesh for k in lengths} | {"medial_center": norm.to_mesh}
     if n == 0:
         return {k: (to_mesh[k](v) if k in to_mesh else v) for k, v in map_chunked(fn, x, chunk).items()}

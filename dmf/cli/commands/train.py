@@ -41,17 +41,20 @@ SEED_LIMIT = 2**32  # jax.random.PRNGKey keeps 32 bits without x64: seeds 0 and 
 DEFAULT_BDF_WEIGHT = 10.0  # dmf.model.training.config.DEFAULT_BACKFACE_WEIGHT, here so that `dmf --help` imports no JAX
 AO_FILE = "ao.json"  # dmf.apps.ambient_occlusion.AO_FILE, here so that `dmf --help` imports no JAX
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal, as a shell reports it
+# A group that trained some of its sources and skipped others (unreadable, untrainable, or given twice): not 0,
+# so that a script can tell it from full success, and not 2, which means nothing was trained.
+EXIT_SKIPPED = 3
 
 
 # Each preset's figures come from the command named beside them (BUILD_NOTES.md has the full tables); written
 # here, not read from the presets, so that `dmf --help` imports no JAX.
 PRESETS_HELP = """\
 presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near the surface, normalised units):
-  quick    3,934 params (8 Fourier features, 2 x 32 backbone, 16-wide heads); 200 ArmijoSGD steps then
-           400 LBFGS iterations, small sample pools, no time budget. A recognisable shape for a first look
-           and `dmf demo`; M is crude. `dmf train torus --preset quick`: 66 s (load 3.5), sdf_mae_near
-           0.0072; `dmf train bunny_20k.ply --preset quick`: 49 s with a render (load 3), sdf_mae_near
-           0.0050; both sphere-trace cleanly at 128^2 (`dmf render --tracer sphere --res 128`).
+  quick    19,190 params (16 Fourier features, 3 x 64 backbone, 32-wide heads); the default preset's
+           recipe (exact SDF and medial-field supervision, LBFGS only) for exactly 600 iterations, small
+           sample pools, no time budget. For a first look and `dmf demo`: on the demo's torus 97 s of
+           training (load 3), sdf_mae_near 0.0014, interior M error 0.016, exterior median 0.033
+           (`dmf demo`, which prints them).
   default  91,750 params (32 Fourier features, 4 x 128, 64-wide heads); exact SDF and medial-field
            supervision from pools precomputed once, LBFGS only (rotating fixed batches, at most 8000
            iterations), stopped by a 300 s wall budget (pools included; --time-budget 560 for longer):
@@ -64,8 +67,12 @@ presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near t
            untrained (sdf_mae_near 0.016-0.148 on six 20k-face meshes,
            `python -m benchmarks.train_quality --preset paper --budget-s 300`); not timed on a GPU.
 
+scenes that can be trained: capsule sphere spheres torus (the others have no closed-form medial field).
+
 several sources (or --list) train together in one program, one model directory each under --out
-(DIR/<stem>/); a source that cannot be loaded is skipped with one line. Over several processes (the same
+(DIR/<stem>/); a source that cannot be loaded or trained, or that repeats an earlier one, is skipped with one
+line. Exit status: 0 every source trained; 3 some were skipped (a summary line says how many); 2 a user
+error, nothing trained; 130 / 143 interrupted (Ctrl-C / SIGTERM), progress saved. Over several processes (the same
 command with --coordinator/--num-processes/--process-id, or under srun/mpirun) process I trains sources
 I, I+N, ... on its own devices and writes DIR/group-checkpoint-I-of-N.npz; --out must be shared.
 """
@@ -80,7 +87,8 @@ def register(subparsers) -> None:
                         "several (or --list) train together, one model directory each under --out")
     p.add_argument("--list", default=None, metavar="FILE",
                    help="a text file of sources, one per line (blank lines and # comments skipped), trained "
-                        "together with any given as arguments")
+                        "together with any given as arguments; a relative path is taken from the list's folder "
+                        "when a file is there, else from the current folder (or as a scene name)")
     p.add_argument("--out", default=None,
                    help="model directory (default runs/<stem>-<first 8 hex of the file's sha256>_<preset>, "
                         "runs/<scene>_<preset> for a scene)")
@@ -159,11 +167,18 @@ def sources_of(args) -> list[str]:
     return sources
 
 
+# The arguments a group's processes may be given differently: the process's own index, its output verbosity,
+# how long it waits for the others to join, and the source list's spelling (the sources it names are
+# compared instead).
+PER_PROCESS_ARGUMENTS = ("process_id", "quiet", "func", "source", "list", "join_timeout")
+
+
 def _group_arguments(args, sources) -> str:
-    """What every process of a group must have been given alike (all but --process-id)."""
-    keys = ("out", "preset", "steps", "lbfgs_steps", "seed", "checkpoint_every", "overwrite", "time_budget",
-            "coordinator", "num_processes")
-    return json.dumps({"sources": list(sources), **{k: getattr(args, k, None) for k in keys}}, sort_keys=True)
+    """What every process of a group must have been given alike: every argument but PER_PROCESS_ARGUMENTS (a
+    flag added later is compared too; --bdf once was not, and two processes trained one group with and
+    without the backface head)."""
+    given = {k: v for k, v in vars(args).items() if k not in PER_PROCESS_ARGUMENTS}
+    return json.dumps({"sources": list(sources), **given}, sort_keys=True, default=repr)
 
 
 def run(args) -> int:
@@ -191,11 +206,19 @@ def run(args) -> int:
     if group:
         agree_on_group(args, sources, options, processes)
     try:
-        train_model_directory(sources if group else sources[0], out, options, after_save=after_save,
-                              processes=processes)
+        outcome = train_model_directory(sources if group else sources[0], out, options, after_save=after_save,
+                                        processes=processes)
     except RunInterrupted as interrupt:
         print(interrupt.line, file=sys.stderr)
         return EXIT_CODES[signal.SIGTERM if interrupt.terminated else signal.SIGINT]
+    if group:
+        where = f" ({processes.label})" if processes.many else ""
+        done = outcome.sources - len(outcome.skipped)
+        if outcome.skipped:
+            print(f"dmf train{where}: {done} of {outcome.sources} sources trained, {len(outcome.skipped)} skipped "
+                  f"(each named above); exit status {EXIT_SKIPPED}", file=sys.stderr)
+            return EXIT_SKIPPED
+        print(f"dmf train{where}: all {outcome.sources} sources trained", file=sys.stderr)
     return 0
 
 

@@ -13,7 +13,7 @@ from dmf.geometry.scenes.bdf_scenes import (
 )
 from dmf.geometry.scenes.combinators import sdf_and_grad, transform, union
 from dmf.geometry.scenes.primitives import Scene, box, capsule, sphere, torus
-from dmf.geometry.scenes.registry import SCENE_NAMES, SCENES, get_scene
+from dmf.geometry.scenes.registry import SCENE_NAMES, SCENES, TRAINABLE_SCENE_NAMES, get_scene
 
 __all__ = [
     "Scene",
@@ -29,5 +29,6 @@ __all__ = [
     "sdf_and_grad",
     "SCENES",
     "SCENE_NAMES",
+    "TRAINABLE_SCENE_NAMES",
     "get_scene",
 ]

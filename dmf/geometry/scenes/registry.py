@@ -17,6 +17,9 @@ SCENES: dict[str, Scene] = {
 
 # Sorted, so that a CLI can offer them as its choices in a stable order.
 SCENE_NAMES: tuple[str, ...] = tuple(sorted(SCENES))
+# The scenes `dmf train` can train: training supervises M by the exact medial field, which only these have
+# in closed form.
+TRAINABLE_SCENE_NAMES: tuple[str, ...] = tuple(n for n in SCENE_NAMES if SCENES[n].medial is not None)
 
 
 def get_scene(name: str) -> Scene:

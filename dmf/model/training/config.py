@@ -65,7 +65,7 @@ class TrainConfig:
 # The named presets: each is the network's and the loss weights' values, then the TrainConfig fields that
 # differ from its defaults; `preset` adds the source's dimension, the only thing that varies with it.
 PRESET_VALUES: dict[str, dict[str, Any]] = {
-    # The default preset's recipe at a fifth of its size (19,194 params in 3D): exact supervision of Φ and M,
+    # The default preset's recipe at a fifth of its size (19,190 params in 3D): exact supervision of Φ and M,
     # then 600 jaxopt.LBFGS iterations on fixed batches that rotate every 50, and no SGD. `dmf demo` trains it
     # on its torus: about a minute of CPU, and there it met the four field targets with medial tracing at
     # 0.66 of sphere tracing's iterations, depth agreement 0.9998 and nothing lost (BUILD_NOTES, issue 24).

@@ -71,6 +71,8 @@ class RunOutcome(NamedTuple):
     results: tuple[TrainResult, ...]  # empty when the directories already held these finished runs
     config: TrainConfig
     seconds: float | None  # wall time of the training, the pools included (None: nothing was trained)
+    skipped: tuple[str, ...] = ()  # a group's sources (of this process) that were skipped, "SOURCE: why"
+    sources: int = 1  # the sources this process was given (a group's own share)
 
 
 # Called with each written model directory, its params and its geometry (dmf train's MFAO calibration).
@@ -171,6 +173,23 @@ def group_checkpoint_name(processes: distributed.Processes) -> str:
 
 def lock_name(processes: distributed.Processes) -> str:
     return LOCK if not processes.many else f"{LOCK.removesuffix('.lock')}-{processes.index}-of-{processes.count}.lock"
+
+
+def untrainable(geometry) -> str | None:
+    """Why a loaded source cannot be trained, or None: training supervises M by the exact medial field."""
+    from dmf.geometry.scenes import TRAINABLE_SCENE_NAMES
+
+    scene = getattr(geometry, "scene", None)
+    if scene is not None and scene.medial is None:
+        return (f"scene '{geometry.name}' has no closed-form medial field, which training needs (trainable "
+                f"scenes: {', '.join(TRAINABLE_SCENE_NAMES)})")
+    return None
+
+
+def _source_key(src) -> str:
+    """Two spellings of one source give one key: a file's resolved path, else the name (a scene)."""
+    p = pathlib.Path(str(src))
+    return str(p.resolve()) if p.exists() else str(src)
 
 
 def check_group(sources: Sequence, out, options: RunOptions,
@@ -374,6 +393,9 @@ def _nothing_trained(config: TrainConfig, t0: float) -> DmfInputError:
 
 def _train_single(source, out, options: RunOptions, geometry, after_save) -> RunOutcome:
     geometry = load_geometry(source) if geometry is None else geometry
+    reason = untrainable(geometry)
+    if reason is not None:
+        raise DmfInputError(reason)
     config = train_config(options, [geometry])
     total = config.steps + config.lbfgs_steps
     run = run_record(source, config, options.seed)
@@ -427,23 +449,38 @@ def _train_group(sources: list, out, options: RunOptions, processes: distributed
     all_names = shape_names(sources)
     mine = distributed.owned(len(sources), processes)
     where = f" ({processes.label})" if processes.many else ""
-    geometries, kept, names = [], [], []
+    first = {}
+    for i, src in enumerate(sources):
+        first.setdefault(_source_key(src), i)
+    geometries, kept, names, skipped = [], [], [], []
+
+    def skip(src, why):
+        print(f"dmf train{where}: skipping {src}: {why}", file=sys.stderr)
+        skipped.append(f"{src}: {why}")
+
     for i in mine:
         src = sources[i]
+        j = first[_source_key(src)]
+        if j != i:
+            skip(src, f"the same source as source {j + 1} ({sources[j]})")
+            continue
         try:
             geometry = load_geometry(src)
         except DmfInputError as e:
-            print(f"dmf train{where}: skipping {src}: {e}", file=sys.stderr)
+            skip(src, e)
+            continue
+        reason = untrainable(geometry)
+        if reason is not None:
+            skip(src, reason)
             continue
         if geometries and geometry.dim != geometries[0].dim:
-            print(f"dmf train{where}: skipping {src}: a {geometry.dim}D source in a group of "
-                  f"{geometries[0].dim}D ones", file=sys.stderr)
+            skip(src, f"a {geometry.dim}D source in a group of {geometries[0].dim}D ones")
             continue
         geometries.append(geometry)
         kept.append(src)
         names.append(all_names[i])
     if not geometries:
-        raise DmfInputError(f"none of the {len(mine)} sources{where} could be loaded; nothing trained")
+        raise DmfInputError(f"none of the {len(mine)} sources{where} could be trained; nothing trained")
     config = train_config(options, geometries)
     total = config.steps + config.lbfgs_steps
     runs = [run_record(src, config, options.seed) for src in kept]
@@ -460,7 +497,7 @@ def _train_group(sources: list, out, options: RunOptions, processes: distributed
             if resumption.finished:
                 print(f"dmf train{where}: {out} already holds the finished models of these {len(dirs)} runs; "
                       f"nothing to do (--overwrite trains them again)", file=sys.stderr)
-                return RunOutcome(tuple(dirs), (), config, None)
+                return RunOutcome(tuple(dirs), (), config, None, tuple(skipped), len(mine))
             if resumption.step is not None:
                 print(f"dmf train{where}: resuming step {resumption.step} of {total} for {len(dirs)} shapes from "
                       f"{checkpoint}", file=sys.stderr)
@@ -495,6 +532,6 @@ def _train_group(sources: list, out, options: RunOptions, processes: distributed
         if after_save is not None:
             for d, geometry, result in zip(dirs, geometries, results):
                 after_save(d, result.params, geometry)
-        return RunOutcome(tuple(dirs), tuple(results), config, seconds)
+        return RunOutcome(tuple(dirs), tuple(results), config, seconds, tuple(skipped), len(mine))
 
     return _locked_run(out, lock_name(processes), total, body)
