@@ -185,3 +185,49 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     assert main(["proxies", str(tmp_path / "nope"), "--spheres", "4", "--out", str(tmp_path / "t.json")]) == 2
     assert not (tmp_path / "t.json").exists()
     assert "Traceback" not in capsys.readouterr().err
+
+
+def _slab_sdf(center, half):
+    """The box |x − center| ≤ half (exact outside and inside)."""
+    center, half = np.asarray(center, np.float64), np.asarray(half, np.float64)
+
+    def sdf(x):
+        q = np.abs(np.asarray(x, np.float64) - center) - half
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(np.max(q, axis=1), 0.0)
+
+    return sdf
+
+
+@pytest.mark.parametrize("name, center, half, lo, hi", [
+    # a thin plate: 0.4 % of its sampling box, so one batch of 4096 start points holds about 16 inside (< 64)
+    ("thin", (0.0, 0.0, 0.0), (0.5, 0.5, 0.004), (-0.55, -0.55, -0.5), (0.55, 0.55, 0.5)),
+    # a small shape in a large box, in units of thousands
+    ("small", (2000.0, 0.0, -1000.0), (20.0, 20.0, 20.0), (1000.0, -1000.0, -2000.0), (3000.0, 1000.0, 0.0)),
+    # an off-centre one: the solid sits in one corner of its box, in millimetres
+    ("off-centre", (0.9, 0.9, 0.9), (0.08, 0.08, 0.08), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
+])
+def test_interior_sampling_always_starts(name, center, half, lo, hi):
+    """Proxies start from points inside the solid however little of the box it fills (issue 25 item 1): the
+    start points are drawn in rounds until enough test inside, and every sample lies inside."""
+    sdf = _slab_sdf(center, half)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    fraction = np.prod(2 * np.asarray(half)) / np.prod(hi - lo)
+    assert fraction * proxies.START_BATCH < 64  # one fixed batch, as before, would have stopped here
+    points = proxies.interior_points(sdf, 256, lo, hi, seed=0, burn=50)
+    assert points.shape == (256, 3) and np.all(sdf(points) < 0)
+    start = proxies.interior_start_points(sdf, 64, lo, hi, np.random.default_rng(1))
+    assert len(start) >= 64 and np.all(sdf(start) < 0)
+
+
+def test_an_empty_field_is_one_clear_error():
+    with pytest.raises(proxies.DmfInputError, match="fall inside the solid; the field may be empty"):
+        proxies.interior_start_points(lambda x: np.ones(len(x)), 64, np.zeros(3), np.ones(3), np.random.default_rng(0))
+
+
+def test_without_a_mesh_the_interior_is_sampled_in_the_recorded_bounds():
+    recorded = model_io.ModelConfig.from_dict({"dim": 3, "bounds": {"lo": [-0.1, -0.4, 0.0], "hi": [0.9, 0.1, 0.02]}})
+    lo, hi = proxies.sampling_box(recorded, 3)
+    np.testing.assert_allclose(lo, [-0.15, -0.45, -0.05])
+    np.testing.assert_allclose(hi, [0.95, 0.15, 0.07])
+    lo, hi = proxies.sampling_box(model_io.ModelConfig.from_dict({"dim": 2}), 2)
+    np.testing.assert_array_equal(lo, [-1, -1]) and np.testing.assert_array_equal(hi, [1, 1])

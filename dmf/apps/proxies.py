@@ -230,17 +230,55 @@ def proxy_error(phi_proxy, phi_exact, diagonal: float) -> dict[str, float]:
 
 # ---- sampling the interior ----------------------------------------------------------------------------
 
+# The interior sampler's box: the shape's box padded by this fraction of its largest extent.
+SAMPLING_MARGIN = 0.05
+
+
+def padded_box(lo, hi, margin: float = SAMPLING_MARGIN) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    pad = margin * float(np.max(hi - lo))
+    return lo - pad, hi + pad
+
+
+def sampling_box(recorded, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where to sample a model's interior without its mesh: its recorded bounds (config.json), padded; a model
+    that recorded none gets [−1, 1]^d, which holds every normalised shape (median-vertex centre, largest
+    extent 1) but can be mostly empty around a thin or elongated one."""
+    if recorded.bounds is None:
+        return -np.ones(dim), np.ones(dim)
+    return padded_box(*recorded.bounds)
+
+# The walkers' start points are drawn uniformly in the box in rounds of this many, until enough test inside:
+# at most START_ROUNDS rounds (16.8 M points: a solid under 4·10⁻⁶ of its box is taken for an empty field).
+# The first round is the one fixed batch of before, so a shape it served samples as it did.
+START_BATCH = 4096
+START_ROUNDS = 4096
+
+
+def interior_start_points(sdf_fn: Callable[[np.ndarray], np.ndarray], count: int, lo, hi,
+                          rng: np.random.Generator) -> np.ndarray:
+    """At least `count` uniform points of the box that test inside (Φ < 0), by rejection in rounds (all the
+    inside points of the rounds drawn): a thin or small solid fills little of its box, and one fixed batch of
+    start points can hold too few of them."""
+    found, drawn = [], 0
+    for _ in range(START_ROUNDS):
+        batch = rng.uniform(lo, hi, (START_BATCH, lo.shape[0]))
+        found.append(batch[np.asarray(sdf_fn(batch)) < 0])
+        drawn += START_BATCH
+        if sum(len(f) for f in found) >= count:
+            return np.concatenate(found)
+    inside = sum(len(f) for f in found)
+    raise DmfInputError(f"only {inside} of {drawn} uniform points of the box fall inside the solid; the field may "
+                        f"be empty")
+
+
 def interior_points(sdf_fn: Callable[[np.ndarray], np.ndarray], n: int, lo, hi, seed: int,
                     walkers: int = 64, burn: int = 200, thin: int = 10) -> np.ndarray:
     """N points uniform inside {Φ < 0} by the emcee interior sampler (dmf.model.samplers), started from
-    uniform box points that test inside."""
+    uniform box points that test inside (`interior_start_points`)."""
     sdf_fn = padded_to_power_of_two(sdf_fn)
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    rng = np.random.default_rng(seed)
-    start = rng.uniform(lo, hi, (max(64 * walkers, 4096), lo.shape[0]))
-    start = start[np.asarray(sdf_fn(start)) < 0]
-    if len(start) < walkers:
-        raise DmfInputError(f"only {len(start)} of the start points fall inside the solid; the field may be empty")
+    start = interior_start_points(sdf_fn, walkers, lo, hi, np.random.default_rng(seed))
     return emcee_inside_uniform(sdf_fn, n, start, lo, hi, seed, walkers=walkers, burn=burn, thin=thin).points
 
 

@@ -82,11 +82,9 @@ def run(args) -> int:
         shape_lo, shape_hi = shape.bounds(0.0)
     sdf_fn, net_field = proxies.network_functions(params)
     if shape is not None:
-        margin = 0.05 * float(np.max(shape_hi - shape_lo))
-        lo, hi = shape_lo - margin, shape_hi + margin
+        lo, hi = proxies.padded_box(shape_lo, shape_hi)
     else:
-        # The median-vertex centre and unit largest extent put every shape inside [-1, 1]^d.
-        lo, hi = -np.ones(dim), np.ones(dim)
+        lo, hi = proxies.sampling_box(ModelConfig.from_dict(config), dim)
 
     print(f"dmf proxies: sampling {args.points} interior points (emcee)", file=sys.stderr)
     points = proxies.interior_points(sdf_fn, args.points, lo, hi, args.seed)
