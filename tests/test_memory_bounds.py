@@ -95,3 +95,44 @@ def test_fields_at_peak_host_memory_is_the_outputs_plus_a_chunk(params):
     outputs = sum(v.nbytes for v in out.values())
     bound = outputs + n * 3 * 4 + 32 * chunk * 8  # + 4 MiB; measured: + 1.5 MiB
     assert peak <= bound, (peak / 2**20, bound / 2**20)
+
+
+def test_scene_fields_in_chunks_equal_one_chunk(tmp_path, monkeypatch):
+    """`dmf fields SCENE` streams its points in chunks (issue 25); small chunks with a padded last one give the
+    values of one chunk holding every point, on a scene with M and on one without."""
+    from dmf.cli.commands import fields
+
+    pts = np.random.default_rng(5).uniform(-1.6, 1.6, (1000, 3))
+    for name in ("torus", "box"):
+        whole = fields.scene_fields(name, pts, cap=7.0)
+        monkeypatch.setattr(fields, "SCENE_CHUNK", 96)  # 10 full chunks and a padded one of 40
+        chunked = fields.scene_fields(name, pts, cap=7.0)
+        monkeypatch.undo()
+        for key in whole:
+            np.testing.assert_allclose(chunked[key], whole[key], rtol=1e-6, atol=1e-6, err_msg=f"{name} {key}")
+        assert np.all(np.isfinite(whole["sdf"])) and (name == "box") == bool(np.all(np.isnan(whole["medial"])))
+    assert fields.scene_fields("torus", np.zeros((0, 3)), cap=7.0)["sdf"].shape == (0,)
+
+
+def test_scene_fields_hold_no_whole_array_temporaries(monkeypatch):
+    """Host memory beyond the outputs stays about one chunk's worth: 200,000 points in chunks of 4096 peak
+    1.0 MB over the outputs (traced by tracemalloc, which sees numpy's buffers); the whole-array version of
+    before issue 25 peaked 16.6 MB over them."""
+    import tracemalloc
+    import warnings
+
+    from dmf.cli.commands import fields
+
+    pts = np.random.default_rng(0).uniform(-1.5, 1.5, (200_000, 3))
+    monkeypatch.setattr(fields, "SCENE_CHUNK", 4096)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fields.scene_fields("torus", pts[:4096], 7.0)  # compiled before measuring
+        tracemalloc.start()
+        try:
+            out = fields.scene_fields("torus", pts, 7.0)
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+    beyond = peak - sum(v.nbytes for v in out.values())
+    assert beyond < 4e6, beyond

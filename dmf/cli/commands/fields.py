@@ -14,6 +14,8 @@ from dmf.errors import DmfInputError
 
 # Rows per slice of the host-side post-processing of a model's fields (memory, not the numbers).
 CLOSEST_SLICE = 1 << 18
+# Points per compiled evaluation of a scene's fields (memory, not the numbers).
+SCENE_CHUNK = 1 << 18
 
 
 def register(sub) -> None:
@@ -77,7 +79,11 @@ def model_fields(directory, points: np.ndarray, all_devices: bool = False) -> di
 
 
 def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndarray]:
-    """Closed-form fields of an analytic scene; medial is NaN where the scene has no closed form."""
+    """Closed-form fields of an analytic scene; medial is NaN where the scene has no closed form.
+
+    Streamed: SCENE_CHUNK points at a time through one compiled program (the last chunk padded), each chunk's
+    values written into the preallocated outputs, so memory beyond the outputs and the points stays bounded
+    (issue 25: 5·10⁷ points once peaked at 9.6 GB, all the temporaries held at once)."""
     import warnings
 
     import jax
@@ -86,24 +92,38 @@ def scene_fields(name: str, points: np.ndarray, cap: float) -> dict[str, np.ndar
     from dmf.geometry import scenes
 
     scene = scenes.get_scene(name)
-    x = jnp.asarray(points, dtype=jnp.float32)
-    sdf, grad = jax.jit(lambda p: scenes.sdf_and_grad(scene, p))(x)
-    sdf, grad = np.asarray(sdf, np.float64), np.asarray(grad, np.float64)
-    unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
-    closest = points - sdf[:, None] * unit
-    bdf = np.asarray(jax.jit(scene.bdf)(x), np.float64)
+    n = len(points)
     if scene.medial is None:
         warnings.warn(f"scene '{name}' has no closed-form medial field; medial and medial_center are NaN")
-        medial = np.full(len(points), np.nan)
-        center = np.full((len(points), 3), np.nan)
-    else:
-        medial = np.asarray(jax.jit(scene.medial)(x), np.float64)
+    out = {"sdf": np.empty(n), "closest": np.empty((n, 3)), "medial": np.empty(n), "medial_center": np.empty((n, 3)),
+           "bdf": np.empty(n)}
+
+    @jax.jit
+    def values(p):
+        sdf, grad = scenes.sdf_and_grad(scene, p)
+        medial = scene.medial(p) if scene.medial is not None else jnp.full(p.shape[:1], jnp.nan)
+        return sdf, grad, scene.bdf(p), medial
+
+    chunk = max(1, min(SCENE_CHUNK, n))
+    for s in range(0, n, chunk):
+        part = np.asarray(points[s:s + chunk], np.float64)
+        k = len(part)
+        x = np.zeros((chunk, 3), np.float32)
+        x[:k] = part
+        sdf, grad, bdf, medial = (np.asarray(v, np.float64)[:k] for v in values(jnp.asarray(x)))
+        unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+        out["sdf"][s:s + k], out["bdf"][s:s + k] = sdf, bdf
+        out["closest"][s:s + k] = part - sdf[:, None] * unit
+        if scene.medial is None:
+            out["medial"][s:s + k], out["medial_center"][s:s + k] = np.nan, np.nan
+            continue
         finite = np.isfinite(medial)
         m = np.where(finite, medial, 0.0)
         # proj_M(x) = x + sign(Φ)·n̂·(M − |Φ|) (docs/algorithms.md §1, eq. 5)
-        center = np.where(finite[:, None], points + (np.sign(sdf) * (m - np.abs(sdf)))[:, None] * unit, np.inf)
-        medial = np.where(finite, medial, cap)
-    return {"sdf": sdf, "closest": closest, "medial": medial, "medial_center": center, "bdf": bdf}
+        out["medial_center"][s:s + k] = np.where(finite[:, None],
+                                                 part + (np.sign(sdf) * (m - np.abs(sdf)))[:, None] * unit, np.inf)
+        out["medial"][s:s + k] = np.where(finite, medial, cap)
+    return out
 
 
 def run(args) -> int:
