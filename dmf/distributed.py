@@ -59,12 +59,20 @@ def check_layout(coordinator: str | None = None, num_processes: int | None = Non
         raise DmfInputError(f"--join-timeout must be a positive number of seconds, got {timeout_s}")
     if not all(given):
         return
-    if not re.fullmatch(r"[^\s:]+:\d{1,5}", coordinator) or not 0 < int(coordinator.rsplit(":", 1)[1]) < 65536:
-        raise DmfInputError(f"--coordinator takes HOST:PORT with a port in 1-65535, got {coordinator!r}")
+    if (not re.fullmatch(r"(?:[^\s:\[\]]+|\[[0-9A-Fa-f:.]+\]):\d{1,5}", coordinator)
+            or not 0 < split_address(coordinator)[1] < 65536):
+        raise DmfInputError(f"--coordinator takes HOST:PORT (an IPv6 address in brackets: [::1]:PORT) with a port "
+                            f"in 1-65535, got {coordinator!r}")
     if num_processes < 1:
         raise DmfInputError(f"--num-processes must be >= 1, got {num_processes}")
     if not 0 <= process_id < num_processes:
         raise DmfInputError(f"--process-id must be in [0, {num_processes}), got {process_id}")
+
+
+def split_address(address: str) -> tuple[str, int]:
+    """(host, port) of HOST:PORT or [IPv6]:PORT (the host without its brackets)."""
+    host, port = address.rsplit(":", 1)
+    return (host[1:-1] if host.startswith("[") and host.endswith("]") else host), int(port)
 
 
 def launcher_size(environ=os.environ) -> tuple[int, str | None]:
@@ -114,6 +122,7 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
 
 
 JOIN_GREETING = b"dmf-join"
+SELF_GREETING = b"dmf-self"  # process 0's own check that its --coordinator address reaches it
 
 
 def _reach_coordinator(address: str, process_id: int, num_processes: int, timeout_s: float) -> None:
@@ -128,13 +137,13 @@ def _reach_coordinator(address: str, process_id: int, num_processes: int, timeou
     import socket
     import time
 
-    host, port = address.rsplit(":", 1)
-    port = int(port)
+    host, port = split_address(address)
     deadline = time.monotonic() + timeout_s
     if process_id == 0:
-        _gather_peers(address, port, num_processes, deadline, timeout_s)
+        _gather_peers(address, host, port, num_processes, deadline, timeout_s)
         return
-    greeting = JOIN_GREETING + f" {process_id} {num_processes}\n".encode()
+    # The address as given: process 0 refuses a peer given another one (JAX's client would abort on it).
+    greeting = JOIN_GREETING + f" {process_id} {num_processes} {address}\n".encode()
     while True:
         try:
             with socket.create_connection((host, port), timeout=2.0) as s:
@@ -158,19 +167,40 @@ def _reach_coordinator(address: str, process_id: int, num_processes: int, timeou
         time.sleep(0.5)
 
 
-def _gather_peers(address: str, port: int, num_processes: int, deadline: float, timeout_s: float) -> None:
+def _listener(address: str, port: int):
+    """A socket listening on `port` on every interface, IPv6 and IPv4 where the system has both."""
+    import socket
+
+    try:
+        if socket.has_dualstack_ipv6():
+            return socket.create_server(("", port), family=socket.AF_INET6, dualstack_ipv6=True, reuse_port=False,
+                                        backlog=8)
+        return socket.create_server(("", port), backlog=8)
+    except OSError as e:
+        raise DmfInputError(f"--coordinator {address}: process 0 cannot listen on port {port} here "
+                            f"({e.strerror or e}); choose a free port") from None
+
+
+def _reaches_itself(address: str, host: str, port: int) -> None:
+    """Process 0's own --coordinator must lead back to it: JAX's coordinator client on process 0 connects to
+    that address, and aborts the interpreter when it cannot (an unknown host, another machine's address)."""
+    import socket
+
+    try:
+        with socket.create_connection((host, port), timeout=5.0) as s:
+            s.sendall(SELF_GREETING + b"\n")
+    except OSError as e:
+        raise DmfInputError(f"--coordinator {address}: process 0 cannot reach its own coordinator address "
+                            f"({e.strerror or e}); give process 0 this machine's host name or address") from None
+
+
+def _gather_peers(address: str, host: str, port: int, num_processes: int, deadline: float, timeout_s: float) -> None:
     import socket
     import time
 
     joined: dict[int, socket.socket] = {}
-    with socket.socket() as listener:
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind(("", port))
-        except OSError as e:
-            raise DmfInputError(f"--coordinator {address}: process 0 cannot listen on port {port} here "
-                                f"({e.strerror or e}); choose a free port") from None
-        listener.listen(max(num_processes, 8))
+    with _listener(address, port) as listener:
+        _reaches_itself(address, host, port)
         try:
             while len(joined) < num_processes - 1:
                 left = deadline - time.monotonic()
@@ -190,14 +220,17 @@ def _gather_peers(address: str, port: int, num_processes: int, deadline: float, 
                 except OSError:
                     conn.close()
                     continue
-                refusal = _refusal(words, num_processes, joined)
+                if words == [SELF_GREETING]:
+                    conn.close()
+                    continue
+                refusal = _refusal(words, num_processes, joined, address)
                 if refusal is not None:
                     try:
                         conn.sendall(b"no " + refusal.encode() + b"\n")
                     except OSError:
                         pass
                     conn.close()
-                    if refusal.startswith("a process started with"):
+                    if refusal.startswith(("a process started with", "a process given")):
                         raise DmfInputError(f"--coordinator {address}: {refusal}")
                     continue
                 joined[int(words[1])] = conn
@@ -211,13 +244,15 @@ def _gather_peers(address: str, port: int, num_processes: int, deadline: float, 
                 conn.close()
 
 
-def _refusal(words: list[bytes], num_processes: int, joined: dict) -> str | None:
+def _refusal(words: list[bytes], num_processes: int, joined: dict, address: str) -> str | None:
     """Why a join request is refused (None: it is let in)."""
-    if len(words) != 3 or words[0] != JOIN_GREETING or not words[1].isdigit() or not words[2].isdigit():
+    if len(words) != 4 or words[0] != JOIN_GREETING or not words[1].isdigit() or not words[2].isdigit():
         return "not a dmf process"  # a port scan or a stray client: ignored
-    index, count = int(words[1]), int(words[2])
+    index, count, given = int(words[1]), int(words[2]), words[3].decode(errors="replace")
     if count != num_processes:
         return f"a process started with --num-processes {count}, process 0 with {num_processes}"
+    if given != address:
+        return f"a process given --coordinator {given[:100]}, process 0 {address}: give every process the same one"
     if not 0 < index < num_processes:
         return f"process id {index} is out of range"
     if index in joined:

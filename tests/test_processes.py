@@ -172,6 +172,57 @@ def test_distributed_flags_are_checked_before_anything_starts():
     assert distributed.launcher_size({"OMPI_COMM_WORLD_SIZE": "1"}) == (1, None)
 
 
+def test_coordinator_addresses_take_ipv6_in_brackets():
+    """HOST:PORT or [IPv6]:PORT (issue 25: an IPv6 coordinator was refused)."""
+    for good, host in (("[::1]:12355", "::1"), ("[fe80::1:2]:80", "fe80::1:2"), ("node-3.cluster:1", "node-3.cluster"),
+                       ("10.0.0.2:65535", "10.0.0.2")):
+        distributed.check_layout(good, 2, 0)
+        assert distributed.split_address(good)[0] == host
+    for bad in ("::1:12355", "[::1]", "host:0", "host:65536", "[::1:12355", "a b:1"):
+        with pytest.raises(DmfInputError, match="HOST:PORT"):
+            distributed.check_layout(bad, 2, 0)
+
+
+def test_process_0_refuses_a_peer_given_another_coordinator_address():
+    ok = [b"dmf-join", b"1", b"2", b"127.0.0.1:5000"]
+    assert distributed._refusal(ok, 2, {}, "127.0.0.1:5000") is None
+    refusal = distributed._refusal([*ok[:3], b"10.1.1.1:5000"], 2, {}, "127.0.0.1:5000")
+    assert "--coordinator 10.1.1.1:5000" in refusal and "the same one" in refusal
+    assert distributed._refusal(ok[:3], 2, {}, "127.0.0.1:5000") == "not a dmf process"
+
+
+def test_a_process_0_whose_coordinator_is_not_itself_is_one_line(tmp_path, capsys):
+    """Process 0 given a host that does not lead back to it (JAX's client then aborted with a C++ check
+    failure, exit 134): one line and exit 2, before JAX starts."""
+    from dmf.cli import main
+
+    port = _free_port()
+    args = ["render", "--scene", "torus", "--tracer", "sphere", "--res", "8", "--out", str(tmp_path / "a.exr"),
+            "--coordinator", f"no-such-host.invalid:{port}", "--num-processes", "2", "--process-id", "0",
+            "--join-timeout", "5"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "cannot reach its own coordinator address" in err[-1] and not (tmp_path / "a.exr").exists()
+
+
+@pytest.mark.slow
+def test_processes_given_different_coordinator_hosts_stop_with_one_line(tmp_path):
+    """Process 0 given 127.0.0.2 (which reaches it here: loopback), process 1 given 127.0.0.1: the join compares
+    the addresses, and both stop with one line and exit 2 instead of aborting in JAX (issue 25)."""
+    port = _free_port()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [subprocess.Popen([sys.executable, "-m", "dmf.cli", "render", "--scene", "torus", "--tracer", "sphere",
+                               "--res", "8", "--out", str(tmp_path / f"{i}.exr"), "--coordinator", f"{host}:{port}",
+                               "--num-processes", "2", "--process-id", str(i), "--join-timeout", "20"],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for i, host in enumerate(("127.0.0.2", "127.0.0.1"))]
+    codes, errs = _finish(procs)
+    assert codes == [2, 2], errs
+    for e in errs:
+        assert "--coordinator" in e and "the same one" in e and "Traceback" not in e
+    assert not list(tmp_path.glob("*.exr"))
+
+
 def test_a_coordinator_nobody_runs_is_one_line_after_the_join_timeout(tmp_path):
     from dmf.cli import main
 
@@ -218,3 +269,18 @@ def test_processes_started_with_different_counts_stop_before_jax_starts(tmp_path
             peer.kill()
             peer.wait()
     assert not (tmp_path / "a.exr").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("socket").has_ipv6, reason="this machine has no IPv6")
+def test_two_processes_render_over_an_ipv6_coordinator(tmp_path):
+    port = _free_port()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [subprocess.Popen([sys.executable, "-m", "dmf.cli", "render", "--scene", "torus", "--tracer", "sphere",
+                               "--res", "8", "--out", str(tmp_path / "a.exr"), "--coordinator", f"[::1]:{port}",
+                               "--num-processes", "2", "--process-id", str(i), "--join-timeout", "60"],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for i in range(2)]
+    codes, errs = _finish(procs)
+    assert codes == [0, 0], errs
+    assert (tmp_path / "a.exr").is_file()
