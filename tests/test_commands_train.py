@@ -370,3 +370,35 @@ def test_a_scene_without_a_closed_form_medial_field_is_refused_before_any_work(t
     line = [x for x in err.splitlines() if x.strip()]
     assert len(line) == 1 and "no closed-form medial field" in line[0] and "pools" not in err
     assert all(name in line[0] for name in TRAINABLE_SCENE_NAMES) and not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_during_the_first_lbfgs_compile_waits_for_the_step_and_checkpoints(tmp_path, monkeypatch, signum):
+    """Issue 25: Ctrl-C or SIGTERM while LBFGS compiled printed "interrupted", then the process died with SIGSEGV
+    (a KeyboardInterrupt raised inside XLA's compilation). Now the loop records the signal and acts on it after
+    the step: the run leaves as RunInterrupted with a checkpoint at step 1, which resumes."""
+    import threading
+
+    from training_testing import icosphere_ply
+
+    from dmf.model.training import RunInterrupted, RunOptions, loop, train_model_directory
+
+    mesh = icosphere_ply(tmp_path)
+    real_tqdm = loop.tqdm
+
+    def bar_then_signal(*args, **kwargs):  # the bar is made just before the first step: its compile follows
+        threading.Timer(0.3, os.kill, (os.getpid(), signum)).start()
+        return real_tqdm(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "tqdm", bar_then_signal)
+    out = tmp_path / "m"
+    options = RunOptions(preset="quick", steps=0, lbfgs_steps=20, checkpoint_every=10, show_progress=False)
+    with run_dir.sigterm_raises(), pytest.raises(RunInterrupted) as caught:
+        train_model_directory(mesh, out, options)
+    assert caught.value.terminated == (signum == signal.SIGTERM)
+    assert "interrupted at step 1 of 20; checkpoint written" in caught.value.line
+    assert training.checkpoint_info(out / training.CHECKPOINT)[0] == 1
+    monkeypatch.setattr(loop, "tqdm", real_tqdm)
+    outcome = train_model_directory(mesh, out, options)  # resumes from step 1 and finishes
+    assert outcome.results and outcome.results[0].steps_done == 19

@@ -3,14 +3,17 @@
 A run is a pure function of (geometry, config, seed) unless a time budget stops it: the data key of step
 s is fold_in(key, s), and a killed run resumed from its checkpoint continues bitwise where it stopped.
 A KeyboardInterrupt (Ctrl-C, or the SIGTERM handler of `dmf train`) writes a checkpoint at the last
-completed step and becomes a TrainInterrupted, so that it too resumes bitwise.
+completed step and becomes a TrainInterrupted, so that it too resumes bitwise. While the loop runs, SIGINT and
+SIGTERM are only recorded, and acted on between steps (`signals_between_steps`).
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
 import pathlib
+import signal
 import time
 from typing import Callable, NamedTuple
 
@@ -173,6 +176,42 @@ class LoopProgram(NamedTuple):
     save: Callable | None  # (trainable, state, step, phase, logs) -> None
 
 
+@contextlib.contextmanager
+def signals_between_steps():
+    """Within the block SIGINT and SIGTERM are recorded, not raised; the yielded function acts on a recorded
+    one (the handler that was in place before the block runs: Ctrl-C's KeyboardInterrupt, `dmf train`'s
+    SIGTERM → Terminated), and is called between steps; a signal recorded after the last call is acted on when
+    the block ends. A KeyboardInterrupt raised where the signal lands can land inside XLA's compilation or a
+    JAX garbage-collection callback: issue 25 saw SIGSEGV after "interrupted" in 6 of 6 tries during the
+    first LBFGS compile, and once the interrupt swallowed by the callback. Outside the main thread, where
+    handlers cannot be set, nothing changes."""
+    pending: list[int] = []
+    watched = (signal.SIGINT, signal.SIGTERM)
+    try:
+        previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in watched}
+    except ValueError:
+        yield lambda: None
+        return
+
+    def act() -> None:
+        if not pending:
+            return
+        signum = pending[0]
+        pending.clear()
+        handler = previous[signum]
+        if callable(handler):
+            handler(signum, None)
+        elif handler != signal.SIG_IGN:  # SIG_DFL: what the default does (Python's SIGINT default raises)
+            raise KeyboardInterrupt
+
+    try:
+        yield act
+        act()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def run_loop(program: LoopProgram, config: TrainConfig, trainable, state, step: int, phase: str,
              logs: list[list[dict]], t0: float, total_steps: int, stop_after: int | None,
              time_budget_s: float | None, show_progress: bool, on_checkpoint) -> tuple:
@@ -209,41 +248,43 @@ def run_loop(program: LoopProgram, config: TrainConfig, trainable, state, step: 
     # state) cannot pair a step with the parameters or state of another.
     done = (step, trainable, state, phase)
     try:
-        while step < end:
-            if budget is not None and time.perf_counter() - t0 > budget:
-                end = step
-                break  # out of time (the last state is checkpointed below)
-            if phase == "sgd" and step >= config.steps:
-                phase = "lbfgs"
-                state = program.init_state(phase, trainable, step)
-            elif phase == "lbfgs" and step > config.steps and (step - config.steps) % max(config.lbfgs_rotate, 1) == 0:
-                state = program.init_state(phase, trainable, step)
-            if phase == "sgd":
-                trainable, state = program.sgd_update(trainable, state, step)
-            else:
-                trainable, state = program.lbfgs_update(trainable, state, step)
-            done = (step + 1, trainable, state, phase)
-            step += 1
-            steps_done += 1
-            bar.update(1)
-            if step % config.log_every == 0 or step == end:
-                rows = program.log_rows(step, state, loop_seconds())
-                for log, row in zip(logs, rows):
-                    log.append(row)
-                terms = {k: v for k, v in rows[0].items() if k not in ("step", "loss", "seconds")}
-                bar.set_postfix({k: f"{v:.2e}" for k, v in list(terms.items())[:4]}, refresh=False)
-                bad = [i for i, row in enumerate(rows) if not np.isfinite(row["loss"])]
-                if bad:
-                    which = f" (shape {bad[0]})" if len(rows) > 1 else ""
-                    raise FloatingPointError(f"loss became {rows[bad[0]]['loss']} at step {step}{which}")
-            if step % config.checkpoint_every == 0 or step == end:
+        with signals_between_steps() as act_on_signals:
+            while step < end:
+                act_on_signals()
+                if budget is not None and time.perf_counter() - t0 > budget:
+                    end = step
+                    break  # out of time (the last state is checkpointed below)
+                if phase == "sgd" and step >= config.steps:
+                    phase = "lbfgs"
+                    state = program.init_state(phase, trainable, step)
+                elif phase == "lbfgs" and step > config.steps and (step - config.steps) % max(config.lbfgs_rotate, 1) == 0:
+                    state = program.init_state(phase, trainable, step)
+                if phase == "sgd":
+                    trainable, state = program.sgd_update(trainable, state, step)
+                else:
+                    trainable, state = program.lbfgs_update(trainable, state, step)
+                done = (step + 1, trainable, state, phase)
+                step += 1
+                steps_done += 1
+                bar.update(1)
+                if step % config.log_every == 0 or step == end:
+                    rows = program.log_rows(step, state, loop_seconds())
+                    for log, row in zip(logs, rows):
+                        log.append(row)
+                    terms = {k: v for k, v in rows[0].items() if k not in ("step", "loss", "seconds")}
+                    bar.set_postfix({k: f"{v:.2e}" for k, v in list(terms.items())[:4]}, refresh=False)
+                    bad = [i for i, row in enumerate(rows) if not np.isfinite(row["loss"])]
+                    if bad:
+                        which = f" (shape {bad[0]})" if len(rows) > 1 else ""
+                        raise FloatingPointError(f"loss became {rows[bad[0]]['loss']} at step {step}{which}")
+                if step % config.checkpoint_every == 0 or step == end:
+                    save(trainable, state, step, phase)
+                    last_saved = step
+            # A run stopped by its budget ends between log and checkpoint steps: record where it stopped.
+            if steps_done and (not logs[0] or logs[0][-1]["step"] != step):
+                log_step(step, state)
+            if steps_done and last_saved != step:
                 save(trainable, state, step, phase)
-                last_saved = step
-        # A run stopped by its budget ends between log and checkpoint steps: record where it stopped.
-        if steps_done and (not logs[0] or logs[0][-1]["step"] != step):
-            log_step(step, state)
-        if steps_done and last_saved != step:
-            save(trainable, state, step, phase)
     except KeyboardInterrupt as interrupt:
         if isinstance(interrupt, TrainInterrupted):
             raise
