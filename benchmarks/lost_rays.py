@@ -97,12 +97,17 @@ def summary(result: dict) -> list[str]:
     return lines
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_model_and_ray_arguments(p: argparse.ArgumentParser) -> None:
+    """--model, --mesh and `dmf compare --rays-from-sphere`'s ray count and seed (this and medial_trust)."""
     p.add_argument("--model", required=True)
     p.add_argument("--mesh", required=True)
     p.add_argument("--rays", type=int, default=20000)
     p.add_argument("--seed", type=int, default=0)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_model_and_ray_arguments(p)
     p.add_argument("--medial-check", type=float, default=0.0, help="the traced medial tracer's back-check (default 0)")
     p.add_argument("--limit", type=int, default=300, help="lost rays replayed at most (default 300)")
     p.add_argument("--out", default=None)

@@ -116,11 +116,10 @@ def run(model: str, mesh_path: str, rays: int, seed: int, settings: list[str]) -
 
 
 def main(argv=None) -> int:
+    from benchmarks.lost_rays import add_model_and_ray_arguments
+
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", required=True)
-    p.add_argument("--mesh", required=True)
-    p.add_argument("--rays", type=int, default=20000)
-    p.add_argument("--seed", type=int, default=0)
+    add_model_and_ray_arguments(p)
     p.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS))
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)

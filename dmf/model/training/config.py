@@ -62,6 +62,13 @@ class TrainConfig:
         return cls(**d)
 
 
+# The loss weights of the exact-supervision recipe (`default` and `quick`): Φ near and off the surface and M
+# on both sides against the exact fields; no self-supervised medial term.
+EXACT_SUPERVISION_WEIGHTS = dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0, eikonal=1.0,
+                                 gradient_head=1.0, surface_regulariser=0.0, curvature=0.0, maximality=100.0,
+                                 inscription=0.0, orthogonality=0.0, medial_inner=1000.0, medial_outer=100.0,
+                                 outer_relative_scale=0.3)
+
 # The named presets: each is the network's and the loss weights' values, then the TrainConfig fields that
 # differ from its defaults; `preset` adds the source's dimension, the only thing that varies with it.
 PRESET_VALUES: dict[str, dict[str, Any]] = {
@@ -75,9 +82,7 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
     "quick": dict(
         network=dict(fourier_features=16, fourier_sigma=2.0, fourier_amplitude=1.0, width=64, depth=3, head_width=32,
                      head_depth=1),
-        weights=dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0, eikonal=1.0, gradient_head=1.0,
-                     surface_regulariser=0.0, curvature=0.0, maximality=100.0, inscription=0.0, orthogonality=0.0,
-                     medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+        weights=dict(EXACT_SUPERVISION_WEIGHTS),
         steps=0, lbfgs_steps=600, lbfgs_batch_scale=2, lbfgs_rotate=50,
         surface_batch=512, volume_batch=512, medial_batch=1024,
         pool_surface=16384, pool_volume=16384, pool_medial=4096,
@@ -96,9 +101,7 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
     "default": dict(
         network=dict(fourier_features=32, fourier_sigma=2.0, fourier_amplitude=1.0, width=128, depth=4, head_width=64,
                      head_depth=1),
-        weights=dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, volume_sdf=3000.0, eikonal=1.0, gradient_head=1.0,
-                     surface_regulariser=0.0, curvature=0.0, maximality=100.0, inscription=0.0, orthogonality=0.0,
-                     medial_inner=1000.0, medial_outer=100.0, outer_relative_scale=0.3),
+        weights=dict(EXACT_SUPERVISION_WEIGHTS),
         steps=0, lbfgs_steps=8000, lbfgs_batch_scale=2, lbfgs_rotate=50,
         surface_batch=1024, volume_batch=1024, medial_batch=2048,
         pool_surface=200_000, pool_volume=200_000, pool_medial=40_000,
