@@ -223,7 +223,7 @@ def _gather_peers(address: str, host: str, port: int, num_processes: int, deadli
                 if words == [SELF_GREETING]:
                     conn.close()
                     continue
-                refusal = _refusal(words, num_processes, joined, address)
+                refusal = join_refusal(words, num_processes, joined, address)
                 if refusal is not None:
                     try:
                         conn.sendall(b"no " + refusal.encode() + b"\n")
@@ -244,7 +244,7 @@ def _gather_peers(address: str, host: str, port: int, num_processes: int, deadli
                 conn.close()
 
 
-def _refusal(words: list[bytes], num_processes: int, joined: dict, address: str) -> str | None:
+def join_refusal(words: list[bytes], num_processes: int, joined: dict, address: str) -> str | None:
     """Why a join request is refused (None: it is let in)."""
     if len(words) != 4 or words[0] != JOIN_GREETING or not words[1].isdigit() or not words[2].isdigit():
         return "not a dmf process"  # a port scan or a stray client: ignored

@@ -347,17 +347,17 @@ def test_a_groups_processes_compare_every_training_argument():
 
     parser = build_parser()
     base = parser.parse_args(["train", "a.ply", "b.ply", "--out", "g"])
-    reference = train._group_arguments(base, ["a.ply", "b.ply"])
+    reference = train.group_arguments(base, ["a.ply", "b.ply"])
     changed = {"out": "h", "preset": "quick", "steps": 3, "lbfgs_steps": 4, "seed": 5, "checkpoint_every": 6,
                "overwrite": True, "time_budget": 7.0, "data_parallel": True, "bdf": 10.0, "ao_calibration": False,
                "coordinator": "localhost:1234", "num_processes": 2}
-    dests = {a.dest for a in parser._subparsers._group_actions[0].choices["train"]._actions} - {"help"}
+    dests = set(vars(base)) - {"command"}  # every argument of `dmf train`, as parsed
     assert dests - set(train.PER_PROCESS_ARGUMENTS) == set(changed)  # a new flag must be added here
     for key, value in changed.items():
         args = type(base)(**{**vars(base), key: value})
-        assert train._group_arguments(args, ["a.ply", "b.ply"]) != reference, key
+        assert train.group_arguments(args, ["a.ply", "b.ply"]) != reference, key
     same = type(base)(**{**vars(base), "process_id": 1, "quiet": True})
-    assert train._group_arguments(same, ["a.ply", "b.ply"]) == reference
+    assert train.group_arguments(same, ["a.ply", "b.ply"]) == reference
 
 
 def test_a_scene_without_a_closed_form_medial_field_is_refused_before_any_work(tmp_path, capsys):

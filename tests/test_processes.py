@@ -185,10 +185,10 @@ def test_coordinator_addresses_take_ipv6_in_brackets():
 
 def test_process_0_refuses_a_peer_given_another_coordinator_address():
     ok = [b"dmf-join", b"1", b"2", b"127.0.0.1:5000"]
-    assert distributed._refusal(ok, 2, {}, "127.0.0.1:5000") is None
-    refusal = distributed._refusal([*ok[:3], b"10.1.1.1:5000"], 2, {}, "127.0.0.1:5000")
+    assert distributed.join_refusal(ok, 2, {}, "127.0.0.1:5000") is None
+    refusal = distributed.join_refusal([*ok[:3], b"10.1.1.1:5000"], 2, {}, "127.0.0.1:5000")
     assert "--coordinator 10.1.1.1:5000" in refusal and "the same one" in refusal
-    assert distributed._refusal(ok[:3], 2, {}, "127.0.0.1:5000") == "not a dmf process"
+    assert distributed.join_refusal(ok[:3], 2, {}, "127.0.0.1:5000") == "not a dmf process"
 
 
 def test_a_process_0_whose_coordinator_is_not_itself_is_one_line(tmp_path, capsys):

@@ -65,7 +65,7 @@ class Field:
 
     def require(self, what: str) -> None:
         if getattr(self, what) is None:
-            hint = " (a model trained with `dmf train --bdf` has one)" if self.name == "network" and what == "bdf" else ""
+            hint = " (a model trained with `dmf train --bdf` has one)" if self.name.startswith("network") and what == "bdf" else ""
             raise DmfInputError(f"field '{self.name}' provides no {what}{hint}; choose another tracer")
 
 

@@ -173,7 +173,7 @@ def sources_of(args) -> list[str]:
 PER_PROCESS_ARGUMENTS = ("process_id", "quiet", "func", "source", "list", "join_timeout")
 
 
-def _group_arguments(args, sources) -> str:
+def group_arguments(args, sources) -> str:
     """What every process of a group must have been given alike: every argument but PER_PROCESS_ARGUMENTS (a
     flag added later is compared too; --bdf once was not, and two processes trained one group with and
     without the backface head)."""
@@ -232,6 +232,6 @@ def agree_on_group(args, sources, options, processes: distributed.Processes) -> 
         check_group(sources, args.out, options, processes)
     except DmfInputError as e:
         error = e
-    distributed.agree(_group_arguments(args, sources), "sources or options", processes)
+    distributed.agree(group_arguments(args, sources), "sources or options", processes)
     distributed.all_succeed(error, processes)
     distributed.leave(processes)
