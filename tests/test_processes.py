@@ -63,7 +63,6 @@ def test_owned_shapes_are_dealt_in_turn():
     assert distributed.owned(1, distributed.ONE_PROCESS) == [0]
 
 
-@pytest.mark.slow
 def test_a_process_is_named_by_its_process_id():
     """Messages name a process as --process-id does (0-based) and as its checkpoint group-checkpoint-I-of-N is."""
     assert distributed.Processes(0, 2).label == "process 0 of 2"
@@ -71,6 +70,7 @@ def test_a_process_is_named_by_its_process_id():
     assert distributed.Processes(0, 1).label == ""
 
 
+@pytest.mark.slow
 def test_two_processes_train_their_shapes_and_a_killed_one_resumes(tmp_path):
     out = tmp_path / "group"
     procs = _launch(_train_args(out), _free_port())

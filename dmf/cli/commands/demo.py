@@ -22,11 +22,8 @@ from dmf.cli.options import check_resolution
 from dmf.errors import DmfInputError
 
 MAJOR, MINOR = 1.0, 0.35
-# The demo trains the quick preset as `dmf train --preset quick` does, with its steps (200 SGD + 400 LBFGS):
-# there is one "quick". On this torus, with the release's medial understep 0.95, it printed sphere 10.26 /
-# medial 8.82 iterations per hit pixel and depth agreement 0.9991 in issue 12, and 10.52 / 11.48 and 0.976 on
-# 2026-12-16 (issue 13; the same preset and seed: why its model differs was not looked into; see
-# MEDIAL_UNDERSTEP). --steps and
+# The demo trains the quick preset as `dmf train --preset quick` does, with its steps (600 LBFGS iterations
+# since issue 24): there is one "quick", and the renders use `dmf render`'s tracer defaults. --steps and
 # --lbfgs-steps default to None, the preset's, read when the command runs: the preset's module imports JAX,
 # which `dmf --help` must not wait for.
 VIEW = (30.0, 35.0, 1.7)  # azimuth, elevation (degrees), distance (normalised units)
