@@ -145,8 +145,9 @@ def tracing_lines(comparison: dict) -> list[str]:
             f"sphere   {s['mean_iterations_hit']:8.2f}              {s['mean_iterations_all']:8.2f}",
             f"medial   {m['mean_iterations_hit']:8.2f}              {m['mean_iterations_all']:8.2f}",
             f"medial / sphere {comparison['ratio_hit']:.2f} (target <= 0.7)",
-            f"depth agreement {comparison['depth_agreement']:.4f} (target >= 0.99)",
-            f"lost {_percent(comparison['lost'])}, same depth {_percent(comparison['same_depth'])} of sphere's hits"]
+            f"depth agreement {comparison['depth_agreement']:.4f} (target >= 0.995)",
+            f"lost {_percent(comparison['lost'])} (target <= 0.1%), same depth {_percent(comparison['same_depth'])} "
+            f"of sphere's hits"]
 
 
 def _percent(share) -> str:

@@ -52,9 +52,9 @@ PRESETS_HELP = """\
 presets (2-core x86_64 CPU; sdf_mae_near is `dmf eval`'s mean |SDF error| near the surface, normalised units):
   quick    19,190 params (16 Fourier features, 3 x 64 backbone, 32-wide heads); the default preset's
            recipe (exact SDF and medial-field supervision, LBFGS only) for exactly 600 iterations, small
-           sample pools, no time budget. For a first look and `dmf demo`: on the demo's torus 97 s of
-           training (load 3), sdf_mae_near 0.0014, interior M error 0.016, exterior median 0.033
-           (`dmf demo`, which prints them).
+           sample pools, no time budget. For a first look and `dmf demo`: on the demo's torus 43 s of
+           training, sdf_mae_near 0.0014, interior M error 0.016, exterior median 0.033 (`dmf demo`,
+           which prints them).
   default  91,750 params (32 Fourier features, 4 x 128, 64-wide heads); exact SDF and medial-field
            supervision from pools precomputed once, LBFGS only (rotating fixed batches, at most 8000
            iterations), stopped by a 300 s wall budget (pools included; --time-budget 560 for longer):

@@ -74,8 +74,8 @@ EXACT_SUPERVISION_WEIGHTS = dict(zero_set_sdf=10000.0, zero_set_gradient=10.0, v
 PRESET_VALUES: dict[str, dict[str, Any]] = {
     # The default preset's recipe at a fifth of its size (19,190 params in 3D): exact supervision of Φ and M,
     # then 600 jaxopt.LBFGS iterations on fixed batches that rotate every 50, and no SGD. `dmf demo` trains it
-    # on its torus: about a minute of CPU, and there it met the four field targets with medial tracing at
-    # 0.66 of sphere tracing's iterations, depth agreement 0.9998 and nothing lost (BUILD_NOTES, issue 24).
+    # on its torus in 43 s, and there it met the four field targets with medial tracing at 0.66 of sphere
+    # tracing's iterations, depth agreement 0.9998 and nothing lost (README, "What `make demo` does").
     # The ArmijoSGD preset of before (3934 params, 200 steps then 400 LBFGS on self-supervised M terms) met
     # one of the four there (M⁺ median error 0.33) and its medial tracer lost 27 % of the rays from a sphere.
     # A fixed iteration count rather than a wall budget: the demo's model is the same on any machine.
