@@ -402,3 +402,18 @@ def test_a_signal_during_the_first_lbfgs_compile_waits_for_the_step_and_checkpoi
     monkeypatch.setattr(loop, "tqdm", real_tqdm)
     outcome = train_model_directory(mesh, out, options)  # resumes from step 1 and finishes
     assert outcome.results and outcome.results[0].steps_done == 19
+
+
+def test_a_single_run_and_a_group_cannot_share_one_out(tmp_path, capsys):
+    """Issue 25: a group's --out holds DIR/<stem>/ and its checkpoints, a single run's its model files; each
+    refuses the other's folder with one line (exit 2) before any work."""
+    single, group = tmp_path / "single", tmp_path / "group"
+    single.mkdir()
+    (single / model_io.PARAMS).write_bytes(b"")
+    assert cli_main(["train", "torus", "sphere", "--out", str(single), *TINY]) == 2
+    assert "holds a single run's model" in _one_error_line(capsys)
+    (group / "torus").mkdir(parents=True)
+    (group / "torus" / model_io.PARAMS).write_bytes(b"")
+    assert cli_main(["train", "torus", "--out", str(group), *TINY]) == 2
+    assert "holds a group of shapes" in _one_error_line(capsys)
+    assert sorted(p.name for p in single.iterdir()) == [model_io.PARAMS]

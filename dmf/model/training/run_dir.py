@@ -146,6 +146,20 @@ def check_out(out: pathlib.Path) -> None:
     atomic.check_output_dir(first_missing, "--out")
 
 
+def check_out_kind(out: pathlib.Path, group: bool) -> None:
+    """A single run's --out holds its model's files, a group's holds one folder per shape and the group's
+    checkpoints: one folder cannot be both (issue 25: a run and a group once wrote into one --out)."""
+    if not out.is_dir():
+        return
+    from dmf.model.model_io import PARAMS
+
+    if group and any((out / name).exists() for name in (CHECKPOINT, PARAMS)):
+        raise DmfInputError(f"--out {out} holds a single run's model; give the group its own folder")
+    if not group and (any(out.glob(shapes.GROUP_CHECKPOINT.removesuffix(".npz") + "*.npz"))
+                      or any(out.glob(f"*/{PARAMS}"))):
+        raise DmfInputError(f"--out {out} holds a group of shapes; give this run its own folder")
+
+
 def shape_names(sources) -> list[str]:
     """A directory name per source: its stem, with -2, -3, ... where stems repeat."""
     names, seen = [], {}
@@ -204,6 +218,7 @@ def check_group(sources: Sequence, out, options: RunOptions,
         raise DmfInputError(f"{len(sources)} sources for {processes.count} processes: each process trains at "
                             f"least one shape (give more sources or fewer processes)")
     check_out(pathlib.Path(out))
+    check_out_kind(pathlib.Path(out), group=True)
 
 
 # ---- one writer per directory ---------------------------------------------------------------------------
@@ -401,6 +416,7 @@ def _train_single(source, out, options: RunOptions, geometry, after_save) -> Run
     run = run_record(source, config, options.seed)
     out = default_out(source, options.preset, run) if out is None else pathlib.Path(out)
     check_out(out)
+    check_out_kind(out, group=False)
 
     def body() -> RunOutcome:
         checkpoint = out / CHECKPOINT
