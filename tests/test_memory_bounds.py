@@ -114,6 +114,7 @@ def test_scene_fields_in_chunks_equal_one_chunk(tmp_path, monkeypatch):
     assert fields.scene_fields("torus", np.zeros((0, 3)), cap=7.0)["sdf"].shape == (0,)
 
 
+@pytest.mark.slow
 def test_scene_fields_hold_no_whole_array_temporaries(monkeypatch):
     """Host memory beyond the outputs stays about one chunk's worth: 200,000 points in chunks of 4096 peak
     1.0 MB over the outputs (traced by tracemalloc, which sees numpy's buffers); the whole-array version of

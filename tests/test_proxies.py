@@ -201,10 +201,12 @@ def _slab_sdf(center, half):
 @pytest.mark.parametrize("name, center, half, lo, hi", [
     # a thin plate: 0.4 % of its sampling box, so one batch of 4096 start points holds about 16 inside (< 64)
     ("thin", (0.0, 0.0, 0.0), (0.5, 0.5, 0.004), (-0.55, -0.55, -0.5), (0.55, 0.55, 0.5)),
-    # a small shape in a large box, in units of thousands
-    ("small", (2000.0, 0.0, -1000.0), (20.0, 20.0, 20.0), (1000.0, -1000.0, -2000.0), (3000.0, 1000.0, 0.0)),
+    # a small shape in a large box, in units of thousands (the fast tier keeps the thin one)
+    pytest.param("small", (2000.0, 0.0, -1000.0), (20.0, 20.0, 20.0), (1000.0, -1000.0, -2000.0),
+                 (3000.0, 1000.0, 0.0), marks=pytest.mark.slow),
     # an off-centre one: the solid sits in one corner of its box, in millimetres
-    ("off-centre", (0.9, 0.9, 0.9), (0.08, 0.08, 0.08), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
+    pytest.param("off-centre", (0.9, 0.9, 0.9), (0.08, 0.08, 0.08), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0),
+                 marks=pytest.mark.slow),
 ])
 def test_interior_sampling_always_starts(name, center, half, lo, hi):
     """Proxies start from points inside the solid however little of the box it fills (issue 25 item 1): the
