@@ -145,6 +145,7 @@ def test_sigint_and_sigterm_write_a_checkpoint_and_resume_bitwise(sphere_path, t
         assert [r["loss"] for r in log_b] == [r["loss"] for r in log_a]
         assert not (out / LOCK).exists()
 
+
 @pytest.mark.slow  # the fast tier keeps the oracles; the slow tier also kills and resumes a real process
 def test_stop_after_then_resume_in_process(sphere_path, tmp_path):
     geometry = load_geometry(sphere_path)
