@@ -10,7 +10,7 @@ With `--models DIR` the models come from (or go into) the experiments' model cac
 this process by `dmf.model.training.trained_model`, so `python -m experiments.tracing_iterations` run
 afterwards reuses them; the wall time is then the one recorded when the cached model was trained.
 Quote the machine and its load (printed) with the figures. `--smoke` (the test of the benchmark itself): the
-quick preset for 2 SGD steps without LBFGS or the AO calibration, and `dmf eval` on 500 points at 32³, so that
+quick preset for 30 SGD steps without LBFGS or the AO calibration, and `dmf eval` on 500 points at 32³, so that
 the whole pipeline runs in seconds; its numbers say nothing of the preset.
 """
 from __future__ import annotations
@@ -35,7 +35,7 @@ COLUMNS = ["sdf_mae_near", "sdf_mae_uniform", "medial_mae_inner", "medial_median
            "orthogonality_rms", "chamfer"]
 
 
-SMOKE_TRAIN = ["--steps", "2", "--lbfgs-steps", "0", "--no-ao-calibration"]
+SMOKE_TRAIN = ["--steps", "30", "--lbfgs-steps", "0", "--no-ao-calibration"]  # 30: the fewest that leave a surface
 SMOKE_EVAL = ["--points", "500", "--resolution", "32"]
 
 

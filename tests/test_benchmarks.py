@@ -176,7 +176,7 @@ def test_train_quality(tmp_path):
     out = tmp_path / "tq"
     assert train_quality.main(["--smoke", "--scenes", str(mesh), "--out", str(out)]) == 0
     (row,) = _json(out / "train_quality_quick.json")["rows"]
-    assert row["scene"] == "torus" and row["steps"] == 2 and row["train_wall_s"] > 0
+    assert row["scene"] == "torus" and row["steps"] == 30 and row["train_wall_s"] > 0
     for k in train_quality.COLUMNS:
         assert _finite(row[k]) and row[k] >= 0, k
     assert row["sdf_mae_near"] < 1 and row["maximality_violation"] <= 1

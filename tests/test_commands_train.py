@@ -378,20 +378,23 @@ def test_a_signal_during_the_first_lbfgs_compile_waits_for_the_step_and_checkpoi
     """Issue 25: Ctrl-C or SIGTERM while LBFGS compiled printed "interrupted", then the process died with SIGSEGV
     (a KeyboardInterrupt raised inside XLA's compilation). Now the loop records the signal and acts on it after
     the step: the run leaves as RunInterrupted with a checkpoint at step 1, which resumes."""
-    import threading
-
     from training_testing import icosphere_ply
 
-    from dmf.model.training import RunInterrupted, RunOptions, loop, train_model_directory
+    from dmf.model.training import RunInterrupted, RunOptions, steps as training_steps, train_model_directory
 
     mesh = icosphere_ply(tmp_path)
-    real_tqdm = loop.tqdm
+    real_update = training_steps.lbfgs_update
+    calls = []
 
-    def bar_then_signal(*args, **kwargs):  # the bar is made just before the first step: its compile follows
-        threading.Timer(0.3, os.kill, (os.getpid(), signum)).start()
-        return real_tqdm(*args, **kwargs)
+    def signalled_first_step(*args, **kwargs):
+        # The signal lands while the first step is in flight (its dispatch and compile follow), whatever the
+        # compilation cache holds; a handler that raised would raise here, before the step.
+        if not calls:
+            calls.append(1)
+            os.kill(os.getpid(), signum)
+        return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(loop, "tqdm", bar_then_signal)
+    monkeypatch.setattr(training_steps, "lbfgs_update", signalled_first_step)
     out = tmp_path / "m"
     options = RunOptions(preset="quick", steps=0, lbfgs_steps=20, checkpoint_every=10, show_progress=False)
     with run_dir.sigterm_raises(), pytest.raises(RunInterrupted) as caught:
@@ -399,7 +402,7 @@ def test_a_signal_during_the_first_lbfgs_compile_waits_for_the_step_and_checkpoi
     assert caught.value.terminated == (signum == signal.SIGTERM)
     assert "interrupted at step 1 of 20; checkpoint written" in caught.value.line
     assert training.checkpoint_info(out / training.CHECKPOINT)[0] == 1
-    monkeypatch.setattr(loop, "tqdm", real_tqdm)
+    monkeypatch.setattr(training_steps, "lbfgs_update", real_update)
     outcome = train_model_directory(mesh, out, options)  # resumes from step 1 and finishes
     assert outcome.results and outcome.results[0].steps_done == 19
 
