@@ -178,6 +178,7 @@ def _batch(ks, n):
     )
 
 
+@pytest.mark.slow  # 11-19 s cold: the fast tier must stay under 6 minutes with the install
 def test_total_loss_is_the_weighted_sum_of_its_terms(key):
     cfg = network.NetworkConfig(dim=3, fourier_features=4, fourier_sigma=1.0, fourier_amplitude=1.0, width=16,
                                 depth=2, head_width=8, head_depth=1, backface_head=True)

@@ -9,6 +9,7 @@ from dmf.errors import DmfInputError
 from dmf.model import model_io, network, training
 
 
+@pytest.mark.slow  # 11-19 s cold: the fast tier must stay under 6 minutes with the install
 def test_model_roundtrip_and_fields_in_mesh_units(tmp_path, key):
     params = network.init(key, training.preset("quick").network)
     assert not model_io.is_model_directory(tmp_path / "m")

@@ -154,6 +154,7 @@ def test_medial_center_lies_on_the_spoke(key):
     np.testing.assert_allclose(np.linalg.norm(c - np.asarray(x), axis=-1), m - np.abs(phi), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow  # 11-19 s cold: the fast tier must stay under 6 minutes with the install
 def test_medial_gradient_matches_finite_differences_and_transforms(key):
     params = network.init(key, SMALL)
     x = jax.random.uniform(jax.random.PRNGKey(5), (8, 3), minval=-0.5, maxval=0.5)

@@ -126,6 +126,7 @@ def tiny_params():
     return network.init(jax.random.PRNGKey(0), config)
 
 
+@pytest.mark.slow  # 11-19 s cold: the fast tier must stay under 6 minutes with the install
 def test_render_gradient_matches_finite_differences(tiny_params):
     field = _tiny_network_field()
     cam = orbit(20.0, 10.0, 1.8, width=12)
