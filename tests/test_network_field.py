@@ -8,15 +8,10 @@ import pytest
 
 @pytest.fixture(scope="module")
 def random_tiny_network():
-    """A random (untrained) network whose gradient head differs from its ∇Φ."""
-    from dmf.model import network
+    """A random (untrained) network whose gradient head differs from its ∇Φ (test_tracers' fixture)."""
+    from test_tracers import random_tiny_network as fixture
 
-    config = network.NetworkConfig(fourier_features=8, fourier_sigma=1.0, width=32, depth=2, head_width=16,
-                                   head_depth=1, softplus_beta=20.0)
-    params = network.init(jax.random.PRNGKey(3), config)
-    heads = dict(params["heads"])
-    heads["sdf"] = dict(heads["sdf"], layer_1={k: 20.0 * v for k, v in heads["sdf"]["layer_1"].items()})
-    return dict(params, heads=heads)
+    return fixture.__wrapped__()
 
 
 def test_network_fields_step_along_the_autodiff_gradient(random_tiny_network):
