@@ -4,14 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tracing_testing import random_tiny_network_params
 
 
 @pytest.fixture(scope="module")
 def random_tiny_network():
-    """A random (untrained) network whose gradient head differs from its ∇Φ (test_tracers' fixture)."""
-    from test_tracers import random_tiny_network as fixture
-
-    return fixture.__wrapped__()
+    """A random (untrained) network whose gradient head differs from its ∇Φ."""
+    return random_tiny_network_params()
 
 
 def test_network_fields_step_along_the_autodiff_gradient(random_tiny_network):

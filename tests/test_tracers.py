@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from dmf.fields import Field, field_from_functions, field_from_scene
 from dmf.geometry import scenes
 from dmf.render.tracers import TRACERS, Tracer, medial_step, trace, tracer_parts
-from tracing_testing import (EXACT, assert_lane_pool_equals_loops, exact_sdf64, exact_sphere, exact_spheres, random_rays,
+from tracing_testing import (EXACT, random_tiny_network_params, assert_lane_pool_equals_loops, exact_sdf64, exact_sphere, exact_spheres, random_rays,
                              reference_trace, unambiguous)
 
 CASES = [(s, t) for s in ("sphere", "torus", "box", "spheres") for t in TRACERS
@@ -415,16 +415,7 @@ def _assert_same_trace(fast, slow):
 
 @pytest.fixture(scope="module")
 def random_tiny_network():
-    """A random (untrained) dmf.model.network, its Φ output scaled up to ±0.4 over the box: a wiggly field on
-    which rays hit, miss and run out of iterations."""
-    from dmf.model import network
-
-    config = network.NetworkConfig(fourier_features=8, fourier_sigma=1.0, width=32, depth=2, head_width=16,
-                                   head_depth=1, softplus_beta=20.0)
-    params = network.init(jax.random.PRNGKey(3), config)
-    heads = dict(params["heads"])
-    heads["sdf"] = dict(heads["sdf"], layer_1={k: 20.0 * v for k, v in heads["sdf"]["layer_1"].items()})
-    return dict(params, heads=heads)
+    return random_tiny_network_params()
 
 
 def test_network_medial_split_equals_apply(random_tiny_network):

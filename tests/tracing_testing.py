@@ -150,3 +150,16 @@ def assert_lane_pool_equals_loops(field, o, d, tracer):
     h = np.asarray(looped.hit)
     assert 0.2 < h.mean() < 0.9
     np.testing.assert_allclose(np.asarray(pooled.t)[h], np.asarray(looped.t)[h], atol=1e-5)
+
+
+def random_tiny_network_params():
+    """A random (untrained) dmf.model.network, its Φ output scaled up to ±0.4 over the box: a wiggly field on
+    which rays hit, miss and run out of iterations."""
+    from dmf.model import network
+
+    config = network.NetworkConfig(fourier_features=8, fourier_sigma=1.0, width=32, depth=2, head_width=16,
+                                   head_depth=1, softplus_beta=20.0)
+    params = network.init(jax.random.PRNGKey(3), config)
+    heads = dict(params["heads"])
+    heads["sdf"] = dict(heads["sdf"], layer_1={k: 20.0 * v for k, v in heads["sdf"]["layer_1"].items()})
+    return dict(params, heads=heads)
