@@ -1,6 +1,6 @@
 """DMF Fig. 7: sphere collision proxies by furthest sphere sampling, and % MAE against # floats.
 
-    python -m experiments.physics_proxies [--quick] [--scenes NAMES_OR_PATHS ...] [--out DIR]
+    python -m experiments.physics_proxies [--quick] [--scenes NAMES_OR_PATHS ...] [--out DIR] [--peers]
     python -m experiments.physics_proxies --sweep --scenes spot [--ks 8 16 ...] [--epsilons 0.3 1e-3]
                                           [--separations points centers] [--random-seeds 3]
 
@@ -15,6 +15,12 @@ exact shape. Baselines (`dmf.apps.proxies`): K random learned spheres; eq. 12 on
 (`dmf.apps.proxies.proxy_error`, with the volume IoU). A sphere costs d + 1 floats.
 Outputs: proxies_<scene>.png (the proxies drawn over the shape), mae_vs_floats.png, and for 3D scenes an
 EXR/PNG render of the largest furthest-sphere proxy set (sphere-traced union of spheres).
+
+--peers (3D scenes): the convex decompositions users pick instead, CoACD and V-HACD (`experiments.proxy_peers`,
+optional extra `pip install -e '.[peers]'`; without it one line says so and ours run alone), against ours at
+budgets of 256, 512 and 1024 floats (K = budget/4 spheres; each peer's best setting within the budget), with
+% MAE, IoU, the one-way Hausdorff distance from the proxy's surface to the mesh, coverage, protrusion, bytes and
+wall time: a section of results.md per scene, the goal check, and peers_vs_floats.png.
 
 --sweep (3D scenes; the measurement of benchmarks.proxies_error, which issue 23 folded in here): the candidates
 come from the emcee interior sampler (`dmf.apps.proxies.interior_points`) on the exact Φ for the exact medial
@@ -44,7 +50,7 @@ from dmf.render.camera import camera_rays
 from dmf.render.exr import write_preview_png, write_render_exr
 from dmf.render.tracers import Tracer
 from dmf.render.views import framed_views, images_of, render_rays_np
-from experiments import common
+from experiments import common, proxy_peers
 
 NAME = "physics_proxies"
 MESHES = {"bunny": "bunny_20k.ply", "armadillo": "armadillo_20k.ply", "horse": "horse_20k.ply",
@@ -110,8 +116,11 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     net_sdf, net_field = proxies.network_functions(params)
     lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))
     margin = 0.05 * float(np.max(hi - lo))
+    t0 = time.perf_counter()
     points = interior_points(geometry.signed_distance, cfg["points"], lo - margin, hi + margin, args.seed)
+    sampling_s = time.perf_counter() - t0
     centers, radii = proxies.learned_candidates(net_field, params, points.astype(np.float32))
+    learned_s = time.perf_counter() - t0
     q, diag = proxies.evaluation_points(lo, hi, cfg["eval_points"], args.seed + 1)
     phi_exact = geometry.signed_distance(q)
     exact_sdf = geometry.signed_distance
@@ -125,7 +134,9 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     if dim == 3:
         methods["furthest (exact M)"] = []
         # Every candidate point is inside the exact solid already (rejection sampling).
+        t0 = time.perf_counter()
         exact_candidates = (points,) + tuple(proxies.exact_candidates(geometry.exact, points))
+        exact_s = sampling_s + time.perf_counter() - t0
     for k in common.progress(cfg["spheres"], f"{spec.name} sphere counts"):
         for label, cand, selection in (("furthest (learned M)", (points, centers, radii), "furthest"),
                                        ("random (learned M)", (points, centers, radii), "random"),
@@ -152,6 +163,11 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
     row = {"dim": dim, "methods": methods, "source": str(spec.path), "model": str(model.directory),
            "model_cached": model.cached, "train_s": model.train_seconds, "interior_points": int(len(points)),
            "diagonal": diag}
+    if args.peers and dim == 3:
+        budgets = proxy_peers.QUICK_BUDGETS if args.quick else proxy_peers.BUDGETS
+        row["comparison"] = proxy_peers.compare(
+            spec, geometry, (points, centers, radii, learned_s), exact_candidates + (exact_s,), (q, phi_exact, diag),
+            budgets, args.models / "peers", args.seed, common.progress)
     if args.sweep and dim == 3:
         row["sweep"] = sweep(geometry, params, net_sdf, net_field, (q, phi_exact, diag), args, cfg)
     elif args.sweep:
@@ -364,11 +380,67 @@ def markdown(results, cfg) -> str:
               "measurement with the exact medial field on a held-out organic shape (not the paper).\n")
 
 
+def peers_markdown(results) -> str:
+    parts = []
+    for name, r in results["scenes"].items():
+        cmp_ = r.get("comparison")
+        if cmp_ is None:
+            continue
+        rows = []
+        for label, ms in cmp_["rows"].items():
+            for m in ms:
+                size = f"{m['spheres']} spheres" if "spheres" in m else f"{m['hulls']} hulls (asked ≤ {m['hulls_asked']} × ≤ {m['vertices_asked']} vertices)"
+                rows.append([m["budget"], label, size, m["floats"], f"{m['mae_percent']:.3f}", f"{m['iou']:.3f}",
+                             f"{m['hausdorff_mean_percent']:.3f}", f"{m['hausdorff_max_percent']:.2f}",
+                             f"{m['coverage']:.3f}", f"{m['protrusion']:.3f}", m["bytes"], f"{m['seconds']:.1f}"])
+        rows.sort(key=lambda row: (row[0], row[1]))
+        goal = proxy_peers.goal_check(cmp_["rows"])
+        lines = [f"- {g['budget']} floats: {'met' if g['met'] else 'short'}: % MAE {g['ours_mae']:.3f} against the "
+                 f"better peer's {g['peer_mae']:.3f} ({g['mae_ratio']:.2f}×, goal ≤ 0.5×), IoU {g['ours_iou']:.3f} "
+                 f"against {g['peer_iou']:.3f}" for g in goal]
+        parts.append(f"\n### Against the peers: {name}\n\n" + common.md_table(
+            ["budget", "method", "size", "# floats", "% MAE", "IoU", "Hausdorff mean %", "Hausdorff max %",
+             "coverage", "protrusion", "bytes", "time s"], rows)
+            + ("\nGoal (ours, learned M, against the better peer):\n" + "\n".join(lines) + "\n" if lines else
+               "\nNo peer ran (not installed).\n"))
+    return "".join(parts)
+
+
+def plot_peers(results, out) -> None:
+    """% MAE and IoU against # floats, every method on one axis per scene (peers: every setting tried)."""
+    names = [n for n, r in results["scenes"].items() if r.get("comparison")]
+    if not names:
+        return
+    plt = common.pyplot()
+    fig, axes = plt.subplots(2, len(names), figsize=(4.5 * len(names), 7), squeeze=False)
+    for j, name in enumerate(names):
+        cmp_ = results["scenes"][name]["comparison"]
+        for label, ms in cmp_["rows"].items():
+            tried = (cmp_.get("peers") or {}).get(label, ms)
+            line = axes[0, j].plot([m["floats"] for m in ms], [m["mae_percent"] for m in ms], "o-", ms=4, label=label)
+            axes[1, j].plot([m["floats"] for m in ms], [m["iou"] for m in ms], "o-", ms=4, color=line[0].get_color())
+            if tried is not ms:
+                for ax, key in ((axes[0, j], "mae_percent"), (axes[1, j], "iou")):
+                    ax.scatter([m["floats"] for m in tried], [m[key] for m in tried], s=10, marker="x",
+                               color=line[0].get_color(), alpha=0.6)
+        for i, ylabel in enumerate(("% MAE (of the box diagonal)", "volume IoU")):
+            axes[i, j].set_xscale("log")
+            axes[i, j].set_xlabel("# floats (4 per sphere; 3 per hull vertex and per triangle)")
+            axes[i, j].set_ylabel(ylabel)
+        axes[0, j].set_yscale("log")
+        axes[0, j].set_title(f"{name} (x: every peer setting; line: the best within each budget)", fontsize=8)
+        axes[0, j].legend(fontsize=7)
+    fig.tight_layout()
+    common.save_figure(fig, out / "peers_vs_floats.png")
+
+
 def run(args) -> int:
     t0 = time.perf_counter()
     cfg = settings(args.quick)
     if args.sweep and (args.random_seeds < 1 or any(k < 1 for k in args.ks or [1])):
         raise common.DmfInputError("--sweep needs --random-seeds >= 1 and every --ks >= 1")
+    if args.peers and not proxy_peers.peers_available():
+        common.say(f"{NAME}: {proxy_peers.INSTALL_HINT}")
     specs = resolve(args)
     results = {"scenes": {}, "settings": cfg, "reference_exact_field": {str(k): {"furthest": v[0], "random": v[1]}
                                                                        for k, v in REFERENCE_EXACT.items()}}
@@ -383,7 +455,9 @@ def run(args) -> int:
         if best:
             common.say(f"{NAME}: {spec.name}: " + ", ".join(f"K={m['spheres']} {m['mae_percent']:.2f}%" for m in best))
     plot_mae(results, args.out)
-    common.write_results(args.out, NAME, args, results, markdown(results, cfg) + sweep_markdown(results, cfg),
+    plot_peers(results, args.out)
+    common.write_results(args.out, NAME, args, results,
+                         markdown(results, cfg) + peers_markdown(results) + sweep_markdown(results, cfg),
                          time.perf_counter() - t0)
     common.say(f"{NAME}: wrote {args.out}/results.json, results.md and the figures")
     return 0
@@ -392,6 +466,8 @@ def run(args) -> int:
 def parser():
     p = common.experiment_parser(NAME, __doc__)
     p.add_argument("--quiet", action="store_true", help="no training progress bar")
+    p.add_argument("--peers", action="store_true",
+                   help="also compare with CoACD and V-HACD at matched budgets in floats (pip install -e '.[peers]')")
     g = p.add_argument_group("--sweep", "the error sweep of each 3D scene (module docstring)")
     g.add_argument("--sweep", action="store_true", help="also run the sweep")
     g.add_argument("--ks", type=int, nargs="+", default=None,
