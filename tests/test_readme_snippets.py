@@ -42,11 +42,12 @@ def workdir(tmp_path_factory):
     return root
 
 
-# Snippets that split work over several devices or differentiate a render are the slow tier's (they compile
-# the sharded program or the render's gradient; tests/test_render.py checks both in the fast tier).
+# Snippets that split work over several devices, differentiate a render or step MJX are the slow tier's (they
+# compile the sharded program, the render's gradient or MJX's step, 6-16 s; tests/test_render.py and
+# tests/test_proxy_export.py check the same paths in the fast tier).
 @pytest.mark.parametrize("line,code", [
     pytest.param(line, code, id=f"README.md:{line}",
-                 marks=pytest.mark.slow if "set_mesh" in code or "jax.grad" in code else ())
+                 marks=pytest.mark.slow if any(s in code for s in ("set_mesh", "jax.grad", "mjx")) else ())
     for line, code in python_blocks()])
 def test_readme_snippet_runs(line, code, workdir, tmp_path):
     script = tmp_path / f"readme_line_{line}.py"

@@ -350,3 +350,10 @@ def select_proxies(points, centers, radii, k: int, selection: str = "furthest", 
         raise DmfInputError(f"unknown selection {selection!r} (expected furthest or random)")
     idx = np.asarray(idx)
     return Spheres(centers[idx], radii[idx])
+
+
+# The proxies where users put them (files for MuJoCo and viewers; MJX scenes from JAX arrays): re-exported so that
+# `dmf.apps.proxies` is the one entry point from candidate points to a simulated body.
+from dmf.apps.proxy_export import (DENSITY, FORMATS, MassProperties, mjcf_string, spheres_mesh,  # noqa: E402
+                                   union_mass_properties, urdf_string, write_proxies)
+from dmf.apps.proxy_physics import drop_scene_model, import_mjx, mjx_drop_scene  # noqa: E402

@@ -1,13 +1,21 @@
-"""`dmf proxies MODEL_DIR --spheres K --out S.json [--mesh MESH] [--points N] [--seed S]
-[--selection furthest|random] [--inside exact|learned|none]`
+"""`dmf proxies MODEL_DIR --spheres K --out P.{json,xml,urdf,ply} [--mesh MESH] [--points N] [--seed S]
+[--selection furthest|random] [--inside exact|learned|none] [--density RHO]`
 
 Collision proxies by furthest sphere sampling (paper eq. 12): N points drawn inside the learned solid by
 the emcee interior sampler, each mapped to its medial sphere (centre proj_M(x), radius M(x)) by the model,
-then K spheres picked greedily by normalised separation. S.json holds {"spheres": [[x, y, (z,) r], ...]}
-in mesh coordinates plus metadata. So that the proxies lie inside the shape, each candidate is shrunk to
-r ≤ −Φ(c) before the selection: with the exact Φ of --mesh (default when given) or the learned Φ.
-With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in % of its
-diagonal) and the volume IoU are added.
+then K spheres picked greedily by normalised separation. So that the proxies lie inside the shape, each
+candidate is shrunk to r ≤ −Φ(c) before the selection: with the exact Φ of --mesh (default when given) or
+the learned Φ. With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in %
+of its diagonal) and the volume IoU are added.
+
+--out names the format by its suffix, always in the mesh's units:
+  .json  {"spheres": [[x, y, (z,) r], ...]} plus the metadata and the errors (2D or 3D);
+  .xml   MJCF for MuJoCo: one body with a free joint, a sphere geom per proxy and the explicit inertial
+         (mass, centre of mass, principal inertia) of the union of the spheres at --density, so that
+         overlaps are not counted twice;
+  .urdf  one link with a collision sphere per proxy and the same inertial;
+  .ply   the spheres as one triangle mesh (an icosphere each), for viewing.
+The .xml, .urdf and .ply are 3D only and carry the metadata in a comment.
 """
 from __future__ import annotations
 
@@ -22,6 +30,7 @@ from dmf.errors import DmfInputError
 SEPARATION_EPSILON = 0.3  # dmf.apps.proxies.SEPARATION_EPSILON
 SEPARATIONS = ("points", "centers")  # dmf.apps.proxies.SEPARATIONS
 SEPARATION = "points"  # dmf.apps.proxies.SEPARATION
+DENSITY = 1000.0  # dmf.apps.proxy_export.DENSITY
 
 
 def register(sub) -> None:
@@ -29,7 +38,9 @@ def register(sub) -> None:
                        description=__doc__)
     p.add_argument("model", metavar="MODEL_DIR", help="trained model directory (dmf train)")
     p.add_argument("--spheres", type=int, required=True, metavar="K", help="number of spheres")
-    p.add_argument("--out", required=True, help="output .json")
+    p.add_argument("--out", required=True,
+                   help="output file, its suffix the format: .json (spheres and metadata, 2D or 3D), .xml (MJCF), "
+                        ".urdf or .ply (a mesh for viewing)")
     p.add_argument("--mesh", default=None, help="the exact shape (mesh, or PNG for 2D): inside constraint and error")
     p.add_argument("--points", type=int, default=8192, metavar="N", help="interior sample points (default 8192)")
     p.add_argument("--seed", type=int, default=0)
@@ -43,6 +54,8 @@ def register(sub) -> None:
                    help="eq. 12's distance: between the sample points (default; best on meshes) or the sphere "
                         "centres (better where all spheres share one radius, e.g. a capsule)")
     p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
+    p.add_argument("--density", type=float, default=DENSITY, metavar="RHO",
+                   help=f"mass per unit volume, in the mesh's units, of the .xml/.urdf inertial (default {DENSITY:g})")
     p.set_defaults(func=run)
 
 
@@ -51,18 +64,20 @@ def run(args) -> int:
     import jax.numpy as jnp  # noqa: F401  (imports jax before the first field call)
 
     from dmf import __version__
-    from dmf.apps import proxies
-    from dmf.atomic import check_output_file, save_json
+    from dmf.apps import proxies, proxy_export
+    from dmf.atomic import check_output_file
     from dmf.geometry import load_geometry
     from dmf.model.model_io import ModelConfig, load_model, load_normalization
 
-    check_output_file(args.out, "--out", (".json",))
+    check_output_file(args.out, "--out", proxy_export.FORMATS)
     if args.spheres < 1:
         raise DmfInputError(f"--spheres must be at least 1, got {args.spheres}")
     if args.points < max(2 * args.spheres, 128):
         raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
     if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon >= 0):
         raise DmfInputError(f"--epsilon must be finite and non-negative, got {args.epsilon}")
+    if not (math.isfinite(args.density) and args.density > 0):
+        raise DmfInputError(f"--density must be positive and finite, got {args.density}")
     if args.eval_points < 1000:
         raise DmfInputError(f"--eval-points must be at least 1000, got {args.eval_points}")
     inside = args.inside or ("exact" if args.mesh else "learned")
@@ -72,6 +87,7 @@ def run(args) -> int:
     params, config = load_model(args.model)
     norm = load_normalization(config)
     dim = ModelConfig.from_dict(config).dim
+    proxy_export.check_proxy_output(args.out, dim)  # before the sampling: a 2D model has no .xml/.urdf/.ply
     shape = None
     if args.mesh:
         # Checked on the name, before loading: a silhouette for a 3D model (or a mesh for a 2D one) is a mix-up.
@@ -95,8 +111,6 @@ def run(args) -> int:
                                      epsilon=epsilon, separation=args.separation)
 
     result = {
-        "spheres": np.concatenate([norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii)[:, None]],
-                                  axis=1).tolist(),
         "model": str(pathlib.Path(args.model).resolve()),
         "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
         "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
@@ -112,7 +126,8 @@ def run(args) -> int:
                       "max_inside_violation_mesh_units":
                           float(norm.length_to_mesh(max(0.0, float(np.max(spheres.radii + shape.signed_distance(spheres.centers))))))})
         result["error"] = error
-    save_json(args.out, result)
+    proxy_export.write_proxies(args.out, norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii), result,
+                               density=args.density)
     msg = f"dmf proxies: {args.out}: {args.spheres} spheres"
     if shape is not None:
         msg += f", MAE {result['error']['mae_percent']:.3f}% of the diagonal, IoU {result['error']['iou']:.3f}"
