@@ -167,7 +167,7 @@ def run_scene(spec, args, cfg) -> tuple[dict, dict]:
         budgets = proxy_peers.QUICK_BUDGETS if args.quick else proxy_peers.BUDGETS
         row["comparison"] = proxy_peers.compare(
             spec, geometry, (points, centers, radii, learned_s), exact_candidates + (exact_s,), (q, phi_exact, diag),
-            budgets, args.models / "peers", args.seed, common.progress)
+            budgets, args.models / "peers", args.seed, common.progress, net_sdf)
     if args.sweep and dim == 3:
         row["sweep"] = sweep(geometry, params, net_sdf, net_field, (q, phi_exact, diag), args, cfg)
     elif args.sweep:
@@ -401,7 +401,7 @@ def peers_markdown(results) -> str:
         parts.append(f"\n### Against the peers: {name}\n\n" + common.md_table(
             ["budget", "method", "size", "# floats", "% MAE", "IoU", "Hausdorff mean %", "Hausdorff max %",
              "coverage", "protrusion", "bytes", "time s"], rows)
-            + ("\nGoal (ours, learned M, against the better peer):\n" + "\n".join(lines) + "\n" if lines else
+            + (f"\nGoal ({proxy_peers.HEADLINE}, against the better peer):\n" + "\n".join(lines) + "\n" if lines else
                "\nNo peer ran (not installed).\n"))
     return "".join(parts)
 

@@ -169,21 +169,36 @@ def proxy_metrics(phi_proxy, phi_exact, diagonal: float, surface_points, exact_s
     return out
 
 
-def compare(spec, geometry, learned, exact_candidates, evaluation, budgets, cache, seed: int, progress) -> dict:
-    """Every method at every budget: ours (furthest spheres on the learned and the exact M, K = budget/4) and
-    each peer's best setting within the budget (`settings_for`), with the metrics of `proxy_metrics`, bytes
-    (float32 numbers, int32 indices) and wall time. ``learned`` and ``exact_candidates`` are (points, centres,
-    radii, seconds to get them); ``evaluation`` is (uniform points, exact Φ there, box diagonal)."""
+# Ours: (label, candidates, the Φ the picked spheres are fitted to: None, "mesh" or "learned").
+OURS = (("ours, learned M", "learned", None), ("ours, learned M + fit to the mesh", "learned", "mesh"),
+        ("ours, learned M + fit to the learned Φ", "learned", "learned"), ("ours, exact M", "exact", None))
+HEADLINE = "ours, learned M + fit to the mesh"
+
+
+def compare(spec, geometry, learned, exact_candidates, evaluation, budgets, cache, seed: int, progress,
+            learned_sdf) -> dict:
+    """Every method at every budget: ours (`OURS`: furthest spheres on the learned or the exact M, K = budget/4,
+    as picked or fitted, `dmf.apps.proxies.fit_proxies`) and each peer's best setting within the budget
+    (`settings_for`), with the metrics of `proxy_metrics`, bytes (float32 numbers, int32 indices) and wall time.
+    ``learned`` and ``exact_candidates`` are (points, centres, radii, seconds to get them); ``evaluation`` is
+    (uniform points, exact Φ there, box diagonal); ``learned_sdf`` the network's Φ (numpy in, numpy out)."""
     from dmf.apps import proxies
 
     q, phi, diag = evaluation
     exact_sdf = geometry.signed_distance
-    rows: dict[str, list] = {"ours, learned M": [], "ours, exact M": []}
+    lo, hi = (np.asarray(v, np.float64) for v in geometry.bounds(0.0))
+    x_fit = proxies.fit_points(lo, hi, learned[0], seed)
+    targets = {"mesh": exact_sdf(x_fit), "learned": learned_sdf(x_fit)}
+    candidates = {"learned": learned, "exact": exact_candidates}
+    rows: dict[str, list] = {label: [] for label, _, _ in OURS}
     for budget in progress(budgets, f"{spec.name} budgets (ours)"):
         k = budget // 4
-        for label, (pts, c, r, seconds) in (("ours, learned M", learned), ("ours, exact M", exact_candidates)):
+        for label, source, fit in OURS:
+            pts, c, r, seconds = candidates[source]
             t0 = time.perf_counter()
             s = proxies.select_proxies(pts, c, r, k, "furthest", seed, inside_sdf=exact_sdf)
+            if fit is not None:
+                s = proxies.fit_proxies(s, x_fit, targets[fit])
             took = seconds + time.perf_counter() - t0
             m = proxy_metrics(proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag,
                               spheres_surface_points(s.centers, s.radii, SURFACE_POINTS, seed), exact_sdf)
@@ -214,9 +229,9 @@ def compare(spec, geometry, learned, exact_candidates, evaluation, budgets, cach
 
 
 def goal_check(rows: dict) -> list[dict]:
-    """Per budget: ours (learned M) against the better peer: the goal is at most half its %MAE and at least its IoU."""
+    """Per budget: ours (`HEADLINE`) against the better peer: the goal is at most half its %MAE and at least its IoU."""
     out = []
-    for ours in rows.get("ours, learned M", []):
+    for ours in rows.get(HEADLINE, []):
         peers = [r for tool in PEERS for r in rows.get(tool, []) if r["budget"] == ours["budget"]]
         if not peers:
             continue

@@ -147,6 +147,22 @@ def test_learned_candidates_on_a_network(key):
     assert c.shape == (100, 3) and r.shape == (100,) and np.all(np.isfinite(c)) and np.all(r >= np.abs(sdf_fn(x)) - 1e-6)
 
 
+def test_fitting_recovers_balls_from_perturbed_spheres():
+    """Target: the union of two balls. Spheres started off their centres and radii are fitted back onto them."""
+    true_c = np.array([[-0.3, 0.0, 0.0], [0.25, 0.1, 0.0]])
+    true_r = np.array([0.25, 0.15])
+    x = np.random.default_rng(0).uniform(-0.7, 0.7, (8000, 3))
+    target = proxies.union_of_spheres_sdf(true_c, true_r, x)
+    start = proxies.Spheres(true_c + np.array([[0.04, -0.03, 0.02], [-0.03, 0.02, 0.03]]), true_r * np.array([0.7, 1.3]))
+    before = np.mean(np.abs(proxies.union_of_spheres_sdf(start.centers, start.radii, x) - target))
+    got = proxies.fit_proxies(start, x, target)
+    np.testing.assert_allclose(got.centers, true_c, atol=2e-3)
+    np.testing.assert_allclose(got.radii, true_r, atol=2e-3)
+    after = np.mean(np.abs(proxies.union_of_spheres_sdf(got.centers, got.radii, x) - target))
+    assert after < 0.02 * before
+    assert proxies.fit_proxies(start, x, target, iterations=0) is start
+
+
 def test_proxies_command(tmp_path, monkeypatch, capsys):
     """The command end to end, with a closed-form capsule field standing in for the trained network, and a
     non-trivial normalisation so that mesh coordinates are checked."""
@@ -169,7 +185,7 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     # quality bound is checked there; BUILD_NOTES has both separations on bunny and armadillo.
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "6", "--out", str(out), "--mesh",
                  str(tmp_path / "capsule.ply"), "--points", "512", "--eval-points", "20000",
-                 "--separation", "centers"]) == 0
+                 "--separation", "centers", "--fit-iterations", "0"]) == 0
     result = json.loads(out.read_text())
     assert result["separation"] == "centers"
     s = np.asarray(result["spheres"])
@@ -180,6 +196,16 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     exact = ExactMesh(load_mesh(tmp_path / "capsule.ply"))
     assert np.max(s[:, 3] + exact.signed_distance(s[:, :3])[0]) <= 1e-6
     assert result["error"]["mae_percent"] < 1.0 and result["error"]["iou"] > 0.9
+    # The default fits the picked spheres to the mesh's Φ: the union moves closer to the capsule (0.24 % to
+    # 0.15 % here: six spheres cannot rebuild its cylinder exactly).
+    fitted = tmp_path / "fitted.json"
+    assert main(["proxies", str(tmp_path / "m"), "--spheres", "6", "--out", str(fitted), "--mesh",
+                 str(tmp_path / "capsule.ply"), "--points", "512", "--eval-points", "20000",
+                 "--separation", "centers"]) == 0
+    fit = json.loads(fitted.read_text())
+    assert fit["fit"] == {"iterations": 200, "target": "mesh"}
+    assert fit["error"]["mae_percent"] < 0.75 * result["error"]["mae_percent"] and fit["error"]["iou"] > result["error"]["iou"]
+    assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--fit-iterations", "-1"]) == 2
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "0", "--out", str(out)]) == 2
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--inside", "exact"]) == 2
     assert main(["proxies", str(tmp_path / "nope"), "--spheres", "4", "--out", str(tmp_path / "t.json")]) == 2

@@ -348,7 +348,7 @@ def _capsule_model(tmp_path, monkeypatch, dim=3):
 
 def test_the_command_writes_mjcf_urdf_and_ply(tmp_path, monkeypatch, capsys):
     model, center, scale = _capsule_model(tmp_path, monkeypatch)
-    args = ["--spheres", "4", "--points", "256", "--separation", "centers"]
+    args = ["--spheres", "4", "--points", "256", "--separation", "centers", "--fit-iterations", "0"]
     for suffix in (".xml", ".urdf", ".ply"):
         assert main(["proxies", str(model), "--out", str(tmp_path / f"c{suffix}"), *args]) == 0
     mjcf = mujoco.MjModel.from_xml_path(str(tmp_path / "c.xml"))

@@ -116,7 +116,7 @@ def test_experiment_without_the_peers_says_how_to_install_them(tmp_path, monkeyp
     hint = [line for line in capsys.readouterr().err.splitlines() if "pip install -e '.[peers]'" in line]
     assert len(hint) == 1
     rows = json.loads((out / "results.json").read_text())["scenes"]["capsule"]["comparison"]["rows"]
-    assert set(rows) == {"ours, learned M", "ours, exact M"}
+    assert set(rows) == {label for label, _, _ in proxy_peers.OURS}
     for m in rows["ours, exact M"]:
         # Exact spheres shrunk into the exact solid protrude nowhere; their surface is at or inside the mesh's.
         assert m["floats"] == m["budget"] and m["protrusion"] < 1e-3 and 0.5 < m["coverage"] <= 1.0

@@ -21,6 +21,7 @@ the lowest index (jnp.argmax).
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Callable, NamedTuple
 
 import jax
@@ -206,6 +207,53 @@ def oriented_box_sdf(centre, rotation, half, points) -> np.ndarray:
     d = np.abs(q) - half
     outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
     return outside + np.minimum(np.max(d, axis=1), 0.0)
+
+
+# ---- fitting the picked spheres to Φ (JAX, jaxopt) ------------------------------------------------------
+
+# Eq. 12 picks spheres that are each maximal, but nothing moves them once picked: the union leaves gaps
+# between them and its surface sits inside the shape's. Fitting the K centres and radii so that the union's Φ
+# matches the target Φ at fixed points (LBFGS on a smooth L1) took bunny_20k's learned-M proxies from
+# 1.33 % to 0.21 % MAE and IoU 0.67 to 0.92 at 64 spheres (BUILD_NOTES, "Proxies against the peers").
+FIT_ITERATIONS = 200
+# δ of the smooth L1 sqrt(e² + δ²), normalised units: small against the errors fitted, large enough for LBFGS.
+FIT_SMOOTHING = 1e-3
+# The fit's points: this many uniform in the box (plus the interior candidates).
+FIT_BOX_POINTS = 16384
+
+
+def fit_points(lo, hi, interior: np.ndarray, seed: int, n: int = FIT_BOX_POINTS) -> np.ndarray:
+    """Where the fit compares Φ: n uniform points of the box padded as the error's (`evaluation_points`, another
+    seed) and the interior candidates, which weigh the solid where the box is mostly empty."""
+    box, _ = evaluation_points(lo, hi, n, seed + 7919)
+    return np.concatenate([box, np.asarray(interior, np.float64)])
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def fit_spheres(centers: jax.Array, radii: jax.Array, points: jax.Array, target: jax.Array,
+                iterations: int = FIT_ITERATIONS, smoothing: float = FIT_SMOOTHING) -> tuple[jax.Array, jax.Array]:
+    """Centres and radii moved by jaxopt.LBFGS so that min_k(‖x − c_k‖ − r_k) matches ``target`` at ``points``:
+    the mean of sqrt(e² + δ²), e the difference. Radii that the fit drives below 0 come back as 0."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*JAXopt is no longer maintained.*", category=DeprecationWarning)
+        import jaxopt
+    delta2 = jnp.asarray(smoothing, points.dtype) ** 2
+
+    def objective(theta):
+        e = _union_sdf(theta[0], theta[1], points) - target
+        return jnp.mean(jnp.sqrt(e * e + delta2))
+
+    (c, r), _ = jaxopt.LBFGS(fun=objective, maxiter=iterations).run((centers, radii))
+    return c, jnp.maximum(r, 0.0)
+
+
+def fit_proxies(spheres: "Spheres", points, target, iterations: int = FIT_ITERATIONS) -> "Spheres":
+    """`fit_spheres` on numpy spheres (float32 inside); iterations = 0 returns them as picked."""
+    if iterations == 0:
+        return spheres
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    c, r = fit_spheres(f32(spheres.centers), f32(spheres.radii), f32(points), f32(target), iterations=iterations)
+    return Spheres(np.asarray(c, np.float64), np.asarray(r, np.float64))
 
 
 # ---- metrics (numpy edge) -----------------------------------------------------------------------------

@@ -5,7 +5,10 @@ Collision proxies by furthest sphere sampling (paper eq. 12): N points drawn ins
 the emcee interior sampler, each mapped to its medial sphere (centre proj_M(x), radius M(x)) by the model,
 then K spheres picked greedily by normalised separation. So that the proxies lie inside the shape, each
 candidate is shrunk to r ≤ −Φ(c) before the selection: with the exact Φ of --mesh (default when given) or
-the learned Φ. With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in %
+the learned Φ. The picked spheres are then fitted (--fit-iterations LBFGS iterations) so that their union's
+Φ matches the mesh's (with --mesh) or the learned Φ at uniform points of the box and the interior samples:
+far more accurate, though a fitted sphere may reach slightly out of the solid (--fit-iterations 0 keeps
+them inside the --inside field). With --mesh, the % MAE (mean |Φ_proxy − Φ_exact| over uniform points of the padded box, in %
 of its diagonal) and the volume IoU are added.
 
 --out names the format by its suffix, always in the mesh's units:
@@ -31,6 +34,7 @@ SEPARATION_EPSILON = 0.3  # dmf.apps.proxies.SEPARATION_EPSILON
 SEPARATIONS = ("points", "centers")  # dmf.apps.proxies.SEPARATIONS
 SEPARATION = "points"  # dmf.apps.proxies.SEPARATION
 DENSITY = 1000.0  # dmf.apps.proxy_export.DENSITY
+FIT_ITERATIONS = 200  # dmf.apps.proxies.FIT_ITERATIONS
 
 
 def register(sub) -> None:
@@ -54,6 +58,10 @@ def register(sub) -> None:
                    help="eq. 12's distance: between the sample points (default; best on meshes) or the sphere "
                         "centres (better where all spheres share one radius, e.g. a capsule)")
     p.add_argument("--eval-points", type=int, default=200_000, help="uniform points for the error (default 200k)")
+    p.add_argument("--fit-iterations", type=int, default=FIT_ITERATIONS, metavar="N",
+                   help=f"LBFGS iterations fitting the picked spheres' union to Φ, the mesh's with --mesh, else the "
+                        f"learned one (default {FIT_ITERATIONS}; 0 keeps the spheres as eq. 12 picked them, inside "
+                        f"the --inside field)")
     p.add_argument("--density", type=float, default=DENSITY, metavar="RHO",
                    help=f"mass per unit volume, in the mesh's units, of the .xml/.urdf inertial (default {DENSITY:g})")
     p.set_defaults(func=run)
@@ -76,6 +84,8 @@ def run(args) -> int:
         raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
     if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon >= 0):
         raise DmfInputError(f"--epsilon must be finite and non-negative, got {args.epsilon}")
+    if args.fit_iterations < 0:
+        raise DmfInputError(f"--fit-iterations must be 0 or more, got {args.fit_iterations}")
     if not (math.isfinite(args.density) and args.density > 0):
         raise DmfInputError(f"--density must be positive and finite, got {args.density}")
     if args.eval_points < 1000:
@@ -109,13 +119,22 @@ def run(args) -> int:
     epsilon = proxies.SEPARATION_EPSILON if args.epsilon is None else float(args.epsilon)
     spheres = proxies.select_proxies(points, centers, radii, args.spheres, args.selection, args.seed, inside_fn,
                                      epsilon=epsilon, separation=args.separation)
+    fit_target = "mesh" if shape is not None else "learned"
+    if args.fit_iterations:
+        print(f"dmf proxies: fitting {args.spheres} spheres to the {fit_target} Φ ({args.fit_iterations} LBFGS "
+              f"iterations)", file=sys.stderr)
+        x_fit = proxies.fit_points(*((shape_lo, shape_hi) if shape is not None else (lo, hi)), points, args.seed)
+        target = (shape.signed_distance if shape is not None else sdf_fn)(x_fit)
+        spheres = proxies.fit_proxies(spheres, x_fit, target, args.fit_iterations)
 
     result = {
         "model": str(pathlib.Path(args.model).resolve()),
         "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
         "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
         "separation": args.separation,
-        "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside],
+        "fit": {"iterations": int(args.fit_iterations), "target": fit_target if args.fit_iterations else None},
+        "inside": {"exact": "r <= -Phi_exact(c) (mesh)", "learned": "r <= -Phi_learned(c)", "none": "not enforced"}[inside]
+        + (" before the fit" if args.fit_iterations else ""),
         "units": "mesh", "dmf_version": __version__,
     }
     if shape is not None:
