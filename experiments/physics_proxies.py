@@ -425,7 +425,7 @@ def plot_peers(results, out) -> None:
                                color=line[0].get_color(), alpha=0.6)
         for i, ylabel in enumerate(("% MAE (of the box diagonal)", "volume IoU")):
             axes[i, j].set_xscale("log")
-            axes[i, j].set_xlabel("# floats (4 per sphere; 3 per hull vertex and per triangle)")
+            axes[i, j].set_xlabel("# floats (sphere 4; hull 3 per vertex and per triangle)", fontsize=8)
             axes[i, j].set_ylabel(ylabel)
         axes[0, j].set_yscale("log")
         axes[0, j].set_title(f"{name} (x: every peer setting; line: the best within each budget)", fontsize=8)
