@@ -9,10 +9,13 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import mujoco  # the test extra installs the physics extra: a missing MuJoCo fails here, it does not skip
 import numpy as np
 import pytest
 import trimesh
+import yourdfpy
 
+from conftest import shared_mesh
 from dmf.apps import proxies, proxy_export, proxy_physics
 from dmf.cli import main
 from dmf.errors import DmfInputError
@@ -21,9 +24,6 @@ from dmf.geometry import scenes
 from dmf.geometry.exact import ExactMesh
 from dmf.geometry.mesh import mesh_from_trimesh
 from dmf.model import model_io, network, training
-
-mujoco = pytest.importorskip("mujoco")
-yourdfpy = pytest.importorskip("yourdfpy")
 
 RHO = 1000.0
 
@@ -277,6 +277,41 @@ def test_dropped_proxies_come_to_rest_on_the_mesh_surface(capsule_proxies):
     assert com[0, 2] - com[-1, 2] > 0.04 * size  # it did fall
     assert height_error < 0.02
     assert drift < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_fitted_bunny_proxies_rest_on_the_mesh_surface():
+    """The product's path on a real shape: 64 furthest spheres of bunny_2k's exact medial candidates, fitted to
+    its Φ (`fit_proxies`, so some reach slightly out of it), in the mesh's own units (the bunny is 0.16 units
+    long), dropped upright: the exact mesh in the body's final pose touches the plane within 2 % of the size,
+    and the centre of mass moves less than 1 % of the size over the last 0.5 s."""
+    tm = trimesh.load(shared_mesh("bunny_2k.ply"), force="mesh")
+    exact = ExactMesh(mesh_from_trimesh(tm))
+    sdf = lambda q: exact.signed_distance(np.ascontiguousarray(q, np.float64))[0]  # noqa: E731
+    lo, hi = tm.bounds
+    size = float(np.max(hi - lo))
+    rng = np.random.default_rng(0)
+    x = rng.uniform(lo, hi, (20000, 3))
+    x = x[sdf(x) < 0][:4096]
+    centers, radii = proxies.exact_candidates(exact, x)
+    picked = proxies.select_proxies(x, centers, radii, 64, inside_sdf=sdf, epsilon=proxies.SEPARATION_EPSILON * size)
+    box = rng.uniform(lo - 0.1 * size, hi + 0.1 * size, (8192, 3))
+    fit_at = np.concatenate([box, x])
+    spheres = proxies.fit_proxies(picked, fit_at, sdf(fit_at))
+    model = proxy_physics.drop_scene_model(spheres.centers, spheres.radii, drop_height=0.05 * size)
+    data = mujoco.MjData(model)
+    steps, window = int(4.0 / model.opt.timestep), int(0.5 / model.opt.timestep)
+    com = np.empty((steps, 3))
+    for i in range(steps):
+        mujoco.mj_step(model, data)
+        com[i] = data.xipos[1]
+    world = np.asarray(tm.vertices) @ data.xmat[1].reshape(3, 3).T + data.xpos[1]
+    height_error = abs(world[:, 2].min()) / size
+    drift = np.max(np.linalg.norm(com[-window:] - com[-1], axis=1)) / size
+    print(f"bunny: rest height error / size {height_error:.2e}, COM drift over 0.5 s / size {drift:.2e}")
+    assert com[0, 2] - com[-1, 2] > 0.03 * size  # it did fall
+    assert height_error < 0.02 and drift < 0.01
 
 
 def _leaves(model):

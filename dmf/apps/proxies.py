@@ -214,7 +214,8 @@ def oriented_box_sdf(centre, rotation, half, points) -> np.ndarray:
 # Eq. 12 picks spheres that are each maximal, but nothing moves them once picked: the union leaves gaps
 # between them and its surface sits inside the shape's. Fitting the K centres and radii so that the union's Φ
 # matches the target Φ at fixed points (LBFGS on a smooth L1) took bunny_20k's learned-M proxies from
-# 1.33 % to 0.21 % MAE and IoU 0.67 to 0.92 at 64 spheres (BUILD_NOTES, "Proxies against the peers").
+# 1.33 % to 0.20 % MAE and IoU 0.67 to 0.93 at 64 spheres (`python -m experiments.physics_proxies --peers`;
+# README, beside Fig. 7).
 FIT_ITERATIONS = 200
 # δ of the smooth L1 sqrt(e² + δ²), normalised units: small against the errors fitted, large enough for LBFGS.
 FIT_SMOOTHING = 1e-3
