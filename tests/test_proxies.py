@@ -161,6 +161,11 @@ def test_fitting_recovers_balls_from_perturbed_spheres():
     after = np.mean(np.abs(proxies.union_of_spheres_sdf(got.centers, got.radii, x) - target))
     assert after < 0.02 * before
     assert proxies.fit_proxies(start, x, target, iterations=0) is start
+    # A third sphere where the target has no solid is shrunk to nothing and dropped.
+    stray = proxies.Spheres(np.concatenate([start.centers, [[0.6, 0.6, 0.6]]]), np.concatenate([start.radii, [0.05]]))
+    got = proxies.fit_proxies(stray, x, target)
+    assert len(got.radii) == 2 and np.all(got.radii > proxies.MIN_RADIUS)
+    np.testing.assert_allclose(got.centers, true_c, atol=2e-3)
 
 
 def test_proxies_command(tmp_path, monkeypatch, capsys):

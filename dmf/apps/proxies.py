@@ -249,12 +249,17 @@ def fit_spheres(centers: jax.Array, radii: jax.Array, points: jax.Array, target:
 
 
 def fit_proxies(spheres: "Spheres", points, target, iterations: int = FIT_ITERATIONS) -> "Spheres":
-    """`fit_spheres` on numpy spheres (float32 inside); iterations = 0 returns them as picked."""
+    """`fit_spheres` on numpy spheres (float32 inside); iterations = 0 returns them as picked.
+
+    A sphere the fit shrinks below `MIN_RADIUS` is dropped: it had been pushed out of every place where it was
+    the nearest, so it no longer shapes the union, and a physics engine refuses a radius of 0."""
     if iterations == 0:
         return spheres
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     c, r = fit_spheres(f32(spheres.centers), f32(spheres.radii), f32(points), f32(target), iterations=iterations)
-    return Spheres(np.asarray(c, np.float64), np.asarray(r, np.float64))
+    c, r = np.asarray(c, np.float64), np.asarray(r, np.float64)
+    keep = r > MIN_RADIUS
+    return Spheres(c[keep], r[keep])
 
 
 # ---- metrics (numpy edge) -----------------------------------------------------------------------------

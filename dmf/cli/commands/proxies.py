@@ -126,10 +126,14 @@ def run(args) -> int:
         x_fit = proxies.fit_points(*((shape_lo, shape_hi) if shape is not None else (lo, hi)), points, args.seed)
         target = (shape.signed_distance if shape is not None else sdf_fn)(x_fit)
         spheres = proxies.fit_proxies(spheres, x_fit, target, args.fit_iterations)
+        if len(spheres.radii) < args.spheres:
+            print(f"dmf proxies: the fit shrank {args.spheres - len(spheres.radii)} of the {args.spheres} spheres to "
+                  f"nothing; {len(spheres.radii)} are written", file=sys.stderr)
 
     result = {
         "model": str(pathlib.Path(args.model).resolve()),
-        "K": int(args.spheres), "N": int(args.points), "seed": int(args.seed), "dim": dim,
+        "K": int(len(spheres.radii)), "K_asked": int(args.spheres), "N": int(args.points), "seed": int(args.seed),
+        "dim": dim,
         "floats": spheres.floats, "selection": args.selection, "epsilon": epsilon,
         "separation": args.separation,
         "fit": {"iterations": int(args.fit_iterations), "target": fit_target if args.fit_iterations else None},
