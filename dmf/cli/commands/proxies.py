@@ -151,7 +151,7 @@ def run(args) -> int:
         result["error"] = error
     proxy_export.write_proxies(args.out, norm.to_mesh(spheres.centers), norm.length_to_mesh(spheres.radii), result,
                                density=args.density)
-    msg = f"dmf proxies: {args.out}: {args.spheres} spheres"
+    msg = f"dmf proxies: {args.out}: {len(spheres.radii)} spheres"
     if shape is not None:
         msg += f", MAE {result['error']['mae_percent']:.3f}% of the diagonal, IoU {result['error']['iou']:.3f}"
     print(msg, file=sys.stderr)
