@@ -360,7 +360,8 @@ def npy_claiming(shape, data: bytes, descr: str = "<f4") -> bytes:
     ("mesh.obj", b"v 0 0\nv 1 0\nv 0 1\nf 1 2 3\n", "3-D vertices"),
     ("mesh.obj", b"v 0 0 0\nv 1e300 0 0\nv 0 1 0\nf 1 2 3\n", "beyond"),
     # a binary STL whose triangle count does not fit its size: trimesh's ASCII fallback named a missing module
-    ("mesh.stl", b"\0" * 80 + struct.pack("<I", 2**32 - 1) + b"\0" * 100, "not a valid STL file"),
+    # where that module is absent, and reads no triangle where it is there (the physics extra brings it)
+    ("mesh.stl", b"\0" * 80 + struct.pack("<I", 2**32 - 1) + b"\0" * 100, "not a valid STL file|is empty"),
     ("points.npy", npy_claiming((10**12, 3), b"\0" * 48), "truncated or corrupt"),
     ("points.npy", npy_claiming((-4, -3), b"\0" * 48), "negative shape"),
     # a signalling NaN: the float32 -> float64 cast raised numpy's RuntimeWarning (an error under pytest)
