@@ -106,18 +106,31 @@ def _run(argv):
     return common.main(physics_proxies.NAME, physics_proxies.parser(), physics_proxies.run, argv)
 
 
-@pytest.mark.slow
 def test_experiment_without_the_peers_says_how_to_install_them(tmp_path, monkeypatch, capsys):
-    """Without the extra: one line with the install command, and ours alone at every budget."""
+    """Without the extra: one line with the install command before any work (here a bad scene then stops it)."""
     monkeypatch.setattr(proxy_peers, "peers_available", lambda: False)
+    out = tmp_path / "pp"
+    assert _run(["--quick", "--peers", "--scenes", "no_such_scene", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len([line for line in err if "pip install -e '.[peers]'" in line and "running ours alone" in line]) == 1
+    assert not out.exists() or not (out / "results.json").exists()
+
+
+@pytest.mark.slow
+def test_experiment_with_the_peers_on_a_builtin_capsule(tmp_path, monkeypatch):
+    """Quick mode on the built-in capsule: every method at the quick budget, the peers within it, our exact
+    spheres inside the solid, the goal lines, the plot."""
     monkeypatch.setattr(common, "SHARED", tmp_path / "absent")  # the built-in capsule and disk
     out = tmp_path / "pp"
     assert _run(["--quick", "--quiet", "--peers", "--out", str(out), "--models", str(tmp_path / "models")]) == 0
-    hint = [line for line in capsys.readouterr().err.splitlines() if "pip install -e '.[peers]'" in line]
-    assert len(hint) == 1
     rows = json.loads((out / "results.json").read_text())["scenes"]["capsule"]["comparison"]["rows"]
-    assert set(rows) == {label for label, _, _ in proxy_peers.OURS}
+    assert set(rows) == {label for label, _, _ in proxy_peers.OURS} | set(proxy_peers.PEERS)
+    for tool in proxy_peers.PEERS:
+        assert rows[tool] and all(m["floats"] <= m["budget"] and m["seconds"] > 0 for m in rows[tool])
     for m in rows["ours, exact M"]:
-        # Exact spheres shrunk into the exact solid protrude nowhere; their surface is at or inside the mesh's.
+        # Exact spheres shrunk into the exact solid protrude nowhere.
         assert m["floats"] == m["budget"] and m["protrusion"] < 1e-3 and 0.5 < m["coverage"] <= 1.0
-    assert "No peer ran" in (out / "results.md").read_text() and (out / "peers_vs_floats.png").is_file()
+    fitted, picked = rows[proxy_peers.HEADLINE][0], rows["ours, learned M"][0]
+    assert fitted["mae_percent"] < picked["mae_percent"]
+    text = (out / "results.md").read_text()
+    assert "Against the peers: capsule" in text and "Goal (" in text and (out / "peers_vs_floats.png").is_file()
