@@ -20,7 +20,7 @@ demo: $(STAMP)
 # The fast tier: every oracle, architecture rule and command smoke run; the slow tier (`-m slow`) adds the
 # long trainings, the multi-process runs and the benchmarks' smoke tests.
 test: $(STAMP)
-	DMF_FUZZ_EXAMPLES=25 $(BIN)/python -m pytest -n 2 --dist worksteal -m "not slow" tests
+	DMF_FUZZ_EXAMPLES=25 $(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 -m "not slow" tests
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=25 tests

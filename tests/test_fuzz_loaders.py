@@ -359,8 +359,8 @@ def npy_claiming(shape, data: bytes, descr: str = "<f4") -> bytes:
     # two coordinates on a vertex line: trimesh returns (n, 2) vertices, which ended in numpy's cross product
     ("mesh.obj", b"v 0 0\nv 1 0\nv 0 1\nf 1 2 3\n", "3-D vertices"),
     ("mesh.obj", b"v 0 0 0\nv 1e300 0 0\nv 0 1 0\nf 1 2 3\n", "beyond"),
-    # a binary STL whose triangle count does not fit its size: trimesh's ASCII fallback named a missing module
-    # where that module is absent, and reads no triangle where it is there (the physics extra brings it)
+    # a binary STL whose triangle count does not fit its size: trimesh's ASCII fallback names a missing module,
+    # or, where its optional text-encoding module (charset-normalizer) is installed, reads no triangle
     ("mesh.stl", b"\0" * 80 + struct.pack("<I", 2**32 - 1) + b"\0" * 100, "not a valid STL file|is empty"),
     ("points.npy", npy_claiming((10**12, 3), b"\0" * 48), "truncated or corrupt"),
     ("points.npy", npy_claiming((-4, -3), b"\0" * 48), "negative shape"),

@@ -1,11 +1,12 @@
 """Sphere proxies out of dmf (dmf.apps.proxy_export, dmf.apps.proxy_physics): the union's mass properties
-against closed forms, the four formats read back by MuJoCo, yourdfpy and trimesh, a drop onto a plane that
+against closed forms, the four formats read back by MuJoCo, a plain XML reader and trimesh, a drop onto a plane that
 must come to rest on the mesh's surface, the JAX-built MJX scene against MuJoCo's own compiler, and
 `dmf proxies --out`."""
 import json
 import math
 import re
 import sys
+from xml.etree import ElementTree
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,6 @@ import mujoco  # the test extra installs the physics extra: a missing MuJoCo fai
 import numpy as np
 import pytest
 import trimesh
-import yourdfpy
 
 from conftest import shared_mesh
 from dmf.apps import proxies, proxy_export, proxy_physics
@@ -183,14 +183,22 @@ def test_every_format_round_trips(tmp_path):
     world_pos = urdf.body_pos[urdf.geom_bodyid[spheres]] + urdf.geom_pos[spheres]
     np.testing.assert_allclose(np.sort(urdf.geom_size[spheres, 0]), np.sort(RADII))
     np.testing.assert_allclose(world_pos[np.argsort(urdf.geom_size[spheres, 0])], CENTERS[np.argsort(RADII)])
-    robot = yourdfpy.URDF.load(str(paths[".urdf"]), load_meshes=False, build_scene_graph=False)
-    link = robot.link_map["p"]
-    assert len(link.collisions) == 4
-    np.testing.assert_allclose([col.geometry.sphere.radius for col in link.collisions], RADII)
-    np.testing.assert_allclose([col.origin[:3, 3] for col in link.collisions], CENTERS)
-    np.testing.assert_allclose(link.inertial.mass, float(props.mass), rtol=1e-6)
-    np.testing.assert_allclose(link.inertial.inertia, np.asarray(props.inertia), rtol=1e-6)
-    np.testing.assert_allclose(link.inertial.origin[:3, 3], np.asarray(props.center), rtol=1e-6)
+    # The URDF as any URDF reader sees it (the schema's elements, read with the standard library): one link,
+    # a collision sphere with its origin each, and the inertial about the centre of mass in the link frame.
+    robot = ElementTree.parse(paths[".urdf"]).getroot()
+    assert robot.tag == "robot" and [link.get("name") for link in robot.findall("link")] == ["p"]
+    link = robot.find("link")
+    collisions = link.findall("collision")
+    assert len(collisions) == 4
+    np.testing.assert_allclose([float(c.find("geometry/sphere").get("radius")) for c in collisions], RADII)
+    np.testing.assert_allclose([[float(v) for v in c.find("origin").get("xyz").split()] for c in collisions], CENTERS)
+    inertial = link.find("inertial")
+    np.testing.assert_allclose(float(inertial.find("mass").get("value")), float(props.mass), rtol=1e-6)
+    np.testing.assert_allclose([float(v) for v in inertial.find("origin").get("xyz").split()], np.asarray(props.center),
+                               rtol=1e-6)
+    i = {k: float(v) for k, v in inertial.find("inertia").attrib.items()}
+    tensor = np.array([[i["ixx"], i["ixy"], i["ixz"]], [i["ixy"], i["iyy"], i["iyz"]], [i["ixz"], i["iyz"], i["izz"]]])
+    np.testing.assert_allclose(tensor, np.asarray(props.inertia), rtol=1e-6)
 
     data = paths[".ply"].read_bytes()
     assert proxy_export.read_ply_comment(data)["error"] == {"iou": 0.9}
