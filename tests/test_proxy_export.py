@@ -259,6 +259,20 @@ def capsule_proxies():
     return tm, spheres
 
 
+def _drop(model, data, vertices, size, seconds):
+    """Step the drop scene for `seconds`: (how far the centre of mass fell, the exact mesh's lowest point in the
+    body's final pose above the plane, the centre of mass's largest move over the last 0.5 s), the last two
+    per unit of size."""
+    steps, window = int(seconds / model.opt.timestep), int(0.5 / model.opt.timestep)
+    com = np.empty((steps, 3))
+    for i in range(steps):
+        mujoco.mj_step(model, data)
+        com[i] = data.xipos[1]
+    world = np.asarray(vertices) @ data.xmat[1].reshape(3, 3).T + data.xpos[1]
+    return (com[0, 2] - com[-1, 2], abs(world[:, 2].min()) / size,
+            np.max(np.linalg.norm(com[-window:] - com[-1], axis=1)) / size)
+
+
 def test_dropped_proxies_come_to_rest_on_the_mesh_surface(capsule_proxies):
     """Released tilted by 15° above the plane, the capsule's proxies land on one end, fall flat and rest:
     the exact mesh, moved by the body's final pose, touches the plane (its lowest point within 2 % of the size:
@@ -273,16 +287,9 @@ def test_dropped_proxies_come_to_rest_on_the_mesh_surface(capsule_proxies):
     lowest = np.min((spheres.centers @ _rotation(quat).T)[:, 2] - spheres.radii)
     data.qpos[:3] = [0.0, 0.0, 0.05 * size - lowest]
     data.qpos[3:7] = quat
-    steps, window = int(6.0 / model.opt.timestep), int(0.5 / model.opt.timestep)
-    com = np.empty((steps, 3))
-    for i in range(steps):
-        mujoco.mj_step(model, data)
-        com[i] = data.xipos[1]
-    world = np.asarray(tm.vertices) @ data.xmat[1].reshape(3, 3).T + data.xpos[1]
-    height_error = abs(world[:, 2].min()) / size
-    drift = np.max(np.linalg.norm(com[-window:] - com[-1], axis=1)) / size
+    fell, height_error, drift = _drop(model, data, tm.vertices, size, 6.0)
     print(f"rest height error / size {height_error:.2e}, COM drift over 0.5 s / size {drift:.2e}")
-    assert com[0, 2] - com[-1, 2] > 0.04 * size  # it did fall
+    assert fell > 0.04 * size
     assert height_error < 0.02
     assert drift < 0.01
 
@@ -308,17 +315,9 @@ def test_fitted_bunny_proxies_rest_on_the_mesh_surface():
     fit_at = np.concatenate([box, x])
     spheres = proxies.fit_proxies(picked, fit_at, sdf(fit_at))
     model = proxy_physics.drop_scene_model(spheres.centers, spheres.radii, drop_height=0.05 * size)
-    data = mujoco.MjData(model)
-    steps, window = int(4.0 / model.opt.timestep), int(0.5 / model.opt.timestep)
-    com = np.empty((steps, 3))
-    for i in range(steps):
-        mujoco.mj_step(model, data)
-        com[i] = data.xipos[1]
-    world = np.asarray(tm.vertices) @ data.xmat[1].reshape(3, 3).T + data.xpos[1]
-    height_error = abs(world[:, 2].min()) / size
-    drift = np.max(np.linalg.norm(com[-window:] - com[-1], axis=1)) / size
+    fell, height_error, drift = _drop(model, mujoco.MjData(model), tm.vertices, size, 4.0)
     print(f"bunny: rest height error / size {height_error:.2e}, COM drift over 0.5 s / size {drift:.2e}")
-    assert com[0, 2] - com[-1, 2] > 0.03 * size  # it did fall
+    assert fell > 0.03 * size
     assert height_error < 0.02 and drift < 0.01
 
 
