@@ -8,6 +8,8 @@ import pytest
 import trimesh
 
 from dmf.apps import proxies
+from dmf.geometry.exact import ExactMesh
+from dmf.geometry.mesh import mesh_from_trimesh
 from experiments import common, physics_proxies, proxy_peers
 
 
@@ -89,7 +91,7 @@ def test_peer_tool_on_a_tiny_mesh_meets_its_budget_and_caches(tool, tmp_path, mo
     assert 1 <= len(got.parts) <= h and all(len(p[0]) <= v for p in got.parts) and got.floats <= 256
     # The hulls approximate the capsule: most of its volume is inside them, and little of theirs is outside it.
     q = np.random.default_rng(0).uniform(mesh.bounds[0] - 0.1, mesh.bounds[1] + 0.1, (20000, 3))
-    inside = mesh.contains(q)
+    inside = ExactMesh(mesh_from_trimesh(mesh)).signed_distance(q)[0] < 0
     in_hulls = proxy_peers.hulls_sdf(got.parts, q) < 0
     assert np.sum(in_hulls & inside) / np.sum(inside | in_hulls) > 0.8
 

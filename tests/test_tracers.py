@@ -403,14 +403,22 @@ def test_trace_command_rejects_bad_rays(tmp_path, capsys):
 
 # ---- the fast path (issue 13 item 6) equals the previous one --------------------------------------------
 
-def _assert_same_trace(fast, slow):
+def _assert_same_trace(fast, slow, one_step_apart: float = 0.0):
+    """The same hits, iterations, depths, normals and positions. With ``one_step_apart`` > 0, that share of the
+    rays may stop one iteration apart (then only their depth is compared, to 1e-4): two programs that fuse a
+    network's sums differently round Φ differently, and a ray whose Φ lands within rounding of ε stops one
+    step earlier in one of them."""
     np.testing.assert_array_equal(np.asarray(fast.hit), np.asarray(slow.hit))
-    np.testing.assert_array_equal(np.asarray(fast.iterations), np.asarray(slow.iterations))
+    steps = np.asarray(fast.iterations).astype(np.int64) - np.asarray(slow.iterations)
+    apart = steps != 0
+    assert np.all(np.abs(steps) <= (1 if one_step_apart else 0)) and apart.mean() <= one_step_apart, steps[apart]
     h = np.asarray(slow.hit)
     np.testing.assert_array_equal(np.isinf(np.asarray(fast.t)), ~h)
-    np.testing.assert_allclose(np.asarray(fast.t)[h], np.asarray(slow.t)[h], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(fast.normal), np.asarray(slow.normal), atol=1e-4)
-    np.testing.assert_allclose(np.asarray(fast.position), np.asarray(slow.position), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(fast.t)[h], np.asarray(slow.t)[h], atol=1e-4 if apart.any() else 1e-5)
+    same = ~apart
+    np.testing.assert_allclose(np.asarray(fast.t)[h & same], np.asarray(slow.t)[h & same], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(fast.normal)[same], np.asarray(slow.normal)[same], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fast.position)[same], np.asarray(slow.position)[same], atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -469,7 +477,7 @@ def test_fast_medial_path_equals_the_reference_on_camera_rays(tiny_sphere_networ
     fast = trace_chunked(field, tiny_sphere_network, o, d, tr)
     ref = reference_trace(field, tiny_sphere_network, o, d, tr)
     assert 0.1 < np.asarray(ref.hit).mean() < 0.9
-    _assert_same_trace(fast, ref)
+    _assert_same_trace(fast, ref, one_step_apart=0.005)  # 2 of 1024 rays on an AMD EPYC host
 
 
 @pytest.mark.slow
