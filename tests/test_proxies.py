@@ -148,24 +148,22 @@ def test_learned_candidates_on_a_network(key):
 
 
 def test_fitting_recovers_balls_from_perturbed_spheres():
-    """Target: the union of two balls. Spheres started off their centres and radii are fitted back onto them."""
+    """Target: the union of two balls. Two spheres started off their centres and radii are fitted back onto
+    them, and a third, where the target has no solid, is shrunk to nothing and dropped."""
     true_c = np.array([[-0.3, 0.0, 0.0], [0.25, 0.1, 0.0]])
     true_r = np.array([0.25, 0.15])
     x = np.random.default_rng(0).uniform(-0.7, 0.7, (8000, 3))
     target = proxies.union_of_spheres_sdf(true_c, true_r, x)
-    start = proxies.Spheres(true_c + np.array([[0.04, -0.03, 0.02], [-0.03, 0.02, 0.03]]), true_r * np.array([0.7, 1.3]))
+    start = proxies.Spheres(np.concatenate([true_c + np.array([[0.04, -0.03, 0.02], [-0.03, 0.02, 0.03]]),
+                                            [[0.6, 0.6, 0.6]]]), np.concatenate([true_r * np.array([0.7, 1.3]), [0.05]]))
     before = np.mean(np.abs(proxies.union_of_spheres_sdf(start.centers, start.radii, x) - target))
     got = proxies.fit_proxies(start, x, target)
+    assert len(got.radii) == 2 and np.all(got.radii > proxies.MIN_RADIUS)
     np.testing.assert_allclose(got.centers, true_c, atol=2e-3)
     np.testing.assert_allclose(got.radii, true_r, atol=2e-3)
     after = np.mean(np.abs(proxies.union_of_spheres_sdf(got.centers, got.radii, x) - target))
     assert after < 0.02 * before
     assert proxies.fit_proxies(start, x, target, iterations=0) is start
-    # A third sphere where the target has no solid is shrunk to nothing and dropped.
-    stray = proxies.Spheres(np.concatenate([start.centers, [[0.6, 0.6, 0.6]]]), np.concatenate([start.radii, [0.05]]))
-    got = proxies.fit_proxies(stray, x, target)
-    assert len(got.radii) == 2 and np.all(got.radii > proxies.MIN_RADIUS)
-    np.testing.assert_allclose(got.centers, true_c, atol=2e-3)
 
 
 def test_proxies_command(tmp_path, monkeypatch, capsys):
