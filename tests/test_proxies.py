@@ -208,7 +208,8 @@ def test_proxies_command(tmp_path, monkeypatch, capsys):
     fit = json.loads(fitted.read_text())
     assert fit["fit"] == {"iterations": 200, "target": "mesh"}
     assert fit["error"]["mae_percent"] < 0.75 * result["error"]["mae_percent"] and fit["error"]["iou"] > result["error"]["iou"]
-    assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--fit-iterations", "-1"]) == 2
+    for bad in ("-1", str(10**20)):
+        assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--fit-iterations", bad]) == 2
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "0", "--out", str(out)]) == 2
     assert main(["proxies", str(tmp_path / "m"), "--spheres", "4", "--out", str(out), "--inside", "exact"]) == 2
     assert main(["proxies", str(tmp_path / "nope"), "--spheres", "4", "--out", str(tmp_path / "t.json")]) == 2

@@ -35,6 +35,7 @@ SEPARATIONS = ("points", "centers")  # dmf.apps.proxies.SEPARATIONS
 SEPARATION = "points"  # dmf.apps.proxies.SEPARATION
 DENSITY = 1000.0  # dmf.apps.proxy_export.DENSITY
 FIT_ITERATIONS = 200  # dmf.apps.proxies.FIT_ITERATIONS
+FIT_ITERATIONS_MAX = 100_000  # a thousand times the default; LBFGS has long converged by then
 
 
 def register(sub) -> None:
@@ -84,8 +85,8 @@ def run(args) -> int:
         raise DmfInputError(f"--points must be at least max(2·K, 128) = {max(2 * args.spheres, 128)}, got {args.points}")
     if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon >= 0):
         raise DmfInputError(f"--epsilon must be finite and non-negative, got {args.epsilon}")
-    if args.fit_iterations < 0:
-        raise DmfInputError(f"--fit-iterations must be 0 or more, got {args.fit_iterations}")
+    if not 0 <= args.fit_iterations <= FIT_ITERATIONS_MAX:  # jit takes the count as an int32
+        raise DmfInputError(f"--fit-iterations must be in [0, {FIT_ITERATIONS_MAX}], got {args.fit_iterations}")
     if not (math.isfinite(args.density) and args.density > 0):
         raise DmfInputError(f"--density must be positive and finite, got {args.density}")
     if args.eval_points < 1000:
