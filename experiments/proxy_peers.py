@@ -193,13 +193,18 @@ def compare(spec, geometry, learned, exact_candidates, evaluation, budgets, cach
     rows: dict[str, list] = {label: [] for label, _, _ in OURS}
     for budget in progress(budgets, f"{spec.name} budgets (ours)"):
         k = budget // 4
+        picked = {}  # eq. 12's spheres of each candidate set, shared by its rows as picked and fitted
         for label, source, fit in OURS:
             pts, c, r, seconds = candidates[source]
+            if source not in picked:
+                t0 = time.perf_counter()
+                chosen = proxies.select_proxies(pts, c, r, k, "furthest", seed, inside_sdf=exact_sdf)
+                picked[source] = (chosen, time.perf_counter() - t0)
+            s, pick_s = picked[source]
             t0 = time.perf_counter()
-            s = proxies.select_proxies(pts, c, r, k, "furthest", seed, inside_sdf=exact_sdf)
             if fit is not None:
                 s = proxies.fit_proxies(s, x_fit, targets[fit])
-            took = seconds + time.perf_counter() - t0
+            took = seconds + pick_s + time.perf_counter() - t0
             m = proxy_metrics(proxies.union_of_spheres_sdf(s.centers, s.radii, q), phi, diag,
                               spheres_surface_points(s.centers, s.radii, SURFACE_POINTS, seed), exact_sdf)
             rows[label].append({"budget": budget, "spheres": k, "floats": s.floats, "bytes": 4 * s.floats,

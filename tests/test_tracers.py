@@ -414,8 +414,8 @@ def _assert_same_trace(fast, slow, one_step_apart: float = 0.0):
     assert np.all(np.abs(steps) <= (1 if one_step_apart else 0)) and apart.mean() <= one_step_apart, steps[apart]
     h = np.asarray(slow.hit)
     np.testing.assert_array_equal(np.isinf(np.asarray(fast.t)), ~h)
-    np.testing.assert_allclose(np.asarray(fast.t)[h], np.asarray(slow.t)[h], atol=1e-4 if apart.any() else 1e-5)
     same = ~apart
+    np.testing.assert_allclose(np.asarray(fast.t)[h & apart], np.asarray(slow.t)[h & apart], atol=1e-4)
     np.testing.assert_allclose(np.asarray(fast.t)[h & same], np.asarray(slow.t)[h & same], atol=1e-5)
     np.testing.assert_allclose(np.asarray(fast.normal)[same], np.asarray(slow.normal)[same], atol=1e-4)
     np.testing.assert_allclose(np.asarray(fast.position)[same], np.asarray(slow.position)[same], atol=1e-5)

@@ -21,7 +21,6 @@ the lowest index (jnp.argmax).
 from __future__ import annotations
 
 import functools
-import warnings
 from typing import Callable, NamedTuple
 
 import jax
@@ -35,6 +34,7 @@ from dmf.errors import DmfInputError
 from dmf.fields import field_from_network, unit
 from dmf.model import network
 from dmf.model.samplers import emcee_inside_uniform
+from dmf.model.training.solvers import jaxopt  # the one import that filters jaxopt's "unmaintained" warning
 
 # ε of eq. 12, in normalised units (largest extent 1). A tiny ε only keeps the separation finite, and
 # then the many small spheres of thin parts win every pick; an ε comparable to the large radii turns the
@@ -235,9 +235,6 @@ def fit_spheres(centers: jax.Array, radii: jax.Array, points: jax.Array, target:
                 iterations: int = FIT_ITERATIONS, smoothing: float = FIT_SMOOTHING) -> tuple[jax.Array, jax.Array]:
     """Centres and radii moved by jaxopt.LBFGS so that min_k(‖x − c_k‖ − r_k) matches ``target`` at ``points``:
     the mean of sqrt(e² + δ²), e the difference. Radii that the fit drives below 0 come back as 0."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*JAXopt is no longer maintained.*", category=DeprecationWarning)
-        import jaxopt
     delta2 = jnp.asarray(smoothing, points.dtype) ** 2
 
     def objective(theta):
